@@ -1,0 +1,271 @@
+"""Simulation of daily schedules: one parameter set, or thousands at once.
+
+The integrator is classic RK4 with a fixed number of steps per day, built symbolically around
+the one model function :func:`bsf_robust.model.build_rhs`. Controls are constant within a day,
+so one day is one CasADi function ``day_step(x, u, theta)``; a horizon is its ``mapaccum`` and a
+batch of parameter sets is a threaded ``map`` of that.
+"""
+
+from __future__ import annotations
+
+import atexit
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .errors import InputError, NumericalError
+from .model import (
+    N_STATES,
+    N_THETA,
+    STATE_INDEX,
+    STATE_NAMES,
+    ModelOptions,
+    build_rhs,
+    initial_state,
+)
+from .parameters import Cage, ParameterSet, paper_parameters
+from .schedule import Schedule
+
+#: RK4 steps per day. SPEC section 2: 4 steps err by up to 2e-3 near 35-40 C, 20 stay < 1e-5.
+DEFAULT_STEPS_PER_DAY = 20
+
+FEMALE_STATES = ("N_f_young", "N_f_active", "N_mate", "N_fert", "N_f_old")
+MALE_STATES = ("N_m_young", "N_m_active", "N_mate", "N_m_old")
+
+
+@lru_cache(maxsize=8)
+def day_step(options: ModelOptions = ModelOptions(),
+             steps_per_day: int = DEFAULT_STEPS_PER_DAY) -> ca.Function:
+    """One day of classic RK4 on the model, ``(x, u, theta) -> x(t + 1 d)``, as an SX function.
+
+    Common subexpressions are merged so the climate factors, which only depend on (u, theta),
+    are computed once per day rather than at each of the 4 * steps_per_day stages.
+    """
+    rhs = build_rhs(options)
+    x = ca.SX.sym("x", N_STATES)
+    u = ca.SX.sym("u", 2)
+    theta = ca.SX.sym("theta", N_THETA)
+    h = 1.0 / steps_per_day
+    xk = x
+    for _ in range(steps_per_day):
+        s1 = rhs(xk, u, theta)
+        s2 = rhs(xk + h / 2 * s1, u, theta)
+        s3 = rhs(xk + h / 2 * s2, u, theta)
+        s4 = rhs(xk + h * s3, u, theta)
+        xk = xk + h / 6 * (s1 + 2 * s2 + 2 * s3 + s4)
+    return ca.Function("day_step", [x, u, theta], [ca.cse(xk)], ["x", "u", "theta"], ["x_next"])
+
+
+def horizon_function(step: ca.Function, n_days: int) -> ca.Function:
+    """``(U (2 x n_days), theta) -> X (11 x n_days+1)`` starting from the initial state."""
+    controls = ca.MX.sym("U", 2, n_days)
+    theta = ca.MX.sym("theta", N_THETA)
+    x0 = initial_state(theta)
+    states = step.mapaccum("days", n_days)(x0, controls, ca.repmat(theta, 1, n_days))
+    return ca.Function("horizon", [controls, theta], [ca.horzcat(x0, states)], ["U", "theta"],
+                       ["X"])
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """States at day 0..n_days under one schedule, with the figures the paper reports."""
+
+    schedule: Schedule = field(repr=False)
+    states: np.ndarray = field(repr=False)  # (n_days + 1, 11), columns as STATE_NAMES
+
+    @property
+    def days(self) -> np.ndarray:
+        return np.arange(self.schedule.n_days + 1)
+
+    def state(self, name: str) -> np.ndarray:
+        return self.states[:, STATE_INDEX[name]]
+
+    @property
+    def egg_mass_mg(self) -> np.ndarray:
+        return self.state("egg_mass_mg")
+
+    @property
+    def egg_mass_mg_final(self) -> float:
+        return float(self.egg_mass_mg[-1])
+
+    @property
+    def females_alive(self) -> np.ndarray:
+        return self.states[:, [STATE_INDEX[s] for s in FEMALE_STATES]].sum(axis=1)
+
+    @property
+    def males_alive(self) -> np.ndarray:
+        return self.states[:, [STATE_INDEX[s] for s in MALE_STATES]].sum(axis=1)
+
+    def day_egg_mass_reaches(self, egg_mass_mg: float) -> int | None:
+        """First day whose cumulative egg mass is at least ``egg_mass_mg`` (None if never)."""
+        hit = np.flatnonzero(self.egg_mass_mg >= egg_mass_mg)
+        return int(hit[0]) if hit.size else None
+
+    def day_female_young_below(self, fraction: float = 0.2) -> int | None:
+        """N_fy,20% of Table III: first day with young females below ``fraction`` of N_f0."""
+        young = self.state("N_f_young")
+        hit = np.flatnonzero(young < fraction * young[0])
+        return int(hit[0]) if hit.size else None
+
+    def summary(self, egg_target_mg: float = 400.0) -> dict[str, float | int | None]:
+        """The Table III figures for this trajectory."""
+        return {
+            "sum_temperature_cd": self.schedule.sum_temperature_cd,
+            "sum_light_h": self.schedule.sum_light_h,
+            "egg_mass_mg": self.egg_mass_mg_final,
+            f"day_egg_mass_{egg_target_mg:g}_mg": self.day_egg_mass_reaches(egg_target_mg),
+            "day_female_young_below_20pct": self.day_female_young_below(0.2),
+        }
+
+    def table(self) -> tuple[list[str], list[list[float | str]]]:
+        """Header and rows of the simulate CSV (SPEC section 5); the last day has no climate."""
+        header = ["day", "temperature_c", "light_h", *STATE_NAMES, "females_alive",
+                  "males_alive"]
+        females, males = self.females_alive, self.males_alive
+        rows = []
+        for day in self.days:
+            climate = ([self.schedule.temperature_c[day], self.schedule.light_h[day]]
+                       if day < self.schedule.n_days else ["", ""])
+            rows.append([int(day), *climate, *self.states[day], females[day], males[day]])
+        return header, rows
+
+
+class Simulator:
+    """Simulates one parameter set under a schedule with fixed-step RK4."""
+
+    def __init__(self, options: ModelOptions = ModelOptions(),
+                 steps_per_day: int = DEFAULT_STEPS_PER_DAY):
+        self.options = options
+        self.steps_per_day = steps_per_day
+        self.step = day_step(options, steps_per_day)
+
+    def run(self, schedule: Schedule, theta: np.ndarray) -> Trajectory:
+        """Simulate parameter vector ``theta`` (ordered as THETA_NAMES)."""
+        theta = np.asarray(theta, dtype=float)
+        x = np.array(initial_state(theta), dtype=float).ravel()
+        states = [x]
+        for u in schedule.controls().T:
+            x = np.array(self.step(x, u, theta), dtype=float).ravel()
+            states.append(x)
+        states = np.array(states)
+        if not np.all(np.isfinite(states)):
+            raise NumericalError("simulation produced non-finite states (check the parameters)")
+        return Trajectory(schedule, states)
+
+    def simulate(self, schedule: Schedule, params: ParameterSet | None = None,
+                 cage: Cage = Cage()) -> Trajectory:
+        """Simulate a parameter set (default: the paper's) for one cage."""
+        return self.run(schedule, (params or paper_parameters()).theta(cage))
+
+
+def simulate(schedule: Schedule | None = None, params: ParameterSet | None = None,
+             cage: Cage = Cage()) -> Trajectory:
+    """Convenience: simulate a schedule (default: the benchmark) with the default integrator."""
+    return Simulator().simulate(schedule or Schedule.benchmark(), params, cage)
+
+
+def reference_trajectory(schedule: Schedule, theta: np.ndarray,
+                         options: ModelOptions = ModelOptions(), rtol: float = 1e-12,
+                         atol: float = 1e-10) -> Trajectory:
+    """Tight adaptive reference (CVODES, BDF) of the same model, restarted at each day."""
+    rhs = build_rhs(options)
+    x = ca.MX.sym("x", N_STATES)
+    u = ca.MX.sym("u", 2)
+    theta_sym = ca.MX.sym("theta", N_THETA)
+    dae = {"x": x, "p": ca.vertcat(u, theta_sym), "ode": rhs(x, u, theta_sym)}
+    solver = ca.integrator("reference", "cvodes", dae, 0.0, 1.0,
+                           {"reltol": rtol, "abstol": atol, "max_num_steps": 100000})
+    theta = np.asarray(theta, dtype=float)
+    xk = np.array(initial_state(theta), dtype=float).ravel()
+    states = [xk]
+    for uk in schedule.controls().T:
+        xk = np.array(solver(x0=xk, p=np.concatenate([uk, theta]))["xf"], dtype=float).ravel()
+        states.append(xk)
+    return Trajectory(schedule, np.array(states))
+
+
+class BatchSimulator:
+    """Simulates many parameter sets (and, optionally, schedules) at once.
+
+    The horizon function is mapped over chunks of columns with CasADi threads (a map's set-up
+    time grows with its width, so one chunk-wide map is reused), and by default JIT-compiled to
+    C when a compiler is present (several times faster than CasADi's virtual machine).
+    """
+
+    chunk_size = 1024
+
+    def __init__(self, n_days: int, options: ModelOptions = ModelOptions(),
+                 steps_per_day: int = DEFAULT_STEPS_PER_DAY, threads: int = 2,
+                 jit: bool | None = None):
+        self.n_days = n_days
+        self.threads = threads
+        self.jit = _compiler_available() if jit is None else jit
+        step = day_step(options, steps_per_day)
+        if self.jit:
+            step = _jit_compiled(options, steps_per_day)
+        self.horizon = horizon_function(step, n_days)
+        self._maps: dict[int, ca.Function] = {}
+
+    def run(self, theta: np.ndarray, controls: np.ndarray | Schedule) -> np.ndarray:
+        """States for each parameter set: (B, n_days + 1, 11).
+
+        theta: (B, N_THETA). controls: a Schedule shared by all sets, or (B, 2, n_days).
+        """
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        batch = theta.shape[0]
+        if theta.shape[1] != N_THETA:
+            raise InputError(f"theta needs {N_THETA} columns, got {theta.shape[1]}")
+        if isinstance(controls, Schedule):
+            if controls.n_days != self.n_days:
+                raise InputError(f"schedule has {controls.n_days} days, simulator {self.n_days}")
+            u = np.tile(controls.controls(), (1, batch))
+        else:
+            controls = np.asarray(controls, dtype=float)
+            if controls.shape != (batch, 2, self.n_days):
+                raise InputError(f"controls need shape {(batch, 2, self.n_days)}, "
+                                 f"got {controls.shape}")
+            u = controls.transpose(1, 0, 2).reshape(2, batch * self.n_days)
+        chunk = min(batch, self.chunk_size)
+        if chunk not in self._maps:
+            self._maps[chunk] = self.horizon.map(chunk, "thread", self.threads)
+        mapped = self._maps[chunk]
+        out = np.empty((N_STATES, batch, self.n_days + 1))
+        for start in range(0, batch, chunk):
+            stop = min(start + chunk, batch)
+            # Pad the last chunk by repeating its final set; the padding is discarded.
+            cols = np.r_[start:stop, np.full(chunk - (stop - start), stop - 1)]
+            u_chunk = u.reshape(2, batch, self.n_days)[:, cols].reshape(2, -1)
+            x = np.array(mapped(u_chunk, theta[cols].T), dtype=float)
+            out[:, start:stop] = x.reshape(N_STATES, chunk, self.n_days + 1)[:, : stop - start]
+        return out.transpose(1, 2, 0)
+
+
+def _compiler_available() -> bool:
+    return shutil.which("gcc") is not None or shutil.which("cc") is not None
+
+
+@lru_cache(maxsize=1)
+def _jit_directory() -> str:
+    """A private folder for the generated C and shared objects, removed at exit."""
+    folder = tempfile.mkdtemp(prefix="bsf_robust_jit_")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    return folder
+
+
+@lru_cache(maxsize=4)
+def _jit_compiled(options: ModelOptions, steps_per_day: int) -> ca.Function:
+    step = day_step(options, steps_per_day)
+    try:
+        return ca.Function("day_step_jit", step.sx_in(), step.call(step.sx_in()),
+                           {"jit": True, "compiler": "shell", "jit_name": "bsf_day_step",
+                            "jit_cleanup": False,  # the folder goes at exit, files and all
+                            "jit_options": {"flags": ["-O2"], "verbose": False,
+                                            "directory": _jit_directory(), "cleanup": False}})
+    except RuntimeError as err:  # no working compiler: the virtual machine is still correct
+        warnings.warn(f"JIT compilation failed, using CasADi's VM: {err}", stacklevel=3)
+        return step

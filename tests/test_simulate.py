@@ -1,0 +1,112 @@
+"""The fixed-step integrator against a tight adaptive reference; batch equals single runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+
+from bsf_robust.model import N_THETA, THETA_INDEX, ModelOptions
+from bsf_robust.parameters import Cage
+from bsf_robust.schedule import Schedule
+from bsf_robust.simulate import BatchSimulator, Simulator, Trajectory, reference_trajectory
+from tests.strategies import dynamic_parameter_sets, schedules
+
+
+def range_relative_error(traj: Trajectory, ref: Trajectory) -> float:
+    """Max error of each state relative to that state's range (SPEC section 2's measure)."""
+    span = np.ptp(ref.states, axis=0)
+    span[span == 0] = 1.0
+    return float(np.max(np.abs(traj.states - ref.states) / span))
+
+
+@settings(max_examples=8)
+@given(schedule=schedules(min_days=14, max_days=14), params=dynamic_parameter_sets())
+def test_rk4_20_steps_per_day_within_1e5_of_reference(schedule, params):
+    theta = params.theta()
+    ref = reference_trajectory(schedule, theta)
+    assert range_relative_error(Simulator().run(schedule, theta), ref) < 1e-5
+
+
+def test_hot_schedule_accuracy_depends_on_steps(paper):
+    """Near 35-40 C 4 steps/day err ~2e-3 (SPEC), 20 steps stay below 1e-5."""
+    hot = Schedule.constant(38.0, 24.0, 14)
+    theta = paper.theta()
+    ref = reference_trajectory(hot, theta)
+    coarse = range_relative_error(Simulator(steps_per_day=4).run(hot, theta), ref)
+    fine = range_relative_error(Simulator(steps_per_day=20).run(hot, theta), ref)
+    assert 5e-4 < coarse < 1e-2
+    assert fine < 1e-5
+    # RK4 is fourth order: 5x the steps cut the error by roughly 5^4 = 625.
+    assert 200 < coarse / fine < 2000
+
+
+def test_reference_agrees_with_itself_at_looser_tolerance(paper):
+    theta = paper.theta()
+    tight = reference_trajectory(Schedule.benchmark(), theta)
+    loose = reference_trajectory(Schedule.benchmark(), theta, rtol=1e-9, atol=1e-8)
+    assert range_relative_error(loose, tight) < 1e-7
+
+
+@pytest.mark.parametrize("jit, chunk_size", [(False, 1024), (True, 1024), (False, 2)])
+def test_batch_matches_single_runs(paper, jit, chunk_size):
+    rng = np.random.default_rng(3)
+    theta = np.tile(paper.theta(), (5, 1))
+    theta[:, :12] *= rng.uniform(0.7, 1.3, size=(5, 12))
+    theta[:, THETA_INDEX["n_female_0"]] = rng.uniform(100, 1000, size=5)
+    schedule = Schedule(rng.uniform(15, 40, 14), rng.uniform(2, 24, 14))
+    batch = BatchSimulator(14, jit=jit)
+    batch.chunk_size = chunk_size  # 2: five sets in chunks 2 + 2 + 1 (padded)
+    shared = batch.run(theta, schedule)
+    controls = np.stack([Schedule(rng.uniform(15, 40, 14), rng.uniform(2, 24, 14)).controls()
+                         for _ in range(5)])
+    per_set = batch.run(theta, controls)
+    single = Simulator()
+    for b in range(5):
+        np.testing.assert_allclose(shared[b], single.run(schedule, theta[b]).states,
+                                   rtol=1e-12, atol=1e-10)
+        own = Schedule(controls[b, 0], controls[b, 1])
+        np.testing.assert_allclose(per_set[b], single.run(own, theta[b]).states,
+                                   rtol=1e-12, atol=1e-10)
+
+
+def test_batch_rejects_wrong_shapes(paper):
+    from bsf_robust.errors import InputError
+
+    batch = BatchSimulator(14, jit=False)
+    with pytest.raises(InputError):
+        batch.run(np.ones((2, N_THETA - 1)), Schedule.benchmark())
+    with pytest.raises(InputError):
+        batch.run(np.tile(paper.theta(), (2, 1)), Schedule.benchmark(days=7))
+
+
+def test_derived_figures_from_known_trajectory():
+    states = np.zeros((5, 11))
+    states[:, 10] = [0, 100, 250, 400, 420]
+    states[:, 0] = [500, 300, 150, 99, 20]
+    traj = Trajectory(Schedule.constant(25, 16, 4), states)
+    assert traj.day_egg_mass_reaches(400.0) == 3
+    assert traj.day_egg_mass_reaches(250.0) == 2
+    assert traj.day_egg_mass_reaches(500.0) is None
+    assert traj.day_female_young_below(0.2) == 3
+    summary = traj.summary()
+    assert summary["sum_temperature_cd"] == 100.0 and summary["sum_light_h"] == 64.0
+
+
+def test_feed_ranks_as_bertinetti(paper):
+    """Table II: milk, then agar, give the most eggs; lifespan ranks milk > agar > water > none.
+
+    (Table II's k_fed2 is larger for no feed than for water, so 'none' outlays water in eggs.)
+    """
+    sim = Simulator()
+    final = {feed: sim.simulate(Schedule.benchmark(), paper, Cage(feed=feed)) for feed in
+             ("none", "water", "agar", "milk")}
+    eggs = {k: v.egg_mass_mg_final for k, v in final.items()}
+    assert eggs["milk"] > eggs["agar"] > max(eggs["water"], eggs["none"])
+    alive = [final[f].females_alive[-1] for f in ("milk", "agar", "water", "none")]
+    assert alive == sorted(alive, reverse=True)
+
+
+def test_raw_option_builds_a_distinct_function(paper):
+    raw = Simulator(ModelOptions(normalise_stage_rates=False))
+    assert raw.step is not Simulator().step
