@@ -59,8 +59,11 @@ N_THETA = len(THETA_NAMES)
 STATE_INDEX = {name: i for i, name in enumerate(STATE_NAMES)}
 THETA_INDEX = {name: i for i, name in enumerate(THETA_NAMES)}
 
+#: Control bounds of the OCP and of schedule files (paper section III).
 TEMPERATURE_BOUNDS_C = (15.0, 40.0)
 LIGHT_BOUNDS_H = (2.0, 24.0)
+#: Where the model is defined: census data may have darker days than a schedule may ask for.
+LIGHT_DOMAIN_H = (0.0, 24.0)
 
 
 def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT):

@@ -12,14 +12,18 @@ import numpy as np
 
 from .errors import InputError
 from .io import atomic_write_text
-from .model import LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C
+from .model import LIGHT_BOUNDS_H, LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C
 
 SCHEDULE_COLUMNS: tuple[str, ...] = ("day", "temperature_c", "light_h")
 
 
 @dataclass(frozen=True, eq=False)
 class Schedule:
-    """Temperature (C) and light (h/d) applied from day k to day k+1, k = 0..n_days-1."""
+    """Temperature (C) and light (h/d) applied from day k to day k+1, k = 0..n_days-1.
+
+    Values must lie in the model's domain (15-40 C, 0-24 h); schedule files and the optimiser
+    use the tighter control bounds (light >= 2 h).
+    """
 
     temperature_c: np.ndarray
     light_h: np.ndarray
@@ -31,7 +35,7 @@ class Schedule:
             raise InputError(f"schedule needs equally many temperature and light values (>= 1), "
                              f"got {temp.size} and {light.size}")
         for values, (lo, hi), name in ((temp, TEMPERATURE_BOUNDS_C, "temperature_c"),
-                                       (light, LIGHT_BOUNDS_H, "light_h")):
+                                       (light, LIGHT_DOMAIN_H, "light_h")):
             bad = np.flatnonzero(~np.isfinite(values) | (values < lo) | (values > hi))
             if bad.size:
                 raise InputError(f"{name} = {values[bad[0]]} on day {bad[0]} is outside "
