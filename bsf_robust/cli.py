@@ -10,11 +10,12 @@ import csv
 import io
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from .errors import InputError, NumericalError
-from .io import atomic_write_text
-from .model import LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C
+from .io import atomic_outputs, atomic_write_text
+from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
 from .simulate import DEFAULT_STEPS_PER_DAY, Simulator, Trajectory
@@ -72,7 +73,152 @@ def _build_parser() -> argparse.ArgumentParser:
                      "(otherwise a readable table is printed)")
     sim.add_argument("--plot", metavar="PNG", help="also plot the trajectories to this file")
     sim.set_defaults(handler=_cmd_simulate)
+
+    synth = sub.add_parser(
+        "synth",
+        help="generate synthetic census experiments from the model",
+        description="Simulate cage experiments with the model and draw census observations: "
+                    "flies alive on day d are Binomial survivors of those counted on day d-1 "
+                    "(with the model's survival ratio), daily egg-mass increments carry "
+                    "lognormal noise, and a few cells are left blank. The default design is "
+                    "the shipped set: 8 experiments, 20-32 C, 4-16 h light, all four feeds, "
+                    "one climate change mid-run.",
+        epilog="Example:\n  bsf-robust synth --out data/synthetic/census.csv --seed 20261212",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    synth.add_argument("--out", required=True, metavar="CSV", help="census CSV to write")
+    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    synth.add_argument("--params", metavar="TOML", help="parameter set to simulate "
+                       "(default: the paper's)")
+    synth.add_argument("--egg-sigma", type=float, default=0.1, metavar="S",
+                       help="log-scale noise of daily egg increments (default 0.1)")
+    synth.add_argument("--missing", type=float, default=0.03, metavar="F",
+                       help="fraction of observation cells left blank (default 0.03)")
+    synth.add_argument("--response", choices=(*LOGAN_CURVES, "light"),
+                       help="instead of census data, write response-curve data of this "
+                            "curve (temperature_c,response or light_h,response)")
+    synth.set_defaults(handler=_cmd_synth)
+
+    fit = sub.add_parser(
+        "fit",
+        help="least-squares parameter identification",
+        description="Least-squares identification (the paper's lsqcurvefit step) with exact "
+                    "CasADi Jacobians. A census CSV fits dynamic parameters (default the 12 "
+                    "of Table III) in log-scaled, bounded variables with multistart; a "
+                    "response-curve CSV (temperature_c,response or light_h,response) fits a "
+                    "Logan-10 or the light curve. Writes estimates, a JSON report, the fitted "
+                    "parameter TOML and plots to --out.",
+        epilog="Examples:\n"
+               "  bsf-robust fit --data data/synthetic/census.csv --out runs/fit\n"
+               "  bsf-robust fit --data data/synthetic/census.csv --out runs/fit "
+               "--parameters k1,k3,k_ovi\n"
+               "  bsf-robust fit --data data/synthetic/logan_stage_response.csv --curve stage "
+               "--out runs/curve",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    fit.add_argument("--data", required=True, metavar="CSV",
+                     help="census CSV, or response-curve CSV")
+    fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    fit.add_argument("--params", metavar="TOML", help="initial/fixed parameter set "
+                     "(default: the paper's)")
+    fit.add_argument("--parameters", metavar="NAMES", default=",".join(DYNAMIC_PARAMETER_NAMES),
+                     help="comma-separated dynamic parameters to fit (default: all 12)")
+    fit.add_argument("--starts", type=int, default=4, metavar="N",
+                     help="multistart: number of starting points (default 4)")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the multistart points")
+    fit.add_argument("--curve", choices=LOGAN_CURVES, help="which Logan-10 curve "
+                     "temperature response data describe (needed for temperature_c data)")
+    fit.set_defaults(handler=_cmd_fit)
     return parser
+
+
+def _cmd_synth(args: argparse.Namespace) -> None:
+    from .data import ObservationModel, synthesize, synthesize_response
+
+    if args.egg_sigma < 0 or not 0 <= args.missing < 1:
+        raise InputError("--egg-sigma must be >= 0 and --missing in [0, 1)")
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    if args.response:
+        atomic_write_text(args.out, synthesize_response(args.response, params, args.seed))
+        print(f"wrote {args.out}: {args.response} response curve, seed {args.seed}")
+        return
+    label = f"{args.params}" if args.params else "paper (data/parameters/paper.toml)"
+    census = synthesize(params=params, seed=args.seed, params_label=label,
+                        observation=ObservationModel(args.egg_sigma, args.missing))
+    census.save(args.out)
+    print(f"wrote {args.out}: {len(census)} experiments, seed {args.seed}")
+
+
+def _cmd_fit(args: argparse.Namespace) -> None:
+    import json
+
+    from .data import CENSUS_COLUMNS, CensusData
+    from .fit import ResponseData, fit_census, fit_light_curve, fit_logan_curve
+    from .report import plot_census_fit, plot_curve_fit, plot_fit_residuals
+
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    header = _first_header(args.data)
+    if header != ",".join(CENSUS_COLUMNS):
+        curve_data = ResponseData.load(args.data)
+        if curve_data.variable == "temperature_c":
+            if args.curve is None:
+                raise InputError("temperature response data need --curve energy|stage|egg",
+                                 args.data)
+            result = fit_logan_curve(curve_data, params.curve(args.curve))
+            fitted = replace(params, **{f"logan_{args.curve}": result.curve})
+        else:
+            result = fit_light_curve(curve_data, params.light)
+            fitted = replace(params, light=result.curve)
+        with atomic_outputs(args.out) as out:
+            (out / "curve_fit.json").write_text(json.dumps(result.to_dict(), indent=2))
+            (out / "parameters.toml").write_text(fitted.validate().to_toml())
+            plot_curve_fit(result, out / "curve_fit.png")
+        for name in result.free:
+            print(f"{name:>8}: {getattr(result.curve, name):.6g} "
+                  f"+- {result.standard_errors[name]:.2g}")
+        print(f"RMSE {result.rmse:.4g}; wrote {args.out}/curve_fit.json, parameters.toml, "
+              "curve_fit.png")
+        return
+
+    census = CensusData.load(args.data)
+    names = [n.strip() for n in args.parameters.split(",") if n.strip()]
+    if args.starts < 1:
+        raise InputError(f"--starts must be >= 1, got {args.starts}")
+    fit = fit_census(census, names, params, starts=args.starts, seed=args.seed,
+                     progress=lambda msg: print(f"fit: {msg}", file=sys.stderr))
+    report = fit.to_dict() | {"data": args.data, "seed": args.seed, "starts": args.starts}
+    with atomic_outputs(args.out) as out:
+        (out / "fit_report.json").write_text(json.dumps(report, indent=2))
+        rows = ["parameter,initial,estimate,standard_error,relative_se"]
+        rows += [f"{n},{i:.6g},{e:.6g},{s:.6g},{s / e:.4g}" for n, i, e, s in
+                 zip(fit.names, fit.initial, fit.estimates, fit.standard_errors, strict=True)]
+        (out / "estimates.csv").write_text("\n".join(rows) + "\n")
+        (out / "parameters.toml").write_text(fit.parameters(params).to_toml())
+        plot_census_fit(census, fit.predictions, out / "fit_trajectories.png",
+                        title=f"least-squares fit to {Path(args.data).name}")
+        plot_fit_residuals(census, fit.predictions, out / "fit_residuals.png")
+    print(f"{'parameter':>10} {'initial':>11} {'estimate':>11} {'std.err':>10} {'rel.se':>8}")
+    for n, i, e, s in zip(fit.names, fit.initial, fit.estimates, fit.standard_errors,
+                          strict=True):
+        print(f"{n:>10} {i:>11.5g} {e:>11.5g} {s:>10.3g} {s / e:>8.1%}")
+    print(f"\n{'experiment':>30} {'RMSE females':>13} {'RMSE males':>11} {'RMSE eggs (mg)':>15}")
+    for exp in fit.experiments:
+        print(f"{exp.name:>30} {exp.rmse_females:>13.2f} {exp.rmse_males:>11.2f} "
+              f"{exp.rmse_egg_mass_mg:>15.2f}")
+    print(f"\negg noise (log sd) {fit.egg_sigma_log:.3f}, count dispersion "
+          f"{fit.count_dispersion:.2f}, {fit.runtime_s:.1f} s; wrote {args.out}/")
+
+
+def _first_header(path: str) -> str:
+    """The first line of a CSV that is not a '#' note (used to tell file kinds apart)."""
+    try:
+        with open(path) as fh:
+            for line in fh:
+                if not line.lstrip().startswith("#"):
+                    return ",".join(c.strip() for c in line.strip().split(","))
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"cannot read: {err.__class__.__name__}", path) from None
+    return ""
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -34,3 +35,26 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+@contextmanager
+def atomic_outputs(folder: str | Path) -> Iterator[Path]:
+    """Stage a command's output files; move them into ``folder`` only if the block succeeds.
+
+    Files are written into a staging folder beside ``folder``; on success each is moved in
+    with an atomic rename, so a failed run leaves what was there before untouched.
+    """
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        yield staging
+        folder.mkdir(exist_ok=True)
+        for item in sorted(staging.rglob("*")):
+            if item.is_file():
+                target = folder / item.relative_to(staging)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.chmod(item, 0o666 & ~_umask())
+                os.replace(item, target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

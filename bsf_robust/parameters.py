@@ -23,6 +23,7 @@ from .model import (
     TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
     THETA_NAMES,
+    light_factor,
     logan10,
 )
 
@@ -76,6 +77,12 @@ class LoganCurve:
     def __call__(self, temperature_c):
         return logan10(temperature_c, self.alpha, self.k_L, self.p, self.T_let, self.T_R, self.dT)
 
+    def min_denominator(self) -> float:
+        """Smallest denominator of Eq. (1) on [15, 40] C; must be > 0 (SPEC section 2)."""
+        temp = np.linspace(*TEMPERATURE_BOUNDS_C, 251)
+        return float(np.min(1 + self.k_L * np.exp(-self.p * (temp - self.T_R))
+                            + np.exp(-(self.T_let - temp) / self.dT)))
+
 
 @dataclass(frozen=True)
 class LightCurve:
@@ -83,6 +90,9 @@ class LightCurve:
 
     a1: float = _p("-", _T2_LIGHT, "saturation level")
     a2: float = _p("1/h", _T2_LIGHT, "rate of saturation in light hours")
+
+    def __call__(self, light_h):
+        return light_factor(light_h, self.a1, self.a2)
 
 
 @dataclass(frozen=True)
@@ -152,13 +162,13 @@ class ParameterSet:
         return replace(self, stage_rates=replace(self.stage_rates, **stage),
                        energy=replace(self.energy, **energy))
 
-    def logan_min_denominator(self, temperature_c=None) -> float:
+    def logan_min_denominator(self) -> float:
         """Smallest Logan-10 denominator over all three curves on [15, 40] C (SPEC section 2).
 
         The denominator is a difference of near-equal terms; a perturbed curve may cross zero,
         which turns rates negative or infinite. Such sets must be rejected.
         """
-        return float(np.min(logan_denominators(self.theta()[None, :], temperature_c)))
+        return min(self.curve(c).min_denominator() for c in LOGAN_CURVES)
 
     def validate(self, file: str | None = None) -> ParameterSet:
         """Reject non-finite, non-positive rates and Logan curves that are not positive."""
@@ -283,18 +293,16 @@ def paper_parameters() -> ParameterSet:
     )
 
 
-def logan_denominators(theta: np.ndarray, temperature_c=None) -> np.ndarray:
+def logan_denominators(theta: np.ndarray) -> np.ndarray:
     """Logan-10 denominators for a batch of parameter vectors.
 
-    theta: (B, N_THETA). Returns (B, 3, n_T) over a grid on [15, 40] C (or the temperatures
-    given); :func:`positive_logan_mask` turns it into the accept/reject test for sampled sets.
+    theta: (B, N_THETA). Returns (B, 3, 251) over a grid on [15, 40] C;
+    :func:`positive_logan_mask` turns it into the accept/reject test for sampled sets.
     """
     theta = np.atleast_2d(theta)
     if theta.shape[1] != N_THETA:
         raise ValueError(f"theta needs {N_THETA} columns, got {theta.shape[1]}")
-    if temperature_c is None:
-        temperature_c = np.linspace(*TEMPERATURE_BOUNDS_C, 251)
-    temp = np.asarray(temperature_c, dtype=float)[None, None, :]
+    temp = np.linspace(*TEMPERATURE_BOUNDS_C, 251)[None, None, :]
 
     def col(name):
         return theta[:, [THETA_INDEX[f"{name}_{c}"] for c in LOGAN_CURVES]][:, :, None]
