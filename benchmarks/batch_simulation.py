@@ -17,7 +17,7 @@ from scipy.integrate import solve_ivp
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, build_rhs, initial_state
 from bsf_robust.parameters import paper_parameters
 from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import BatchSimulator
+from bsf_robust.simulate import DEFAULT_INTEGRATOR, BatchSimulator
 
 
 def parameter_sets(n: int, seed: int) -> np.ndarray:
@@ -71,7 +71,8 @@ def main() -> None:
     span[span == 0] = 1.0
     err = np.max(np.abs(x_jit[:n_ivp] - x_ivp) / span)
     egg = x_jit[:, -1, -1]
-    print(f"parameter sets: {args.sets}, days: 14, RK4 20 steps/day, 2 threads")
+    print(f"parameter sets: {args.sets}, days: 14, {DEFAULT_INTEGRATOR.method} "
+          f"{DEFAULT_INTEGRATOR.steps_per_day} steps/day, 2 threads")
     print(f"JIT compile (once per process):     {compile_s:8.2f} s")
     print(f"CasADi map, JIT-compiled C:         {t_jit:8.3f} s warm, {t_jit_cold:.3f} s cold")
     print(f"CasADi map, virtual machine:        {t_vm:8.3f} s warm, {t_vm_cold:.3f} s cold")

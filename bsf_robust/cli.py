@@ -18,7 +18,7 @@ from .io import atomic_outputs, atomic_write_text
 from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
-from .simulate import DEFAULT_STEPS_PER_DAY, Simulator, Trajectory
+from .simulate import DEFAULT_INTEGRATOR, TABLEAUS, Integrator, Simulator, Trajectory
 
 PROG = "bsf-robust"
 
@@ -67,8 +67,11 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="pupae per sex at set-up (default 500)")
     sim.add_argument("--params", metavar="TOML",
                      help="parameter set (default: the paper's Tables I-III)")
-    sim.add_argument("--steps-per-day", type=int, default=DEFAULT_STEPS_PER_DAY, metavar="M",
-                     help=f"RK4 steps per day (default {DEFAULT_STEPS_PER_DAY}, error < 1e-5)")
+    sim.add_argument("--method", choices=TABLEAUS, default=DEFAULT_INTEGRATOR.method,
+                     help="fixed-step Runge-Kutta method (default dp5: Dormand-Prince 5th order)")
+    sim.add_argument("--steps-per-day", type=int, default=DEFAULT_INTEGRATOR.steps_per_day,
+                     metavar="M", help=f"integrator steps per day (default "
+                     f"{DEFAULT_INTEGRATOR.steps_per_day}: error < 1e-5 of each state's range)")
     sim.add_argument("--out", metavar="CSV", help="write the daily states to this CSV "
                      "(otherwise a readable table is printed)")
     sim.add_argument("--plot", metavar="PNG", help="also plot the trajectories to this file")
@@ -228,6 +231,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         raise InputError(f"--n0 must be positive, got {args.n0:g}")
     if args.steps_per_day < 1:
         raise InputError(f"--steps-per-day must be >= 1, got {args.steps_per_day}")
+    integrator = Integrator(args.method, args.steps_per_day)
     if args.schedule:
         schedule = Schedule.load(args.schedule)
         label = Path(args.schedule).stem
@@ -246,7 +250,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
             label = f"benchmark ({label})"
     params = ParameterSet.load(args.params) if args.params else paper_parameters()
     cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
-    traj = Simulator(steps_per_day=args.steps_per_day).simulate(schedule, params, cage)
+    traj = Simulator(integrator=integrator).simulate(schedule, params, cage)
 
     if args.plot:
         from .report import plot_trajectories

@@ -11,9 +11,11 @@ from bsf_robust.schedule import Schedule
 
 
 def schedules(min_days: int = 1, max_days: int = 14):
-    """Random daily schedules within the control bounds."""
-    temps = st.floats(*TEMPERATURE_BOUNDS_C, allow_nan=False)
-    lights = st.floats(*LIGHT_BOUNDS_H, allow_nan=False)
+    """Random daily schedules within the control bounds, the bounds themselves often."""
+    temps = st.one_of(st.sampled_from(TEMPERATURE_BOUNDS_C),
+                      st.floats(*TEMPERATURE_BOUNDS_C, allow_nan=False))
+    lights = st.one_of(st.sampled_from(LIGHT_BOUNDS_H),
+                       st.floats(*LIGHT_BOUNDS_H, allow_nan=False))
     return st.integers(min_days, max_days).flatmap(
         lambda n: st.tuples(st.lists(temps, min_size=n, max_size=n),
                             st.lists(lights, min_size=n, max_size=n))
@@ -23,7 +25,9 @@ def schedules(min_days: int = 1, max_days: int = 14):
 def dynamic_parameter_sets(spread: float = 0.3):
     """Paper parameter sets with each of the 12 dynamic parameters within +-spread."""
     base = paper_parameters()
-    factors = st.lists(st.floats(1 - spread, 1 + spread), min_size=12, max_size=12)
+    factor = st.one_of(st.sampled_from((1 - spread, 1 + spread)),
+                       st.floats(1 - spread, 1 + spread))
+    factors = st.lists(factor, min_size=12, max_size=12)
     nominal = base.dynamic()
     return factors.map(lambda f: base.with_dynamic(
         **{name: nominal[name] * fi for name, fi in zip(DYNAMIC_PARAMETER_NAMES, f, strict=True)}))

@@ -77,8 +77,8 @@ def test_without_energy_use_the_model_is_a_linear_chain(paper):
 
 
 def test_egg_mass_equals_oviposition_integral(paper):
-    """Eq. (21) integrated with a trapezoid rule on a fine grid matches the egg state."""
-    fine = Simulator(steps_per_day=20)
+    """Eggs come from N_fert only (Eq. 21): none without k_ovi, linear in it without eps_f."""
+    fine = Simulator()
     schedule = Schedule.constant(28.0, 12.0, 14)
     traj = fine.simulate(schedule, paper)
     # Only N_fert feeds the egg state; with k_ovi = 0 no eggs at all.

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 
 from bsf_robust.model import N_THETA, THETA_INDEX, ModelOptions
-from bsf_robust.parameters import Cage
+from bsf_robust.parameters import Cage, paper_parameters
 from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import BatchSimulator, Simulator, Trajectory, reference_trajectory
+from bsf_robust.simulate import (
+    BatchSimulator,
+    Integrator,
+    Simulator,
+    Trajectory,
+    reference_trajectory,
+)
 from tests.strategies import dynamic_parameter_sets, schedules
 
 
@@ -20,25 +26,39 @@ def range_relative_error(traj: Trajectory, ref: Trajectory) -> float:
     return float(np.max(np.abs(traj.states - ref.states) / span))
 
 
-@settings(max_examples=8)
+JUMP = Schedule(np.r_[np.full(4, 15.0), 40.0, np.full(9, 15.0)], np.full(14, 2.0))
+
+
+@settings(max_examples=12)
 @given(schedule=schedules(min_days=14, max_days=14), params=dynamic_parameter_sets())
-def test_rk4_20_steps_per_day_within_1e5_of_reference(schedule, params):
+@example(schedule=JUMP, params=paper_parameters().with_dynamic(k4=0.3 * 0.75,
+                                                               gamma_f=0.3513 * 1.25))
+def test_default_integrator_within_1e5_of_reference(schedule, params):
+    """Hypothesis found JUMP, where RK4 with 20 and 24 steps/day exceeds 1e-5."""
     theta = params.theta()
     ref = reference_trajectory(schedule, theta)
     assert range_relative_error(Simulator().run(schedule, theta), ref) < 1e-5
 
 
-def test_hot_schedule_accuracy_depends_on_steps(paper):
-    """Near 35-40 C 4 steps/day err ~2e-3 (SPEC), 20 steps stay below 1e-5."""
+def test_rk4_accuracy_as_spec_reports_and_its_order(paper):
+    """SPEC section 2: RK4 at 4 steps/day errs ~2e-3 at 38 C, 20 steps < 1e-5 there."""
     hot = Schedule.constant(38.0, 24.0, 14)
     theta = paper.theta()
     ref = reference_trajectory(hot, theta)
-    coarse = range_relative_error(Simulator(steps_per_day=4).run(hot, theta), ref)
-    fine = range_relative_error(Simulator(steps_per_day=20).run(hot, theta), ref)
+    coarse = range_relative_error(Simulator(integrator=Integrator("rk4", 4)).run(hot, theta), ref)
+    fine = range_relative_error(Simulator(integrator=Integrator("rk4", 20)).run(hot, theta), ref)
     assert 5e-4 < coarse < 1e-2
     assert fine < 1e-5
     # RK4 is fourth order: 5x the steps cut the error by roughly 5^4 = 625.
     assert 200 < coarse / fine < 2000
+
+
+def test_dp5_is_fifth_order(paper):
+    theta = paper.theta()
+    ref = reference_trajectory(JUMP, theta)
+    errors = [range_relative_error(Simulator(integrator=Integrator("dp5", m)).run(JUMP, theta),
+                                   ref) for m in (8, 16)]
+    assert 16 < errors[0] / errors[1] < 64  # 2x the steps: 2^5 = 32
 
 
 def test_reference_agrees_with_itself_at_looser_tolerance(paper):

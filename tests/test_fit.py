@@ -1,0 +1,179 @@
+"""Least-squares identification: recovery at a known truth, exact Jacobians, curve fits."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from bsf_robust.cli import main
+from bsf_robust.data import (
+    CensusData,
+    ExperimentDesign,
+    ObservationModel,
+    default_designs,
+    synthesize,
+    synthesize_response,
+)
+from bsf_robust.errors import InputError
+from bsf_robust.fit import (
+    CensusPredictor,
+    ResponseData,
+    fit_census,
+    fit_light_curve,
+    fit_logan_curve,
+)
+from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.parameters import Cage, LoganCurve, ParameterSet
+
+FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
+
+
+def truth_set(paper: ParameterSet) -> ParameterSet:
+    return paper.with_dynamic(**{n: paper.dynamic()[n] * f
+                                 for n, f in zip(DYNAMIC_PARAMETER_NAMES, FACTORS, strict=True)})
+
+
+def low_noise_census(truth: ParameterSet, n0: float = 1e7) -> CensusData:
+    designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, n0, n0), d.schedule)
+                    for d in default_designs())
+    return synthesize(designs, truth, seed=3, observation=ObservationModel(0.001, 0.0))
+
+
+def test_recovers_all_12_parameters_with_low_noise(paper):
+    truth = truth_set(paper)
+    fit = fit_census(low_noise_census(truth), starts=1)
+    true = np.array([truth.dynamic()[n] for n in fit.names])
+    rel_err = fit.estimates / true - 1
+    assert np.all(np.abs(rel_err) < 0.05), dict(zip(fit.names, rel_err.round(4), strict=True))
+    # The standard errors are honest: every estimate within 4 of them of the truth.
+    z = (fit.estimates - true) / fit.standard_errors
+    assert np.all(np.abs(z) < 4), dict(zip(fit.names, z.round(2), strict=True))
+    assert fit.egg_sigma_log < 0.01  # data made with 0.001; misfit from count noise adds a bit
+    assert 0.5 < fit.count_dispersion < 2.0  # Binomial Pearson residuals have variance ~1
+
+
+def test_noise_free_subset_fit_is_exact(paper):
+    truth = paper.with_dynamic(k_ovi=0.79 * 1.3, gamma_f=0.3513 * 0.8)
+    census = synthesize(default_designs()[:3], truth, seed=0,
+                        observation=ObservationModel(0.0, 0.0))
+    # Counts are rounded to whole flies, so "exact" is up to that rounding.
+    fit = fit_census(census, ["k_ovi", "gamma_f"], paper, starts=1)
+    assert fit.estimate("k_ovi") == pytest.approx(0.79 * 1.3, rel=2e-3)
+    assert fit.estimate("gamma_f") == pytest.approx(0.3513 * 0.8, rel=2e-3)
+
+
+def test_prediction_jacobian_matches_finite_differences(paper):
+    census = synthesize(default_designs()[:2], paper, seed=1)
+    names = ("k1", "k3", "k_ovi", "beta_f")
+    predictor = CensusPredictor(census, names, paper)
+    jac = ca.Function("j", [predictor.values], [ca.jacobian(predictor.predict(predictor.values),
+                                                            predictor.values)])
+    p = np.array([paper.dynamic()[n] for n in names]) * 1.05
+    exact = np.array(jac(p))
+    fd = np.empty_like(exact)
+    for j in range(len(names)):
+        h = 1e-6 * p[j]
+        up, down = p.copy(), p.copy()
+        up[j] += h
+        down[j] -= h
+        fd[:, j] = (np.array(predictor.predict(up)) - np.array(predictor.predict(down))).ravel() \
+            / (2 * h)
+    np.testing.assert_allclose(exact, fd, rtol=1e-5, atol=1e-6 * np.abs(exact).max())
+
+
+def test_predictions_equal_the_simulator(paper):
+    from bsf_robust.simulate import Simulator
+
+    census = synthesize(default_designs()[:2], paper, seed=1)
+    predictor = CensusPredictor(census, ("k1",), paper)
+    levels = predictor.split(np.array(predictor.predict([0.34])).ravel())
+    for exp, level in zip(census, levels, strict=True):
+        traj = Simulator().simulate(exp.schedule, paper, exp.cage)
+        np.testing.assert_allclose(level[:, 0], traj.females_alive, rtol=1e-12)
+        np.testing.assert_allclose(level[:, 2], traj.egg_mass_mg, rtol=1e-12)
+
+
+def test_fit_rejects_non_dynamic_names(paper):
+    census = synthesize(default_designs()[:1], paper, seed=1)
+    with pytest.raises(InputError, match="only the dynamic parameters"):
+        fit_census(census, ["alpha_stage"], paper)
+
+
+def _response(tmp_path, curve, paper, sd=0.002):
+    path = tmp_path / f"{curve}.csv"
+    path.write_text(synthesize_response(curve, paper, seed=4, relative_sd=sd))
+    return ResponseData.load(path)
+
+
+def test_logan_fit_recovers_curve_from_a_distant_start(tmp_path, paper):
+    data = _response(tmp_path, "stage", paper)
+    start = replace(paper.logan_stage, alpha=2.0, k_L=-0.6, p=-0.03)
+    fit = fit_logan_curve(data, start)
+    for name in ("alpha", "k_L", "p"):
+        assert getattr(fit.curve, name) == pytest.approx(getattr(paper.logan_stage, name),
+                                                         rel=0.05)
+    assert fit.curve.min_denominator() > 0
+
+
+def test_logan_positivity_guard(tmp_path, paper):
+    data = _response(tmp_path, "energy", paper)
+    bad_start = replace(paper.logan_energy, k_L=-1.2)
+    assert bad_start.min_denominator() < 0
+    with pytest.raises(InputError, match="positivity guard"):
+        fit_logan_curve(data, bad_start)
+    # The energy curve is the delicate one (denominator ~0.08 at 25 C): the guard holds.
+    fit = fit_logan_curve(data, paper.logan_energy)
+    assert fit.curve.min_denominator() > 0
+    assert fit.curve(25.0) == pytest.approx(paper.logan_energy(25.0), rel=0.05)
+
+
+def test_light_fit(tmp_path, paper):
+    fit = fit_light_curve(_response(tmp_path, "light", paper), replace(paper.light, a1=1.0,
+                                                                        a2=1.0))
+    assert fit.curve.a1 == pytest.approx(1.8825, rel=0.02)
+    assert fit.curve.a2 == pytest.approx(0.3711, rel=0.05)
+
+
+def test_response_loader_errors(tmp_path):
+    path = tmp_path / "r.csv"
+    path.write_text("temperature_c,response\n25,1\n50,1\n30,1\n")
+    with pytest.raises(InputError, match=r"r.csv:3.*outside"):
+        ResponseData.load(path)
+    path.write_text("temp,response\n25,1\n")
+    with pytest.raises(InputError, match="header must be"):
+        ResponseData.load(path)
+
+
+def test_fit_cli_on_shipped_data(tmp_path, capsys):
+    from tests.conftest import REPO
+
+    out = tmp_path / "fit"
+    assert main(["fit", "--data", str(REPO / "data/synthetic/census.csv"), "--out", str(out),
+                 "--parameters", "k_ovi,gamma_f,gamma_m", "--starts", "2"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "estimates.csv", "fit_report.json", "fit_residuals.png", "fit_trajectories.png",
+        "parameters.toml"]
+    report = json.loads((out / "fit_report.json").read_text())
+    # The shipped census comes from the paper set, so the estimates land near it.
+    assert report["parameters"]["gamma_f"]["estimate"] == pytest.approx(0.3513, rel=0.1)
+    assert len(report["experiments"]) == 8
+    fitted = ParameterSet.load(out / "parameters.toml")
+    assert fitted.dynamic()["k_ovi"] == pytest.approx(report["parameters"]["k_ovi"]["estimate"])
+    assert "RMSE eggs" in capsys.readouterr().out
+
+
+def test_curve_fit_cli(tmp_path):
+    from tests.conftest import REPO
+
+    data = REPO / "data/synthetic/logan_stage_response.csv"
+    assert main(["fit", "--data", str(data), "--out", str(tmp_path / "c")]) == 2  # no --curve
+    assert not (tmp_path / "c").exists()
+    assert main(["fit", "--data", str(data), "--curve", "stage", "--out",
+                 str(tmp_path / "c")]) == 0
+    fitted = ParameterSet.load(tmp_path / "c" / "parameters.toml")
+    assert isinstance(fitted.logan_stage, LoganCurve)
+    assert fitted.logan_stage.alpha != 2.3823
