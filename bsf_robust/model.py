@@ -66,19 +66,19 @@ LIGHT_BOUNDS_H = (2.0, 24.0)
 LIGHT_DOMAIN_H = (0.0, 24.0)
 
 
-def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT):
+def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT, exp=None):
     """Logan-10 temperature response, Eqs. (1)-(2).
 
     ``r(T) = alpha / (1 + k_L exp(-p (T - T_R)) + exp(-(T_let - T) / dT))``.
-    Works on floats, numpy arrays and CasADi expressions alike.
+    Works on floats, numpy arrays and CasADi expressions alike (or any ``exp`` given).
     """
-    exp = _exp_for(temperature_c)
+    exp = exp or _exp_for(temperature_c)
     return alpha / (1 + k_L * exp(-p * (temperature_c - T_R)) + exp(-(T_let - temperature_c) / dT))
 
 
-def light_factor(light_h, a1, a2):
+def light_factor(light_h, a1, a2, exp=None):
     """Light response of partner finding, Eq. (3): ``r_L(tau) = a1 (1 - exp(-a2 tau))``."""
-    exp = _exp_for(light_h)
+    exp = exp or _exp_for(light_h)
     return a1 * (1 - exp(-a2 * light_h))
 
 
@@ -107,19 +107,31 @@ def build_rhs(options: ModelOptions = ModelOptions()) -> ca.Function:
     x = ca.SX.sym("x", N_STATES)
     u = ca.SX.sym("u", 2)
     theta = ca.SX.sym("theta", N_THETA)
-    th = {name: theta[i] for i, name in enumerate(THETA_NAMES)}
-    (n_fy, n_my, n_fa, n_ma, n_mate, n_fert, n_fo, n_mo, e_f, e_m, _egg) = ca.vertsplit(x)
-    temperature_c, light_h = u[0], u[1]
+    dx = derivatives(ca.vertsplit(x), ca.vertsplit(u), ca.vertsplit(theta), options, ca.exp)
+    return ca.Function("bsf_rhs", [x, u, theta], [ca.vertcat(*dx)], ["x", "u", "theta"],
+                       ["xdot"])
+
+
+def derivatives(x, u, theta, options: ModelOptions = ModelOptions(), exp=ca.exp) -> list:
+    """The model equations, Eqs. (1)-(3) and (9)-(21): dx/dt as a list of 11 expressions.
+
+    x, u, theta are sequences of scalars of any algebra with +, -, *, / and ``exp`` (CasADi for
+    :func:`build_rhs`; PyTensor only for the pymc.ode comparison benchmark). Everything in the
+    project uses these equations through :func:`build_rhs`.
+    """
+    th = dict(zip(THETA_NAMES, theta, strict=True))
+    n_fy, n_my, n_fa, n_ma, n_mate, n_fert, n_fo, n_mo, e_f, e_m, _egg = x
+    temperature_c, light_h = u
 
     def curve(name, temp):
-        return logan10(temp, *(th[f"{field}_{name}"] for field in LOGAN_FIELDS))
+        return logan10(temp, *(th[f"{field}_{name}"] for field in LOGAN_FIELDS), exp=exp)
 
     r_energy = curve("energy", temperature_c)
     r_egg = curve("egg", temperature_c)  # Eq. (21)'s r_T,fed is r_T,egg (SPEC section 2)
     r_stage = curve("stage", temperature_c)
     if options.normalise_stage_rates:
         r_stage = r_stage / curve("stage", th["T_ref_stage"])
-    r_light = light_factor(light_h, th["a1"], th["a2"])
+    r_light = light_factor(light_h, th["a1"], th["a2"], exp=exp)
 
     # Stage rates, Eqs. (11)-(12).
     k1, k2, k4, k5 = (th[k] * r_stage for k in ("k1", "k2", "k4", "k5"))
@@ -136,7 +148,7 @@ def build_rhs(options: ModelOptions = ModelOptions()) -> ca.Function:
     mating = k3 * n_fa * n_ma / n_m0
     egg_rate = r_egg * th["k_fed2"] * th["k_ovi"] * n_fert  # Eq. (21)
 
-    dx = ca.vertcat(
+    return [
         -k1 * n_fy - mu_f * n_fy,  # (13)
         -k2 * n_my - mu_m * n_my,  # (14)
         k1 * n_fy - mating - mu_f * n_fa,  # (15)
@@ -152,8 +164,7 @@ def build_rhs(options: ModelOptions = ModelOptions()) -> ca.Function:
         -th["k_fed1_m"] / r_energy * (th["beta_m"] + th["gamma_m"] * mu_m) * live_m
         - th["eps_m"] * n_mate,
         egg_rate,
-    )
-    return ca.Function("bsf_rhs", [x, u, theta], [dx], ["x", "u", "theta"], ["xdot"])
+    ]
 
 
 def initial_state(theta) -> ca.DM:
