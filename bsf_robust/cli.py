@@ -132,7 +132,93 @@ def _build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--curve", choices=LOGAN_CURVES, help="which Logan-10 curve "
                      "temperature response data describe (needed for temperature_c data)")
     fit.set_defaults(handler=_cmd_fit)
+
+    cal = sub.add_parser(
+        "calibrate",
+        help="Bayesian calibration (PyMC NUTS) on census data",
+        description="Bayesian calibration of the 12 dynamic parameters (Table III) on a census "
+                    "file with PyMC's NUTS. Priors are lognormal around the paper's values "
+                    "(sigma_log 0.3); the likelihood runs the model for every experiment: "
+                    "flies alive on day d are Binomial survivors of the previous count with "
+                    "the model's survival ratio, daily egg-mass increments have lognormal noise "
+                    "of estimated scale. Gradients are CasADi's exact adjoint, compiled to C. "
+                    "Writes posterior.nc (ArviZ InferenceData), summary.csv, diagnostics.json "
+                    "and figures; warns where R-hat > 1.01, bulk ESS < 400 or NUTS diverged.",
+        epilog="Example:\n  bsf-robust calibrate --data data/synthetic/census.csv "
+               "--out runs/posterior\n  (4 chains x 1000 draws on 2 cores: a few minutes)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    cal.add_argument("--data", required=True, metavar="CSV", help="census CSV")
+    cal.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    cal.add_argument("--draws", type=int, default=1000, help="draws per chain (default 1000)")
+    cal.add_argument("--tune", type=int, default=1000, help="tuning steps per chain "
+                     "(default 1000)")
+    cal.add_argument("--chains", type=int, default=4, help="chains (default 4)")
+    cal.add_argument("--cores", type=int, default=2, help="parallel chains (default 2)")
+    cal.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    cal.add_argument("--params", metavar="TOML", help="prior centres and fixed parameters "
+                     "(default: the paper's)")
+    cal.add_argument("--prior-sigma", type=float, default=0.3, metavar="S",
+                     help="lognormal prior sigma_log of each parameter (default 0.3)")
+    cal.add_argument("--curves", action="store_true", help="also calibrate Logan alpha/p of "
+                     "the three curves and light a1/a2 (with the positivity guard)")
+    cal.add_argument("--target-accept", type=float, default=0.9, metavar="A",
+                     help="NUTS target acceptance (default 0.9)")
+    cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    cal.set_defaults(handler=_cmd_calibrate)
     return parser
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    import json
+
+    from .data import CensusData
+
+    for flag, value in (("--draws", args.draws), ("--chains", args.chains),
+                        ("--cores", args.cores)):
+        if value < 1:
+            raise InputError(f"{flag} must be >= 1, got {value}")
+    if args.tune < 0 or not 0 < args.target_accept < 1 or args.prior_sigma <= 0:
+        raise InputError("--tune must be >= 0, --target-accept in (0, 1), --prior-sigma > 0")
+    census = CensusData.load(args.data)
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    print(f"calibrate: {len(census)} experiments from {args.data}; building the model "
+          "(compiles C once per machine)...", file=sys.stderr)
+    from .calibrate import CalibrationSettings, calibrate, predictive_bands
+    from .posterior import ParameterDraws
+    from .report import (
+        most_correlated,
+        plot_pair,
+        plot_predictive_bands,
+        plot_prior_posterior,
+        plot_rank,
+    )
+
+    settings = CalibrationSettings(prior_sigma_log=args.prior_sigma, curves=args.curves,
+                                   draws=args.draws, tune=args.tune, chains=args.chains,
+                                   cores=args.cores, seed=args.seed,
+                                   target_accept=args.target_accept)
+    idata, diag, summary, cal = calibrate(census, settings, params,
+                                          progressbar=not args.no_progress)
+    names = settings.parameter_names()
+    draws = ParameterDraws.from_idata(idata, args.data, names)
+    with atomic_outputs(args.out) as out:
+        idata.to_netcdf(str(out / "posterior.nc"), engine="h5netcdf")
+        summary.to_csv(out / "summary.csv")
+        (out / "diagnostics.json").write_text(json.dumps(
+            diag.to_dict() | {"settings": settings.__dict__ | {"names": list(names)},
+                              "data": args.data}, indent=2, default=str))
+        plot_rank(idata, names, out / "trace_rank.png")
+        plot_pair(idata, most_correlated(draws.values, names), out / "pair.png")
+        plot_predictive_bands(census, predictive_bands(cal, draws, seed=args.seed),
+                              out / "posterior_predictive.png")
+        plot_prior_posterior(draws.values, names, [cal.nominal(n) for n in names],
+                             settings.prior_sigma_log, out / "prior_posterior.png")
+    print(summary[["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]].to_string(
+        float_format=lambda v: f"{v:.4g}"))
+    print(f"\n{len(draws)} draws in {diag.sampling_seconds:.0f} s; worst R-hat "
+          f"{diag.max_r_hat:.3f}, lowest bulk ESS {diag.min_ess_bulk:.0f}, "
+          f"{diag.divergences} divergences; wrote {args.out}/posterior.nc")
 
 
 def _cmd_synth(args: argparse.Namespace) -> None:

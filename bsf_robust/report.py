@@ -116,3 +116,86 @@ def plot_curve_fit(fit, path: str | Path) -> None:
     ax.legend()
     ax.grid(alpha=0.3)
     _save(fig, path)
+
+
+# -- calibration -----------------------------------------------------------------------------
+
+
+def plot_rank(idata, names, path: str | Path) -> None:
+    """Trace and rank plots (ArviZ): well-mixed chains give flat, overlapping rank bars."""
+    import arviz as az
+
+    axes = az.plot_trace(idata, var_names=list(names), kind="rank_bars", compact=False,
+                         figsize=(11, 1.6 * len(names)))
+    _save(np.asarray(axes).ravel()[0].figure, path)
+
+
+def most_correlated(draws: np.ndarray, names, k: int = 4) -> list[str]:
+    """Names of the ``k`` parameters in the strongest posterior correlations (log scale)."""
+    corr = np.corrcoef(np.log(np.abs(draws)).T)
+    np.fill_diagonal(corr, 0.0)
+    order = np.dstack(np.unravel_index(np.argsort(-np.abs(corr), axis=None), corr.shape))[0]
+    chosen: list[str] = []
+    for i, j in order:
+        for idx in (i, j):
+            if names[idx] not in chosen:
+                chosen.append(names[idx])
+        if len(chosen) >= k:
+            break
+    return chosen[:k]
+
+
+def plot_pair(idata, names, path: str | Path) -> None:
+    import arviz as az
+
+    axes = az.plot_pair(idata, var_names=list(names), kind="kde", marginals=True,
+                        figsize=(9, 9))
+    _save(np.asarray(axes).ravel()[0].figure, path)
+
+
+def plot_predictive_bands(census, bands, path: str | Path, title: str = "") -> None:
+    """Posterior predictive 5-95 % bands and medians of the model over the census data.
+
+    bands[e]: (3 quantiles, n_days + 1, 3 outputs) for experiment e.
+    """
+    fig, axes = _grid(len(census))
+    for ax, exp, band in zip(axes, census, bands, strict=True):
+        days = np.arange(exp.n_days + 1)
+        egg_ax = ax.twinx()
+        for k, (label, obs, color) in enumerate((("females", exp.females_alive, "C0"),
+                                                 ("males", exp.males_alive, "C1"))):
+            ax.fill_between(days, band[0, :, k], band[2, :, k], color=color, alpha=0.25)
+            ax.plot(days, band[1, :, k], color=color, lw=1)
+            ax.plot(days, obs, "o", ms=3, color=color, label=label)
+        egg_ax.fill_between(days, band[0, :, 2], band[2, :, 2], color="C2", alpha=0.25)
+        egg_ax.plot(days, band[1, :, 2], color="C2", lw=1)
+        egg_ax.plot(days, exp.egg_mass_mg, "s", ms=3, color="C2", label="egg mass")
+        ax.set_title(exp.name, fontsize=8)
+        ax.set(xlabel="day", ylabel="live flies")
+        egg_ax.set_ylabel("egg mass (mg)", color="C2")
+    axes[0].legend(fontsize=6, loc="lower left")
+    fig.suptitle(title or "posterior predictive: median and 5-95 % band of the model")
+    _save(fig, path)
+
+
+def plot_prior_posterior(draws, names, prior_centres, prior_sigma_log, path: str | Path) -> None:
+    """Posterior histogram of each parameter against its lognormal prior density."""
+    from scipy import stats
+
+    fig, axes = _grid(len(names), width=3.2, height=2.4)
+    for j, (ax, name) in enumerate(zip(axes, names, strict=True)):
+        centre = prior_centres[j]
+        values = draws[:, j]
+        if centre > 0:
+            prior = stats.lognorm(s=prior_sigma_log, scale=centre)
+        else:
+            prior = stats.norm(loc=centre, scale=prior_sigma_log * abs(centre))
+        lo, hi = prior.ppf(0.005), prior.ppf(0.995)
+        lo, hi = min(lo, values.min()), max(hi, values.max())
+        grid = np.linspace(lo, hi, 200)
+        ax.hist(values, bins=40, density=True, color="C0", alpha=0.6, label="posterior")
+        ax.plot(grid, prior.pdf(grid), color="C3", label="prior")
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7)
+    _save(fig, path)

@@ -9,16 +9,13 @@ batch of parameter sets is a threaded ``map`` of that.
 
 from __future__ import annotations
 
-import atexit
-import shutil
-import tempfile
-import warnings
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from .compiled import compiled, compiler
 from .errors import InputError, NumericalError
 from .model import (
     N_STATES,
@@ -226,8 +223,9 @@ class BatchSimulator:
     """Simulates many parameter sets (and, optionally, schedules) at once.
 
     The horizon function is mapped over chunks of columns with CasADi threads (a map's set-up
-    time grows with its width, so one chunk-wide map is reused), and by default JIT-compiled to
-    C when a compiler is present (several times faster than CasADi's virtual machine).
+    time grows with its width, so one chunk-wide map is reused), and by default its day step
+    runs as compiled C when a compiler is present (several times faster than CasADi's virtual
+    machine; compiled once per machine, see :mod:`bsf_robust.compiled`).
     """
 
     chunk_size = 1024
@@ -237,8 +235,8 @@ class BatchSimulator:
                  jit: bool | None = None):
         self.n_days = n_days
         self.threads = threads
-        self.jit = _compiler_available() if jit is None else jit
-        step = _jit_compiled(options, integrator) if self.jit else day_step(options, integrator)
+        self.jit = compiler() is not None if jit is None else jit
+        step = _compiled_step(options, integrator) if self.jit else day_step(options, integrator)
         self.horizon = horizon_function(step, n_days)
         self._maps: dict[int, ca.Function] = {}
 
@@ -276,27 +274,6 @@ class BatchSimulator:
         return out.transpose(1, 2, 0)
 
 
-def _compiler_available() -> bool:
-    return shutil.which("gcc") is not None or shutil.which("cc") is not None
-
-
-@lru_cache(maxsize=1)
-def _jit_directory() -> str:
-    """A private folder for the generated C and shared objects, removed at exit."""
-    folder = tempfile.mkdtemp(prefix="bsf_robust_jit_")
-    atexit.register(shutil.rmtree, folder, ignore_errors=True)
-    return folder
-
-
 @lru_cache(maxsize=4)
-def _jit_compiled(options: ModelOptions, integrator: Integrator) -> ca.Function:
-    step = day_step(options, integrator)
-    try:
-        return ca.Function("day_step_jit", step.sx_in(), step.call(step.sx_in()),
-                           {"jit": True, "compiler": "shell", "jit_name": "bsf_day_step",
-                            "jit_cleanup": False,  # the folder goes at exit, files and all
-                            "jit_options": {"flags": ["-O2"], "verbose": False,
-                                            "directory": _jit_directory(), "cleanup": False}})
-    except RuntimeError as err:  # no working compiler: the virtual machine is still correct
-        warnings.warn(f"JIT compilation failed, using CasADi's VM: {err}", stacklevel=3)
-        return step
+def _compiled_step(options: ModelOptions, integrator: Integrator) -> ca.Function:
+    return compiled(day_step(options, integrator))

@@ -1,0 +1,125 @@
+"""Calibration speed: this project's CasADi-gradient likelihood vs pymc.ode, side by side.
+
+Run: `.venv/bin/python benchmarks/calibration_speed.py [--data CSV] [--draws N]`.
+Both PyMC models use the same data, priors and likelihood (Binomial survival, lognormal egg
+increments); they differ only in how the ODE and its gradient are computed:
+  * bsf-robust: the CasADi census predictor (fixed-step DP5) with its exact adjoint, in C;
+  * pymc.ode.DifferentialEquation: scipy odeint with forward sensitivities, the right-hand side
+    built from the same model equations (`bsf_robust.model.derivatives`) in PyTensor.
+Prints the time of one logp + gradient evaluation of each, and the bulk ESS per second of a
+short single-chain NUTS run of each, with the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import arviz as az
+import numpy as np
+import pymc as pm
+import pytensor.tensor as pt
+from pymc.ode import DifferentialEquation
+
+from bsf_robust.calibrate import (
+    EGG_SIGMA_NAME,
+    Calibration,
+    CalibrationSettings,
+    _observation_pairs,
+)
+from bsf_robust.data import CensusData
+from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, N_STATES, THETA_NAMES, derivatives
+from bsf_robust.parameters import paper_parameters
+from bsf_robust.simulate import FEMALE_STATES, MALE_STATES, STATE_INDEX
+
+
+def pymc_ode_model(census: CensusData, sigma_log: float = 0.3) -> pm.Model:
+    base = paper_parameters()
+    pairs = _observation_pairs(census)
+    with pm.Model() as model:
+        rvs = [pm.LogNormal(n, mu=math.log(base.dynamic()[n]), sigma=sigma_log)
+               for n in DYNAMIC_PARAMETER_NAMES]
+        egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=0.5)
+        levels = []
+        for exp in census:
+            theta_fixed = base.theta(exp.cage)
+            controls = exp.schedule.controls()
+
+            def rhs(y, t, p, theta_fixed=theta_fixed, controls=controls):
+                day = pt.clip(pt.cast(pt.floor(t), "int64"), 0, controls.shape[1] - 1)
+                u = [pt.as_tensor_variable(controls[0])[day],
+                     pt.as_tensor_variable(controls[1])[day]]
+                theta = [p[DYNAMIC_PARAMETER_NAMES.index(n)] if n in DYNAMIC_PARAMETER_NAMES
+                         else float(theta_fixed[i]) for i, n in enumerate(THETA_NAMES)]
+                return derivatives([y[i] for i in range(N_STATES)], u, theta, exp=pt.exp)
+
+            times = np.arange(1, exp.n_days + 1, dtype=float)
+            ode = DifferentialEquation(func=rhs, times=times, n_states=N_STATES, n_theta=12,
+                                       t0=0)
+            n_f0, n_m0 = exp.cage.n_female_0, exp.cage.n_male_0
+            y0 = [n_f0, n_m0, 0, 0, 0, 0, 0, 0, n_f0, n_m0, 0]
+            sol = ode(y0=y0, theta=pt.stack(rvs))
+            states = pt.concatenate([pt.as_tensor_variable(np.array(y0, float))[None, :], sol])
+            female = sum(states[:, STATE_INDEX[s]] for s in FEMALE_STATES)
+            male = sum(states[:, STATE_INDEX[s]] for s in MALE_STATES)
+            levels.append(pt.stack([female, male, states[:, STATE_INDEX["egg_mass_mg"]]],
+                                   axis=1).ravel())
+        levels = pt.concatenate(levels)
+        survival = pt.clip(levels[pairs.count_now] / levels[pairs.count_prev], 1e-12, 1 - 1e-12)
+        pm.Binomial("survivors", n=pairs.count_n, p=survival, observed=pairs.count_obs)
+        model_inc = levels[pairs.egg_now] - levels[pairs.egg_prev]
+        pm.Normal("egg_log_increment", mu=pt.log(pt.maximum(model_inc, 0) + pairs.egg_offset),
+                  sigma=egg_sigma, observed=pairs.egg_obs)
+    return model
+
+
+def time_logp_grad(model: pm.Model, repeats: int) -> tuple[float, float]:
+    logp, dlogp = model.compile_logp(), model.compile_dlogp()
+    point = model.initial_point()
+    value = float(logp(point))
+    dlogp(point)
+    start = time.perf_counter()
+    for _ in range(repeats):
+        logp(point)
+        dlogp(point)
+    return (time.perf_counter() - start) / repeats, value
+
+
+def ess_per_second(model: pm.Model, draws: int, tune: int, seed: int) -> tuple[float, float]:
+    start = time.perf_counter()
+    with model:
+        idata = pm.sample(draws=draws, tune=tune, chains=1, cores=1, random_seed=seed,
+                          progressbar=False, compute_convergence_checks=False)
+    seconds = time.perf_counter() - start
+    ess = float(az.ess(idata, var_names=list(DYNAMIC_PARAMETER_NAMES)).to_array().min())
+    return ess / seconds, seconds
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/synthetic/census.csv")
+    parser.add_argument("--draws", type=int, default=100)
+    parser.add_argument("--ode-draws", type=int, default=30)
+    args = parser.parse_args()
+    census = CensusData.load(args.data)
+    ours = Calibration(census, CalibrationSettings(), paper_parameters()).model
+    ode = pymc_ode_model(census)
+    t_ours, lp_ours = time_logp_grad(ours, 50)
+    t_ode, lp_ode = time_logp_grad(ode, 3)
+    print(f"data: {args.data} ({len(census)} experiments)")
+    print(f"logp at the prior centre: bsf-robust {lp_ours:.3f}, pymc.ode {lp_ode:.3f}")
+    print(f"logp + gradient, bsf-robust (CasADi adjoint, C): {1e3 * t_ours:9.2f} ms")
+    print(f"logp + gradient, pymc.ode (odeint sensitivities): {1e3 * t_ode:9.2f} ms")
+    print(f"ratio: {t_ode / t_ours:.0f}x")
+    e_ours, s_ours = ess_per_second(ours, args.draws, args.draws, 1)
+    e_ode, s_ode = ess_per_second(ode, args.ode_draws, args.ode_draws, 1)
+    print(f"ESS/s, 1 chain, bsf-robust ({args.draws}+{args.draws} steps, {s_ours:.0f} s): "
+          f"{e_ours:.2f}")
+    print(f"ESS/s, 1 chain, pymc.ode ({args.ode_draws}+{args.ode_draws} steps, {s_ode:.0f} s):"
+          f" {e_ode:.4f}")
+    print(f"ratio: {e_ours / max(e_ode, 1e-12):.0f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""Parameter draws (posterior or prior) as plain arrays for the batched stages.
+
+Sensitivity, the scenario OCP and out-of-sample evaluation need many parameter vectors;
+:class:`ParameterDraws` turns an ArviZ posterior (SPEC section 4, ``posterior.nc``) or the
+prior into model parameter vectors theta for any cage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from .parameters import Cage, ParameterSet, positive_logan_mask
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterDraws:
+    """``values[i, j]`` is draw i of parameter ``names[j]``; all other parameters come from the
+    base set when turned into theta."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+    source: str
+
+    def __post_init__(self):
+        values = np.atleast_2d(np.asarray(self.values, dtype=float))
+        if values.shape[1] != len(self.names):
+            raise InputError(f"draws have {values.shape[1]} columns for {len(self.names)} names")
+        object.__setattr__(self, "values", values)
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def theta(self, base: ParameterSet, cage: Cage = Cage(),
+              index: np.ndarray | None = None) -> np.ndarray:
+        """(n, N_THETA) parameter vectors for the draws in ``index`` (default all)."""
+        rows = self.values if index is None else self.values[np.asarray(index)]
+        theta = np.tile(base.theta(cage), (rows.shape[0], 1))
+        for j, name in enumerate(self.names):
+            theta[:, THETA_INDEX[name]] = rows[:, j]
+        return theta
+
+    def valid(self, base: ParameterSet) -> np.ndarray:
+        """Mask of draws with positive parameters and positive Logan curves."""
+        dynamic = [j for j, n in enumerate(self.names) if n in DYNAMIC_PARAMETER_NAMES]
+        ok = np.all(self.values[:, dynamic] > 0, axis=1)
+        return ok & positive_logan_mask(self.theta(base))
+
+    @classmethod
+    def from_prior(cls, base: ParameterSet, n: int, sigma_log: float = 0.3, seed: int = 0,
+                   names: tuple[str, ...] = DYNAMIC_PARAMETER_NAMES) -> ParameterDraws:
+        """Lognormal draws centred on ``base`` (the calibration prior), seeded."""
+        rng = np.random.default_rng(seed)
+        centre = np.array([base.theta()[THETA_INDEX[n]] for n in names])
+        values = centre * np.exp(sigma_log * rng.standard_normal((n, len(names))))
+        return cls(names, values, f"prior (lognormal, sigma_log {sigma_log:g}, seed {seed})")
+
+    @classmethod
+    def from_idata(cls, idata, source: str = "posterior",
+                   names: tuple[str, ...] | None = None) -> ParameterDraws:
+        """Draws of an ArviZ posterior, flattened chain-major (chain 0 first)."""
+        post = idata.posterior
+        if names is None:
+            names = tuple(n for n in THETA_INDEX if n in post.data_vars)
+        missing = [n for n in names if n not in post.data_vars]
+        if missing or not names:
+            raise InputError(f"posterior lacks parameter variable(s) {', '.join(missing) or 'k1'}",
+                             source)
+        values = np.column_stack([post[n].values.reshape(-1) for n in names])
+        return cls(tuple(names), values, source)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ParameterDraws:
+        """Read ``posterior.nc`` (ArviZ InferenceData netCDF)."""
+        import arviz as az
+
+        path = Path(path)
+        if path.is_dir():
+            path = path / "posterior.nc"
+        try:
+            idata = az.from_netcdf(path)
+        except FileNotFoundError:
+            raise InputError("posterior file not found", str(path)) from None
+        except (OSError, ValueError) as err:
+            raise InputError(f"not a readable InferenceData netCDF ({err.__class__.__name__})",
+                             str(path)) from None
+        if "posterior" not in idata.groups():
+            raise InputError("no posterior group", str(path))
+        return cls.from_idata(idata, str(path))

@@ -1,0 +1,131 @@
+"""Bayesian calibration: exact gradients, a valid InferenceData, seeds, recovery at a truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytensor
+import pytensor.tensor as pt
+import pytest
+
+from bsf_robust.calibrate import (
+    EGG_SIGMA_NAME,
+    Calibration,
+    CalibrationSettings,
+    calibrate,
+)
+from bsf_robust.cli import main
+from bsf_robust.data import ExperimentDesign, ObservationModel, default_designs, synthesize
+from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.parameters import Cage
+from bsf_robust.posterior import ParameterDraws
+
+TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=1, seed=7)
+
+
+@pytest.fixture(scope="module")
+def small_census(paper):
+    return synthesize(default_designs()[:2], paper, seed=11)
+
+
+@pytest.fixture(scope="module")
+def small_calibration(small_census, paper):
+    return Calibration(small_census, TINY, paper)
+
+
+def test_op_gradient_matches_finite_differences(small_calibration, paper):
+    cal = small_calibration
+    values = pt.dvector("values")
+    weights = np.random.default_rng(0).standard_normal(cal.predictor.predict.size1_out(0))
+    objective = pt.sum(weights * cal.op(values))
+    f = pytensor.function([values], objective)
+    g = pytensor.function([values], pytensor.grad(objective, values))
+    x = np.array([paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES]) * 1.1
+    fd = np.empty_like(x)
+    for j in range(x.size):
+        h = 1e-6 * x[j]
+        up, down = x.copy(), x.copy()
+        up[j] += h
+        down[j] -= h
+        fd[j] = (f(up) - f(down)) / (2 * h)
+    np.testing.assert_allclose(g(x), fd, rtol=1e-5)
+
+
+def test_model_logp_gradient_matches_finite_differences(small_calibration):
+    model = small_calibration.model
+    logp, dlogp = model.compile_logp(), model.compile_dlogp()
+    point = model.initial_point()
+    grad = dlogp(point)
+    names = [v.name for v in model.value_vars]
+    flat = np.concatenate([np.atleast_1d(point[n]) for n in names])
+    fd = np.empty_like(flat)
+    for j in range(flat.size):
+        up, down = dict(point), dict(point)
+        up[names[j]] = point[names[j]] + 1e-6
+        down[names[j]] = point[names[j]] - 1e-6
+        fd[j] = (logp(up) - logp(down)) / 2e-6
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
+
+
+def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, tmp_path):
+    idata, diag, summary, _ = calibrate(small_census, TINY, paper, progressbar=False)
+    assert set(idata.groups()) >= {"posterior", "posterior_predictive", "observed_data",
+                                   "sample_stats"}
+    for name in (*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME):
+        assert idata.posterior[name].shape == (2, 20)
+    assert set(summary.index) == {*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME}
+    assert diag.warnings  # 20 draws cannot reach ESS 400: the user is told
+    path = tmp_path / "posterior.nc"
+    idata.to_netcdf(str(path), engine="h5netcdf")
+    draws = ParameterDraws.load(path)
+    assert draws.names == DYNAMIC_PARAMETER_NAMES and len(draws) == 40
+    again, *_ = calibrate(small_census, TINY, paper, progressbar=False)
+    np.testing.assert_array_equal(again.posterior["k1"].values, idata.posterior["k1"].values)
+
+
+@pytest.mark.slow
+def test_recovers_a_truth_other_than_the_paper(paper):
+    factors = (1.25, 0.8, 1.2, 0.85, 1.2, 0.85, 1.15, 0.9, 1.2, 0.85, 1.1, 0.9)
+    truth = paper.with_dynamic(**{n: paper.dynamic()[n] * f for n, f in
+                                  zip(DYNAMIC_PARAMETER_NAMES, factors, strict=True)})
+    designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, 2000, 2000), d.schedule)
+                    for d in default_designs())
+    census = synthesize(designs, truth, seed=21, observation=ObservationModel(0.05, 0.03))
+    settings = CalibrationSettings(draws=300, tune=300, chains=2, cores=2, seed=3)
+    idata, diag, _, _ = calibrate(census, settings, paper, progressbar=False)
+    post = ParameterDraws.from_idata(idata)
+    lo, hi = np.quantile(post.values, [0.05, 0.95], axis=0)
+    true = np.array([truth.dynamic()[n] for n in post.names])
+    covered = (lo <= true) & (true <= hi)
+    assert covered.sum() >= 10, dict(zip(post.names, covered, strict=True))
+    sd_log = np.log(post.values).std(axis=0)
+    shrunk = {n for n, s in zip(post.names, sd_log, strict=True) if s < 0.3 / 2}
+    assert {"gamma_f", "gamma_m", "eps_f", "k_ovi"} <= shrunk, sd_log.round(3)
+    assert diag.divergences < 0.05 * 600
+
+
+def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("experiment,day\n")
+    out = tmp_path / "post"
+    assert main(["calibrate", "--data", str(bad), "--out", str(out)]) == 2
+    assert "header must be" in capsys.readouterr().err
+    assert main(["calibrate", "--data", str(bad), "--out", str(out), "--draws", "0"]) == 2
+    assert not out.exists()
+
+
+def test_interrupted_run_leaves_no_posterior(tmp_path, monkeypatch, small_census):
+    import bsf_robust.report as report
+
+    census = tmp_path / "c.csv"
+    small_census.save(census)
+    out = tmp_path / "post"
+
+    def broken(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "plot_prior_posterior", broken)
+    with pytest.raises(KeyboardInterrupt):
+        main(["calibrate", "--data", str(census), "--out", str(out), "--draws", "10",
+              "--tune", "10", "--chains", "1", "--cores", "1", "--no-progress"])
+    assert not (out / "posterior.nc").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["c.csv"]
