@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from .control import MODES
 from .errors import InputError, NumericalError
 from .io import atomic_outputs, atomic_write_text
 from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
@@ -166,7 +167,157 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="NUTS target acceptance (default 0.9)")
     cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     cal.set_defaults(handler=_cmd_calibrate)
+
+    opt = sub.add_parser(
+        "optimize",
+        help="optimise a daily temperature/light schedule (nominal or robust)",
+        description="Optimise ONE 14-day schedule with CasADi + IPOPT. 'nominal' is the "
+                    "paper's OCP for one parameter set; 'mean', 'cvar' and 'worst' optimise "
+                    "over S posterior draws (scenarios), minimising the expected egg-related "
+                    "loss, its CVaR at level alpha (the mean of the worst alpha share) or the "
+                    "worst case. Writes schedule.csv and summary.json (with the draws used, "
+                    "so 'evaluate' can hold them out) and schedule.png.",
+        epilog="Examples:\n"
+               "  bsf-robust optimize --mode nominal --out runs/nominal\n"
+               "  bsf-robust optimize --mode cvar --alpha 0.1 --posterior runs/posterior "
+               "--scenarios 100 --out runs/cvar",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    opt.add_argument("--mode", choices=MODES, default="nominal")
+    opt.add_argument("--posterior", metavar="PATH", help="posterior.nc or its folder "
+                     "(without it, robust modes draw scenarios from the prior)")
+    opt.add_argument("--scenarios", type=int, default=100, metavar="S",
+                     help="posterior draws optimised over (default 100)")
+    opt.add_argument("--alpha", type=float, default=0.1, help="CVaR tail share (default 0.1)")
+    opt.add_argument("--objective", choices=("paper", "profit"), default="paper",
+                     help="paper: the weighted egg/effort objective; profit: egg value minus "
+                          "energy cost (see --help of the Economics defaults in the README)")
+    opt.add_argument("--days", type=int, default=14, help="horizon in days (default 14)")
+    opt.add_argument("--feed", choices=FEEDS, default="water")
+    opt.add_argument("--n0", type=float, default=500.0, help="pupae per sex (default 500)")
+    opt.add_argument("--params", metavar="TOML", help="parameter set (default: the paper's)")
+    opt.add_argument("--seed", type=int, default=0, help="seed for choosing the scenarios")
+    opt.add_argument("--transcription", choices=("single", "multiple"), default="single",
+                     help="single shooting (default, faster) or multiple shooting")
+    opt.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    opt.set_defaults(handler=_cmd_optimize)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="compare schedules out of sample on held-out posterior draws",
+        description="Simulate the benchmark and each --schedule on posterior draws NOT used "
+                    "by any of the optimisations (read from the summary.json beside each "
+                    "schedule.csv), and report the egg-mass distribution of each: mean, sd, "
+                    "p05, p50, p95, cvar05 (mean of the worst 5 %), P(beats benchmark). Also "
+                    "the value of the stochastic solution (robust vs nominal) and the "
+                    "expected value of perfect information, with 95 % confidence intervals.",
+        epilog="Example:\n  bsf-robust evaluate --schedule runs/nominal/schedule.csv "
+               "--schedule runs/mean/schedule.csv --posterior runs/posterior --out runs/eval",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ev.add_argument("--schedule", action="append", required=True, metavar="CSV",
+                    help="schedule CSV (repeatable)")
+    ev.add_argument("--posterior", metavar="PATH", help="posterior.nc or its folder "
+                    "(without it: draws from the prior)")
+    ev.add_argument("--draws", type=int, metavar="N", help="use N held-out draws (default all)")
+    ev.add_argument("--evpi-draws", type=int, default=20, metavar="K",
+                    help="draws for the EVPI estimate, one OCP each (default 20; 0 skips)")
+    ev.add_argument("--feed", choices=FEEDS, default="water")
+    ev.add_argument("--n0", type=float, default=500.0)
+    ev.add_argument("--params", metavar="TOML")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--out", required=True, metavar="DIR")
+    ev.set_defaults(handler=_cmd_evaluate)
     return parser
+
+
+def _draws(args: argparse.Namespace, params: ParameterSet, n_prior: int):
+    from .posterior import ParameterDraws
+
+    if args.posterior:
+        return ParameterDraws.load(args.posterior)
+    print("note: no --posterior given; using draws from the prior (lognormal, sigma_log 0.3)",
+          file=sys.stderr)
+    return ParameterDraws.from_prior(params, n_prior, seed=1)
+
+
+def _cmd_optimize(args: argparse.Namespace) -> None:
+    import json
+
+    import numpy as np
+
+    from .control import Economics, OCPSettings, optimize
+    from .report import plot_trajectories
+
+    if args.n0 <= 0 or args.scenarios < 1 or args.days < 1:
+        raise InputError("--n0, --scenarios and --days must be positive")
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
+    settings = OCPSettings(n_days=args.days, mode=args.mode, alpha=args.alpha,
+                           objective=args.objective, transcription=args.transcription)
+    if args.mode == "nominal":
+        theta, used, source = params.theta(cage)[None, :], None, "parameter set"
+    else:
+        draws = _draws(args, params, 4000)
+        valid = np.flatnonzero(draws.valid(params))
+        if args.scenarios > valid.size:
+            raise InputError(f"--scenarios {args.scenarios} exceeds the {valid.size} usable "
+                             "draws")
+        used = np.sort(np.random.default_rng(args.seed).choice(valid, args.scenarios,
+                                                               replace=False))
+        theta, source = draws.theta(params, cage, used), draws.source
+        used = used.tolist()
+    result = optimize(theta, settings,
+                      progress=lambda msg: print(f"optimize: {msg}", file=sys.stderr))
+    summary = result.summary(used, source) | {
+        "economics_report": Economics().report(result.schedule, float(np.mean(
+            result.egg_mass_mg))), "feed": args.feed, "n0": args.n0}
+    with atomic_outputs(args.out) as out:
+        result.schedule.save(out / "schedule.csv")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        sim = Simulator()
+        plot_trajectories({"benchmark": sim.simulate(Schedule.benchmark(args.days), params, cage),
+                           args.mode: sim.simulate(result.schedule, params, cage)},
+                          out / "schedule.png",
+                          title=f"{args.mode} schedule vs benchmark (simulated with the "
+                                "parameter set)")
+    print(f"{args.mode}: {result.status}, objective {result.objective:.6g}, "
+          f"Sum T {result.schedule.sum_temperature_cd:.1f} C*d, Sum tau "
+          f"{result.schedule.sum_light_h:.1f} h, egg mass {np.mean(result.egg_mass_mg):.1f} mg "
+          f"(mean over {result.egg_mass_mg.size} scenario(s)), {result.solve_seconds:.1f} s; "
+          f"wrote {args.out}/")
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> None:
+    from .evaluate import NamedSchedule, evaluate
+    from .report import plot_egg_distributions, plot_fan, plot_schedules
+
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
+    schedules = [NamedSchedule.load(p) for p in args.schedule]
+    draws = _draws(args, params, 4000)
+    if args.draws is not None and args.draws < 2:
+        raise InputError("--draws must be >= 2")
+    result = evaluate(schedules, draws, params, cage, args.draws, args.seed, args.evpi_draws,
+                      progress=lambda msg: print(f"evaluate: {msg}", file=sys.stderr))
+    with atomic_outputs(args.out) as out:
+        (out / "evaluation.json").write_text(result.to_json())
+        (out / "value_of_information.json").write_text(
+            result.value_of_information_json(draws.source))
+        plot_egg_distributions(result, out / "egg_mass_distributions.png")
+        plot_fan(result, out / "egg_mass_fan.png")
+        plot_schedules(result.schedules, out / "schedules.png")
+    print(f"{'schedule':>12} {'mean':>7} {'sd':>6} {'p05':>7} {'p50':>7} {'p95':>7} "
+          f"{'cvar05':>7} {'P(>bench)':>9} {'Sum T':>6} {'Sum tau':>7}")
+    for name, s in result.stats.items():
+        print(f"{name:>12} {s.mean:>7.1f} {s.sd:>6.1f} {s.p05:>7.1f} {s.p50:>7.1f} "
+              f"{s.p95:>7.1f} {s.cvar05:>7.1f} {s.prob_beats_benchmark:>9.2f} "
+              f"{s.sum_temperature_cd:>6.0f} {s.sum_light_h:>7.0f}")
+    for label, group in (("VSS", result.vss), ("EVPI", result.evpi)):
+        for key, d in group.items():
+            print(f"{label} {key}: {d.mean:.4g} (95% CI {d.ci_low:.4g} .. {d.ci_high:.4g}, "
+                  f"n={d.n})")
+    print(f"{result.held_out.size} held-out draws; wrote {args.out}/")
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:

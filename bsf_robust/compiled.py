@@ -32,15 +32,19 @@ def compiler() -> str | None:
     return shutil.which("gcc") or shutil.which("cc")
 
 
-def compiled_path(fn: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> Path | None:
+def compiled_path(fn: ca.Function, flags: tuple[str, ...] = ("-O2",),
+                  with_jacobian: bool = False) -> Path | None:
     """Path of ``fn`` compiled to a shared object (cached by source hash), None without a
-    working compiler (with a warning)."""
+    working compiler (with a warning). ``with_jacobian`` adds ``jac_<name>``, which
+    ``casadi.external`` then uses for every first derivative of the loaded function."""
     cc = compiler()
     if cc is None:
         warnings.warn("no C compiler found: using CasADi's virtual machine", stacklevel=2)
         return None
     gen = ca.CodeGenerator(f"{fn.name()}.c")
     gen.add(fn)
+    if with_jacobian:
+        gen.add(fn.jacobian())
     source = gen.dump()
     key = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:20]
     target = cache_dir() / f"{fn.name()}_{key}.so"
@@ -60,9 +64,10 @@ def compiled_path(fn: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> Path | 
     return target
 
 
-def compiled(fn: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:
+def compiled(fn: ca.Function, flags: tuple[str, ...] = ("-O2",),
+             with_jacobian: bool = False) -> ca.Function:
     """``fn`` as compiled C (loaded with ``casadi.external``); ``fn`` itself if no compiler."""
-    path = compiled_path(fn, flags)
+    path = compiled_path(fn, flags, with_jacobian)
     return fn if path is None else ca.external(fn.name(), str(path))
 
 

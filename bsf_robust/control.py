@@ -15,12 +15,22 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from .compiled import compiled
 from .errors import InputError, NumericalError
-from .model import LIGHT_BOUNDS_H, N_THETA, STATE_INDEX, TEMPERATURE_BOUNDS_C
+from .model import (
+    LIGHT_BOUNDS_H,
+    N_STATES,
+    N_THETA,
+    STATE_INDEX,
+    TEMPERATURE_BOUNDS_C,
+    THETA_INDEX,
+    initial_state,
+)
 from .schedule import Schedule
 from .simulate import DEFAULT_INTEGRATOR, Integrator, day_step, horizon_function
 
@@ -70,7 +80,8 @@ class Economics:
         return {"heating_cooling_kwh": heat, "lighting_kwh": light, "energy_cost_eur": cost,
                 "egg_value_eur": value, "profit_eur": value - cost}
 
-    def _symbolic_cost_eur(self, temperature_c, light_h):
+    def symbolic_cost_eur(self, temperature_c, light_h):
+        """Energy cost as a smooth CasADi expression of the daily controls (column vectors)."""
         delta = temperature_c - self.T_amb
         # Smooth |.|-like split so IPOPT sees a differentiable cost.
         heat = ca.sqrt(delta ** 2 + 1e-4)
@@ -168,77 +179,81 @@ class ScheduleOptimizer:
 
     def _build(self) -> None:
         s, n, m = self.settings, self.settings.n_days, self.n_scenarios
-        step = day_step(integrator=s.integrator)
-        horizon = horizon_function(step, n)
         v = ca.MX.sym("v", 2, n)
         theta = ca.MX.sym("theta", N_THETA, m)
+        # Losses are ~1e5 (paper weights): IPOPT works in units of the warm start's loss.
+        scale = ca.MX.sym("loss_scale")
         temperature_c, light_h = self._unscale(v)
         controls = ca.vertcat(temperature_c, light_h)
-        g_parts, lbg, ubg = [], [], []
-        extra = []  # further decision variables: (symbol, lower, upper, start)
-        if s.transcription == "single":
-            mapped = horizon.map(m, "thread", s.threads) if m > 1 else horizon
-            states = mapped(ca.repmat(controls, 1, m), theta)  # 11 x m(n+1)
-            eggs = ca.reshape(states[EGG, :], n + 1, m)  # (n+1) x m
-        else:
-            # Multiple shooting: every scenario's states at each day are variables.
-            x = ca.MX.sym("x", 11 * n, m)
-            extra.append((ca.vec(x), 0.0, np.inf, None))
-            stepper = step.map(m * n, "thread", s.threads)
-            from .model import initial_state
-
-            x0 = ca.horzcat(*[initial_state(theta[:, j]) for j in range(m)])
-            starts = ca.horzcat(*[ca.horzcat(x0[:, j], ca.reshape(x[:11 * (n - 1), j], 11,
-                                                                   n - 1)) for j in range(m)])
-            nxt = stepper(starts, ca.repmat(controls, 1, m), ca.repelem(theta, 1, n))
-            ends = ca.horzcat(*[ca.reshape(x[:, j], 11, n) for j in range(m)])
-            scale = ca.repmat(ca.repelem(theta[N_THETA - 2, :], 1, n), 11, 1)
-            g_parts.append(ca.vec((nxt - ends) / scale))
-            lbg.append(np.zeros(11 * n * m))
-            ubg.append(np.zeros(11 * n * m))
-            egg_end = ca.reshape(x[EGG::11, :], n, m)
-            eggs = ca.vertcat(ca.DM.zeros(1, m), egg_end)
-        egg_g = eggs / 1000.0
         w = s.weights
         if s.objective == "paper":
-            loss = -w.S * egg_g[n, :] - w.Q * ca.sum1(egg_g[1:, :])  # 1 x m
+            egg_weights = ca.DM([w.Q, w.S])
             effort = ca.sum2(w.R11 * (temperature_c - w.T_amb) ** 2 + w.R22 * light_h ** 2)
         else:
-            econ = s.economics
-            loss = -econ.egg_value_eur_per_g * egg_g[n, :]
-            effort = econ._symbolic_cost_eur(temperature_c.T, light_h.T)
+            egg_weights = ca.DM([0.0, s.economics.egg_value_eur_per_g])
+            effort = s.economics.symbolic_cost_eur(temperature_c.T, light_h.T)
+        g_parts, lbg, ubg, extra = [], [], [], []
+        if s.transcription == "single":
+            loss_fn = scenario_loss(n, s.integrator)
+            mapped = loss_fn.map(m, "thread", s.threads) if m > 1 else loss_fn
+            loss = mapped(ca.repmat(controls, 1, m), theta, ca.repmat(egg_weights, 1, m)) / scale
+        else:
+            loss, states_var, g, bounds = self._multiple_shooting(controls, theta, egg_weights)
+            loss = loss / scale
+            extra.append((states_var, 0.0, np.inf))
+            g_parts.append(g)
+            lbg.append(bounds)
+            ubg.append(bounds)
         if s.mode in ("nominal", "mean"):
             risk = ca.sum2(loss) / m
         elif s.mode == "cvar":
-            eta = ca.MX.sym("eta")
-            z = ca.MX.sym("z", 1, m)
-            extra += [(eta, -np.inf, np.inf, None), (z.T, 0.0, np.inf, None)]
+            eta, z = ca.MX.sym("eta"), ca.MX.sym("z", 1, m)
+            extra += [(eta, -np.inf, np.inf), (z.T, 0.0, np.inf)]
             risk = eta + ca.sum2(z) / (s.alpha * m)
             g_parts.append((z - (loss - eta)).T)  # z_s >= L_s - eta
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
         else:
             t = ca.MX.sym("t")
-            extra.append((t, -np.inf, np.inf, None))
+            extra.append((t, -np.inf, np.inf))
             risk = t
             g_parts.append((t - loss).T)  # t >= L_s
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
-        objective = risk + effort
         variables = ca.vertcat(ca.vec(v), *[e[0] for e in extra])
-        nlp = {"x": variables, "p": ca.vec(theta), "f": objective,
+        nlp = {"x": variables, "p": ca.vertcat(ca.vec(theta), scale), "f": risk + effort / scale,
                "g": ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)}
         options = {"ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter, "ipopt.print_level": 0,
-                   "print_time": False, "ipopt.hessian_approximation": "limited-memory",
-                   "ipopt.acceptable_tol": 1e-6}
+                   "print_time": False, "ipopt.acceptable_tol": 1e-6,
+                   # 60 > the 28 controls: quasi-Newton with a full-rank memory
+                   # (IPOPT's default of 6 needs three times the iterations here).
+                   "ipopt.hessian_approximation": "limited-memory" if s.transcription
+                   == "single" else "exact", "ipopt.limited_memory_max_history": 60}
         self.solver = ca.nlpsol("ocp", "ipopt", nlp, options)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
-        self._n_v = 2 * n
         self._extra = [(int(e[0].numel()), e[1], e[2]) for e in extra]
-        self._loss_fn = ca.Function("loss", [ca.vec(v), ca.vec(theta)] + (
-            [ca.vec(x)] if s.transcription == "multiple" else []), [loss, effort, eggs[n, :]])
-        self._horizon = horizon
+        self._effort = ca.Function("effort", [v], [effort])
+        self._egg_weights = np.array(egg_weights).ravel()
+        self._horizon = horizon_function(day_step(integrator=s.integrator), n)
+
+    def _multiple_shooting(self, controls, theta, egg_weights):
+        """States of every scenario and day as variables, continuity as constraints."""
+        n, m = self.settings.n_days, self.n_scenarios
+        step = day_step(integrator=self.settings.integrator).map(n * m, "thread",
+                                                                 self.settings.threads)
+        states = ca.MX.sym("x", N_STATES, n * m)  # scenario-major: columns j*n .. j*n+n-1
+        x0 = ca.horzcat(*[initial_state(theta[:, j]) for j in range(m)])
+        previous = ca.horzcat(*[ca.horzcat(x0[:, j], states[:, j * n:j * n + n - 1])
+                                for j in range(m)])
+        per_day = [j for j in range(m) for _ in range(n)]
+        nxt = step(previous, ca.repmat(controls, 1, m), theta[:, per_day])
+        n0 = theta[THETA_INDEX["n_female_0"], per_day]
+        gap = (nxt - states) / ca.repmat(n0, N_STATES, 1)  # scaled by the cage size
+        eggs = ca.reshape(states[EGG, :], n, m)  # day 1..n
+        egg_sum = ca.sum1(eggs[: n - 1, :])  # m_e(t_1..t_{n-1}); m_e(t_0) = 0
+        loss = -(egg_weights[1] * eggs[n - 1, :] + egg_weights[0] * egg_sum) / 1000
+        return loss, ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
 
     def solve(self, theta: np.ndarray, start: Schedule | None = None) -> OCPResult:
         """Optimise one schedule for the scenarios ``theta`` (m x N_THETA)."""
@@ -249,56 +264,69 @@ class ScheduleOptimizer:
         start = start or Schedule.benchmark(n)
         if start.n_days != n:
             raise InputError(f"warm start has {start.n_days} days, the problem {n}")
-        (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
-        v0 = np.vstack([(start.temperature_c - t_lo) / (t_hi - t_lo),
-                        (start.light_h - l_lo) / (l_hi - l_lo)])
-        x0 = [v0.ravel(order="F")]
-        lbx, ubx = [np.zeros(self._n_v)], [np.ones(self._n_v)]
-        x_states = None
-        if s.transcription == "multiple":
-            states = self._simulate(v0, theta)  # m x (n+1) x 11
-            x_states = states[:, 1:, :].reshape(m, -1).T  # (11 n) x m, day-major
-            x0.append(x_states.ravel(order="F"))
-        loss0, effort0, _ = self._loss_fn(x0[0], theta.T.ravel(order="F"),
-                                          *([x0[1]] if x_states is not None else []))
-        loss0 = np.array(loss0).ravel()
-        for size, lo, hi in self._extra[(1 if s.transcription == "multiple" else 0):]:
+        v0 = self._scale(start)
+        states0 = self._simulate(start, theta)  # m x (n+1) x 11
+        loss_scale = max(float(np.abs(self._losses(states0[:, :, EGG])).mean()), 1e-9)
+        loss0 = self._losses(states0[:, :, EGG]) / loss_scale
+        x0, lbx, ubx = [v0.ravel(order="F")], [np.zeros(2 * n)], [np.ones(2 * n)]
+        for size, lo, hi in self._extra:
             lbx.append(np.full(size, lo))
             ubx.append(np.full(size, hi))
-            # eta / t start at the worst loss, z at the excess over it: a feasible start.
-            x0.append(np.full(size, loss0.max()) if size == 1 else np.zeros(size))
-        if s.transcription == "multiple":
-            lbx.insert(1, np.full(11 * n * m, -1e-9))
-            ubx.insert(1, np.full(11 * n * m, np.inf))
+            if size == N_STATES * n * m:  # multiple shooting: the warm start's trajectories
+                x0.append(states0[:, 1:, :].reshape(-1))
+            else:  # eta / t at the worst loss, z at 0: a feasible start
+                x0.append(np.full(size, loss0.max()) if size == 1 else np.zeros(size))
         clock = time.perf_counter()
         sol = self.solver(x0=np.concatenate(x0), lbx=np.concatenate(lbx),
                           ubx=np.concatenate(ubx), lbg=self._lbg, ubg=self._ubg,
-                          p=theta.T.ravel(order="F"))
+                          p=np.r_[theta.T.ravel(order="F"), loss_scale])
         seconds = time.perf_counter() - clock
         stats = self.solver.stats()
-        status = str(stats.get("return_status", "unknown"))
-        v_opt = np.array(sol["x"]).ravel()[: self._n_v].reshape(2, n, order="F")
-        temperature_c, light_h = self._unscale(v_opt)
-        schedule = Schedule(np.clip(np.array(temperature_c).ravel(), t_lo, t_hi),
-                            np.clip(np.array(light_h).ravel(), l_lo, l_hi))
-        states = self._simulate(v_opt, theta)
-        loss, effort, _ = self._loss_fn(
-            v_opt.ravel(order="F"), theta.T.ravel(order="F"),
-            *([states[:, 1:, :].reshape(m, -1).T.ravel(order="F")]
-              if s.transcription == "multiple" else []))
-        per_scenario = np.array(loss).ravel() + float(effort)
-        iterations = stats.get("iter_count", -1)
+        v_opt = np.array(sol["x"]).ravel()[: 2 * n].reshape(2, n, order="F")
+        (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
+        schedule = Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
+                            np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo, l_hi))
+        states = self._simulate(schedule, theta)
+        effort = float(self._effort(self._scale(schedule)))
+        per_scenario = self._losses(states[:, :, EGG]) + effort
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
-        return OCPResult(schedule, s, status, bool(stats.get("success", False)),
-                         float(sol["f"]), int(iterations), seconds, states[:, -1, EGG],
+        return OCPResult(schedule, s, str(stats.get("return_status", "unknown")),
+                         bool(stats.get("success", False)), float(sol["f"]) * loss_scale,
+                         int(stats.get("iter_count", -1)), seconds, states[:, -1, EGG],
                          per_scenario, kkt)
 
-    def _simulate(self, v: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        temperature_c, light_h = self._unscale(ca.DM(v))
-        controls = np.vstack([np.array(temperature_c).ravel(), np.array(light_h).ravel()])
-        out = [np.array(self._horizon(controls, th), dtype=float).T for th in theta]
-        return np.stack(out)
+    def _scale(self, schedule: Schedule) -> np.ndarray:
+        (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
+        return np.vstack([(schedule.temperature_c - t_lo) / (t_hi - t_lo),
+                          (schedule.light_h - l_lo) / (l_hi - l_lo)])
+
+    def _losses(self, eggs_mg: np.ndarray) -> np.ndarray:
+        """Egg-related loss per scenario from egg trajectories (m x n+1), as in the NLP."""
+        q, s_final = self._egg_weights
+        n = self.settings.n_days
+        return -(s_final * eggs_mg[:, n] + q * eggs_mg[:, :n].sum(axis=1)) / 1000
+
+    def _simulate(self, schedule: Schedule, theta: np.ndarray) -> np.ndarray:
+        controls = schedule.controls()
+        return np.stack([np.array(self._horizon(controls, th), dtype=float).T for th in theta])
+
+
+@lru_cache(maxsize=4)
+def scenario_loss(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> ca.Function:
+    """Egg-related loss of one scenario, ``(U, theta, (Q, S)) -> -(S m_e(t_f) +
+    Q sum_{k<N} m_e(t_k)) / 1000``, compiled to C with its Jacobian (cached per machine).
+
+    Mapped over scenarios in the NLP; its first derivatives come from the compiled Jacobian,
+    so IPOPT runs with a limited-memory Hessian.
+    """
+    controls = ca.MX.sym("U", 2, n_days)
+    theta = ca.MX.sym("theta", N_THETA)
+    weights = ca.MX.sym("egg_weights", 2)
+    eggs = horizon_function(day_step(integrator=integrator), n_days)(controls, theta)[EGG, :]
+    loss = -(weights[1] * eggs[n_days] + weights[0] * ca.sum2(eggs[:n_days])) / 1000
+    fn = ca.Function(f"scenario_loss_{n_days}d", [controls, theta, weights], [loss])
+    return compiled(fn, ("-O1",), with_jacobian=True)
 
 
 def _final(stats: dict, key: str) -> float:
@@ -307,21 +335,42 @@ def _final(stats: dict, key: str) -> float:
     return float(values[-1]) if len(values) else float("nan")
 
 
+def default_starts(n_days: int) -> tuple[Schedule, ...]:
+    """Warm starts: the benchmark (as the paper) and a warm, dim constant climate.
+
+    The OCP is non-convex; from these two IPOPT reaches the two local optima seen here.
+    """
+    return Schedule.benchmark(n_days), Schedule.constant(35.0, 8.0, n_days)
+
+
 def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
-             start: Schedule | None = None) -> OCPResult:
-    """Solve the OCP for scenarios ``theta``; raise :class:`NumericalError` if IPOPT fails."""
+             starts: tuple[Schedule, ...] | None = None, progress=None) -> OCPResult:
+    """Solve the OCP for scenarios ``theta`` from each warm start; keep the best.
+
+    Raises :class:`NumericalError` with IPOPT's status if no start converges.
+    """
     theta = np.atleast_2d(theta)
-    result = ScheduleOptimizer(settings, theta.shape[0]).solve(theta, start)
-    if result.status not in ("Solve_Succeeded", "Solved_To_Acceptable_Level"):
-        raise NumericalError(f"IPOPT failed: {result.status} after {result.iterations} "
-                             "iterations")
-    return result
+    optimizer = ScheduleOptimizer(settings, theta.shape[0])
+    best, statuses = None, []
+    for k, start in enumerate(starts or default_starts(settings.n_days)):
+        result = optimizer.solve(theta, start)
+        statuses.append(result.status)
+        if progress:
+            progress(f"start {k + 1}: {result.status}, objective {result.objective:.6g}, "
+                     f"{result.iterations} iterations, {result.solve_seconds:.1f} s")
+        ok = result.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+        if ok and (best is None or result.objective < best.objective):
+            best = result
+    if best is None:
+        raise NumericalError(f"IPOPT failed from every start: {', '.join(statuses)}")
+    return best
 
 
 def paper_objective(egg_mass_mg: np.ndarray, schedule: Schedule,
                     weights: ObjectiveWeights = ObjectiveWeights()) -> np.ndarray:
-    """The paper objective for egg-mass trajectories (..., n_days + 1) under a schedule."""
+    """The paper objective for egg-mass trajectories (..., n_days + 1) under a schedule:
+    ``-S m_e(t_N) + sum_{k=0}^{N-1} [-Q m_e(t_k) + R11 (T_k - T_amb)^2 + R22 tau_k^2]``."""
     egg_g = np.asarray(egg_mass_mg) / 1000
     effort = np.sum(weights.R11 * (schedule.temperature_c - weights.T_amb) ** 2
                     + weights.R22 * schedule.light_h ** 2)
-    return -weights.S * egg_g[..., -1] - weights.Q * egg_g[..., 1:].sum(axis=-1) + effort
+    return -weights.S * egg_g[..., -1] - weights.Q * egg_g[..., :-1].sum(axis=-1) + effort

@@ -199,3 +199,61 @@ def plot_prior_posterior(draws, names, prior_centres, prior_sigma_log, path: str
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7)
     _save(fig, path)
+
+
+# -- optimisation and evaluation -------------------------------------------------------------
+
+
+def plot_schedules(schedules: dict, path: str | Path, title: str = "") -> None:
+    """Daily temperature and light of each schedule (step plots)."""
+    fig, (ax_t, ax_l) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for i, (name, sch) in enumerate(schedules.items()):
+        days = np.arange(sch.n_days + 1)
+        ax_t.step(days, [*sch.temperature_c, sch.temperature_c[-1]], where="post",
+                  color=f"C{i}", label=f"{name}: Sum T {sch.sum_temperature_cd:.0f} C*d")
+        ax_l.step(days, [*sch.light_h, sch.light_h[-1]], where="post", color=f"C{i}",
+                  label=f"{name}: Sum tau {sch.sum_light_h:.0f} h")
+    ax_t.set(ylabel="temperature (C)", ylim=(14, 41), title=title or "schedules")
+    ax_l.set(ylabel="light (h/d)", xlabel="day", ylim=(0, 25))
+    for ax in (ax_t, ax_l):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    _save(fig, path)
+
+
+def plot_egg_distributions(evaluation, path: str | Path) -> None:
+    """Final egg mass on held-out draws per schedule: violins with p05/p50/p95 marks."""
+    names = list(evaluation.stats)
+    finals = [evaluation.egg_trajectories[n][:, -1] for n in names]
+    fig, ax = plt.subplots(figsize=(1.8 * len(names) + 2, 4.5))
+    parts = ax.violinplot(finals, showextrema=False, quantiles=[[0.05, 0.5, 0.95]] * len(names))
+    for i, body in enumerate(parts["bodies"]):
+        body.set_facecolor(f"C{i}")
+        body.set_alpha(0.5)
+    for i, n in enumerate(names):
+        s = evaluation.stats[n]
+        ax.text(i + 1, s.p95, f"mean {s.mean:.0f}\nP(>bench) {s.prob_beats_benchmark:.2f}",
+                ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(range(1, len(names) + 1), names)
+    ax.set(ylabel="final egg mass (mg)",
+           title=f"out-of-sample egg mass on {evaluation.held_out.size} held-out draws")
+    ax.grid(alpha=0.3, axis="y")
+    _save(fig, path)
+
+
+def plot_fan(evaluation, path: str | Path) -> None:
+    """Fan charts: median and 5-95 % / 25-75 % bands of egg mass over time per schedule."""
+    names = list(evaluation.stats)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.3 * len(names), 3.4), sharey=True,
+                             squeeze=False)
+    for i, (ax, n) in enumerate(zip(axes[0], names, strict=True)):
+        eggs = evaluation.egg_trajectories[n]
+        days = np.arange(eggs.shape[1])
+        q = np.percentile(eggs, [5, 25, 50, 75, 95], axis=0)
+        ax.fill_between(days, q[0], q[4], color=f"C{i}", alpha=0.2)
+        ax.fill_between(days, q[1], q[3], color=f"C{i}", alpha=0.35)
+        ax.plot(days, q[2], color=f"C{i}")
+        ax.set(title=n, xlabel="day")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("cumulative egg mass (mg)")
+    _save(fig, path)
