@@ -6,8 +6,10 @@ increments); they differ only in how the ODE and its gradient are computed:
   * bsf-robust: the CasADi census predictor (fixed-step DP5) with its exact adjoint, in C;
   * pymc.ode.DifferentialEquation: scipy odeint with forward sensitivities, the right-hand side
     built from the same model equations (`bsf_robust.model.derivatives`) in PyTensor.
-Prints the time of one logp + gradient evaluation of each, and the bulk ESS per second of a
-short single-chain NUTS run of each, with the ratios.
+Prints the time of one logp + gradient evaluation of each, and, from a short single-chain NUTS
+run of each, the time per draw and the bulk ESS per second, with the ratios. pymc.ode takes
+seconds per gradient, so its run is kept short (--ode-draws); its ESS from so few draws is
+rough, the time per draw is not.
 """
 
 from __future__ import annotations
@@ -86,21 +88,23 @@ def time_logp_grad(model: pm.Model, repeats: int) -> tuple[float, float]:
     return (time.perf_counter() - start) / repeats, value
 
 
-def ess_per_second(model: pm.Model, draws: int, tune: int, seed: int) -> tuple[float, float]:
+def ess_per_second(model: pm.Model, draws: int, tune: int, seed: int
+                   ) -> tuple[float, float, float]:
+    """(min bulk ESS per second, seconds, mean leapfrog steps per draw) of one chain."""
     start = time.perf_counter()
     with model:
         idata = pm.sample(draws=draws, tune=tune, chains=1, cores=1, random_seed=seed,
                           progressbar=False, compute_convergence_checks=False)
     seconds = time.perf_counter() - start
     ess = float(az.ess(idata, var_names=list(DYNAMIC_PARAMETER_NAMES)).to_array().min())
-    return ess / seconds, seconds
+    return ess / seconds, seconds, float(idata.sample_stats["n_steps"].mean())
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data/synthetic/census.csv")
     parser.add_argument("--draws", type=int, default=100)
-    parser.add_argument("--ode-draws", type=int, default=30)
+    parser.add_argument("--ode-draws", type=int, default=8)
     args = parser.parse_args()
     census = CensusData.load(args.data)
     ours = Calibration(census, CalibrationSettings(), paper_parameters()).model
@@ -112,13 +116,16 @@ def main() -> None:
     print(f"logp + gradient, bsf-robust (CasADi adjoint, C): {1e3 * t_ours:9.2f} ms")
     print(f"logp + gradient, pymc.ode (odeint sensitivities): {1e3 * t_ode:9.2f} ms")
     print(f"ratio: {t_ode / t_ours:.0f}x")
-    e_ours, s_ours = ess_per_second(ours, args.draws, args.draws, 1)
-    e_ode, s_ode = ess_per_second(ode, args.ode_draws, args.ode_draws, 1)
-    print(f"ESS/s, 1 chain, bsf-robust ({args.draws}+{args.draws} steps, {s_ours:.0f} s): "
-          f"{e_ours:.2f}")
-    print(f"ESS/s, 1 chain, pymc.ode ({args.ode_draws}+{args.ode_draws} steps, {s_ode:.0f} s):"
-          f" {e_ode:.4f}")
-    print(f"ratio: {e_ours / max(e_ode, 1e-12):.0f}x")
+    e_ours, s_ours, n_ours = ess_per_second(ours, args.draws, args.draws, 1)
+    e_ode, s_ode, n_ode = ess_per_second(ode, args.ode_draws, args.ode_draws, 1)
+    per_ours, per_ode = s_ours / (2 * args.draws), s_ode / (2 * args.ode_draws)
+    print(f"1 chain, bsf-robust: {args.draws}+{args.draws} iterations in {s_ours:.0f} s, "
+          f"{per_ours:.3f} s/iteration, {n_ours:.0f} leapfrog steps/draw, ESS/s {e_ours:.2f}")
+    print(f"1 chain, pymc.ode:   {args.ode_draws}+{args.ode_draws} iterations in {s_ode:.0f} s, "
+          f"{per_ode:.3f} s/iteration, {n_ode:.0f} leapfrog steps/draw, ESS/s {e_ode:.4f} "
+          "(rough: few draws)")
+    print(f"ratio of time per iteration: {per_ode / per_ours:.0f}x; of ESS/s: "
+          f"{e_ours / max(e_ode, 1e-12):.0f}x")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,10 @@ from .schedule import Schedule
 from .simulate import DEFAULT_INTEGRATOR, Integrator, day_step, horizon_function
 
 MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
+#: Box for the CVaR/epigraph variables, in units of the warm start's mean loss (losses are
+#: about -1 there). Without it the quasi-Newton steps in these zero-curvature directions can
+#: run away; a solution on this box is reported as a failure.
+AUX_BOUND = 50.0
 EGG = STATE_INDEX["egg_mass_mg"]
 
 
@@ -208,16 +212,17 @@ class ScheduleOptimizer:
             risk = ca.sum2(loss) / m
         elif s.mode == "cvar":
             eta, z = ca.MX.sym("eta"), ca.MX.sym("z", 1, m)
-            extra += [(eta, -np.inf, np.inf), (z.T, 0.0, np.inf)]
+            extra += [(eta, -AUX_BOUND, AUX_BOUND), (z.T, 0.0, AUX_BOUND)]
             risk = eta + ca.sum2(z) / (s.alpha * m)
-            g_parts.append((z - (loss - eta)).T)  # z_s >= L_s - eta
+            # repmat: MX does not broadcast a 1x1 symbol over a row here (only entry 0 got it).
+            g_parts.append((z - loss + ca.repmat(eta, 1, m)).T)  # z_s >= L_s - eta
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
         else:
             t = ca.MX.sym("t")
-            extra.append((t, -np.inf, np.inf))
+            extra.append((t, -AUX_BOUND, AUX_BOUND))
             risk = t
-            g_parts.append((t - loss).T)  # t >= L_s
+            g_parts.append((ca.repmat(t, 1, m) - loss).T)  # t >= L_s
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
         variables = ca.vertcat(ca.vec(v), *[e[0] for e in extra])
@@ -274,14 +279,21 @@ class ScheduleOptimizer:
             ubx.append(np.full(size, hi))
             if size == N_STATES * n * m:  # multiple shooting: the warm start's trajectories
                 x0.append(states0[:, 1:, :].reshape(-1))
-            else:  # eta / t at the worst loss, z at 0: a feasible start
-                x0.append(np.full(size, loss0.max()) if size == 1 else np.zeros(size))
+            elif size == 1:  # eta at the alpha-quantile (VaR), t at the worst loss
+                x0.append(np.full(1, np.quantile(loss0, 1 - s.alpha) if s.mode == "cvar"
+                                  else loss0.max()))
+            else:  # z at the excess over VaR: the tightest feasible start
+                x0.append(np.maximum(loss0 - np.quantile(loss0, 1 - s.alpha), 0.0))
         clock = time.perf_counter()
         sol = self.solver(x0=np.concatenate(x0), lbx=np.concatenate(lbx),
                           ubx=np.concatenate(ubx), lbg=self._lbg, ubg=self._ubg,
                           p=np.r_[theta.T.ravel(order="F"), loss_scale])
         seconds = time.perf_counter() - clock
         stats = self.solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        aux = np.array(sol["x"]).ravel()[2 * n:]
+        if s.mode in ("cvar", "worst") and np.any(np.abs(aux) > 0.99 * AUX_BOUND):
+            status = "Auxiliary_Variable_At_Bound"
         v_opt = np.array(sol["x"]).ravel()[: 2 * n].reshape(2, n, order="F")
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
         schedule = Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
@@ -291,7 +303,7 @@ class ScheduleOptimizer:
         per_scenario = self._losses(states[:, :, EGG]) + effort
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
-        return OCPResult(schedule, s, str(stats.get("return_status", "unknown")),
+        return OCPResult(schedule, s, status,
                          bool(stats.get("success", False)), float(sol["f"]) * loss_scale,
                          int(stats.get("iter_count", -1)), seconds, states[:, -1, EGG],
                          per_scenario, kkt)

@@ -1,0 +1,175 @@
+"""Optimal control: paper objective, scenario OCP identities, KKT, out-of-sample evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bsf_robust.cli import main
+from bsf_robust.control import (
+    Economics,
+    OCPSettings,
+    ScheduleOptimizer,
+    optimize,
+    paper_objective,
+)
+from bsf_robust.errors import NumericalError
+from bsf_robust.evaluate import NamedSchedule, evaluate
+from bsf_robust.posterior import ParameterDraws
+from bsf_robust.schedule import Schedule
+from bsf_robust.simulate import Simulator
+
+
+@pytest.fixture(scope="module")
+def nominal(paper):
+    return optimize(paper.theta()[None, :], OCPSettings())
+
+
+@pytest.fixture(scope="module")
+def draws(paper):
+    return ParameterDraws.from_prior(paper, 400, sigma_log=0.2, seed=5)
+
+
+def simulated_objective(schedule, paper):
+    traj = Simulator().simulate(schedule, paper)
+    return float(paper_objective(traj.egg_mass_mg, schedule)), traj
+
+
+def test_nominal_beats_benchmark_like_the_paper(nominal, paper):
+    j_opt, traj = simulated_objective(nominal.schedule, paper)
+    j_bench, bench = simulated_objective(Schedule.benchmark(), paper)
+    assert j_opt < j_bench
+    assert traj.egg_mass_mg_final > 1.1 * bench.egg_mass_mg_final  # paper: +13 %
+    assert nominal.schedule.sum_light_h < 0.5 * 224  # paper: 72 h vs 224 h
+    assert traj.day_egg_mass_reaches(400) <= 7 < bench.day_egg_mass_reaches(400)  # paper: 6 d
+    # The reported objective is the simulated one: the NLP and the simulator agree.
+    assert nominal.objective == pytest.approx(j_opt, rel=1e-8)
+
+
+def test_optimum_respects_bounds_and_kkt(nominal, paper):
+    sch = nominal.schedule
+    assert np.all((sch.temperature_c >= 15) & (sch.temperature_c <= 40))
+    assert np.all((sch.light_h >= 2) & (sch.light_h <= 24))
+    assert nominal.kkt["dual_infeasibility"] < 1e-5
+    # Independent check by finite differences of the simulated objective: interior controls
+    # have ~zero gradient, controls at a bound are pushed against it.
+    h = 1e-4
+    for row, (lo, hi) in ((0, (15, 40)), (1, (2, 24))):
+        for k in range(sch.n_days):
+            values = sch.controls().copy()
+            x = values[row, k]
+            up, down = values.copy(), values.copy()
+            up[row, k] = min(x + h, hi)
+            down[row, k] = max(x - h, lo)
+            j_up = simulated_objective(Schedule(*up), paper)[0]
+            j_down = simulated_objective(Schedule(*down), paper)[0]
+            grad = (j_up - j_down) / (up[row, k] - down[row, k])
+            if x - lo < 1e-3:
+                assert grad > -1.0, (row, k, grad)  # at the lower bound: J rises inward
+            elif hi - x < 1e-3:
+                assert grad < 1.0, (row, k, grad)
+            else:
+                assert abs(grad) < 5.0, (row, k, grad)  # |J| ~ 1e5: stationary
+
+
+def test_one_scenario_equals_nominal(nominal, paper):
+    one = optimize(paper.theta()[None, :], OCPSettings(mode="mean"))
+    np.testing.assert_allclose(one.schedule.controls(), nominal.schedule.controls(), atol=1e-3)
+    assert one.objective == pytest.approx(nominal.objective, rel=1e-8)
+
+
+def test_identical_scenarios_all_modes_agree(nominal, paper):
+    """Same optimal value in every mode. (The optimum is flat in the late-day temperatures,
+    so the schedules themselves may differ by a degree there at equal objective.)"""
+    theta = np.tile(paper.theta(), (3, 1))
+    for mode in ("mean", "cvar", "worst"):
+        result = optimize(theta, OCPSettings(mode=mode, alpha=0.3))
+        assert result.objective == pytest.approx(nominal.objective, rel=1e-6), mode
+        assert simulated_objective(result.schedule, paper)[0] == pytest.approx(
+            nominal.objective, rel=1e-6), mode
+        np.testing.assert_allclose(result.schedule.light_h, nominal.schedule.light_h, atol=0.5)
+
+
+def test_cvar_at_alpha_one_is_the_mean(paper, draws):
+    theta = draws.theta(paper, index=np.arange(8))
+    mean = optimize(theta, OCPSettings(mode="mean"))
+    cvar = optimize(theta, OCPSettings(mode="cvar", alpha=1.0))
+    assert cvar.objective == pytest.approx(mean.objective, rel=1e-6)
+    assert cvar.scenario_objectives.mean() == pytest.approx(mean.objective, rel=1e-6)
+    # Risk ordering of the optimal values: mean <= CVaR_0.25 <= worst case.
+    cvar25 = optimize(theta, OCPSettings(mode="cvar", alpha=0.25))
+    worst = optimize(theta, OCPSettings(mode="worst"))
+    assert mean.objective <= cvar25.objective + 1e-6 <= worst.objective + 2e-6
+    # At its optimum the worst-case objective is the largest scenario objective.
+    assert worst.objective == pytest.approx(worst.scenario_objectives.max(), rel=1e-6)
+
+
+def test_multiple_shooting_is_consistent(paper):
+    result = ScheduleOptimizer(OCPSettings(transcription="multiple"), 1).solve(
+        paper.theta()[None, :])
+    assert result.success
+    assert result.objective == pytest.approx(simulated_objective(result.schedule, paper)[0],
+                                             rel=1e-6)
+
+
+def test_ipopt_failure_is_a_numerical_error(paper):
+    with pytest.raises(NumericalError, match="Maximum_Iterations_Exceeded"):
+        optimize(paper.theta()[None, :], OCPSettings(max_iter=2))
+
+
+def test_profit_objective_and_economics(paper):
+    econ = Economics()
+    assert econ.heating_kwh([20.0])[0] == 0.0
+    assert econ.heating_kwh([30.0])[0] == pytest.approx(1.5 * 10 * 24 / 1000)
+    assert econ.heating_kwh([15.0])[0] == pytest.approx(1.5 * 5 / 3 * 24 / 1000)
+    result = optimize(paper.theta()[None, :], OCPSettings(objective="profit"))
+    bench = Schedule.benchmark()
+    traj = Simulator().simulate(result.schedule, paper)
+    profit = econ.report(result.schedule, traj.egg_mass_mg_final)["profit_eur"]
+    bench_profit = econ.report(bench, Simulator().simulate(bench, paper).egg_mass_mg_final)
+    assert profit > bench_profit["profit_eur"]
+
+
+def test_robust_schedule_beats_benchmark_out_of_sample(paper, draws):
+    used = np.arange(20)
+    robust = optimize(draws.theta(paper, index=used), OCPSettings(mode="mean"))
+    entry = NamedSchedule("mean", robust.schedule, tuple(used.tolist()), "mean")
+    result = evaluate([entry], draws, paper, limit=200, seed=1, evpi_draws=3)
+    assert not set(result.held_out.tolist()) & set(used.tolist())  # disjoint
+    assert result.held_out.size == 200
+    assert result.stats["mean"].mean > result.stats["benchmark"].mean
+    assert result.stats["mean"].prob_beats_benchmark > 0.9
+    assert result.stats["benchmark"].prob_beats_benchmark == 0.0
+    evpi = result.evpi["mean"]
+    assert evpi.mean >= -1e-3 * abs(result.stats["mean"].paper_objective_mean)
+
+
+def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
+    out_nom, out_mean, out_eval = tmp_path / "nom", tmp_path / "mean", tmp_path / "eval"
+    assert main(["optimize", "--mode", "nominal", "--out", str(out_nom)]) == 0
+    assert main(["optimize", "--mode", "mean", "--scenarios", "10", "--out", str(out_mean)]) == 0
+    summary = json.loads((out_mean / "summary.json").read_text())
+    for key in ("mode", "solver_status", "objective", "sum_temperature_cd", "sum_light_h",
+                "egg_mass_mg", "scenarios_used", "solve_seconds"):
+        assert key in summary
+    assert len(summary["scenarios_used"]) == 10
+    assert main(["evaluate", "--schedule", str(out_nom / "schedule.csv"), "--schedule",
+                 str(out_mean / "schedule.csv"), "--draws", "100", "--evpi-draws", "0",
+                 "--out", str(out_eval)]) == 0
+    evaluation = json.loads((out_eval / "evaluation.json").read_text())
+    assert set(evaluation) == {"benchmark", "nominal", "mean"}
+    for key in ("mean", "sd", "p05", "p50", "p95", "cvar05", "prob_beats_benchmark",
+                "sum_temperature_cd", "sum_light_h"):
+        assert key in evaluation["mean"]
+    # IPOPT failure -> exit code 1 with the status.
+    import bsf_robust.control as control
+
+    def failing(*args, **kwargs):
+        raise NumericalError("IPOPT failed: Infeasible_Problem_Detected")
+
+    monkeypatch.setattr(control, "optimize", failing)
+    assert main(["optimize", "--mode", "nominal", "--out", str(tmp_path / "x")]) == 1
+    assert "Infeasible_Problem_Detected" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
