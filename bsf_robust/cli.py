@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from .control import MODES
 from .errors import InputError, NumericalError
 from .io import atomic_outputs, atomic_write_text
@@ -228,7 +230,82 @@ def _build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--out", required=True, metavar="DIR")
     ev.set_defaults(handler=_cmd_evaluate)
+
+    sens = sub.add_parser(
+        "sensitivity",
+        help="global sensitivity analysis (SALib Sobol or Morris)",
+        description="Global sensitivity of final egg mass (egg_mass_mg_final), the day egg "
+                    "mass reaches 90 % of its final value, Sum T, Sum tau and final live "
+                    "females, plus time-resolved indices of egg mass, to a factor space: "
+                    "'parameters' (default: the 12 dynamic parameters uniform on +-30 %), "
+                    "'posterior' (between posterior 5 and 95 % quantiles; needs "
+                    "--posterior), 'climate' (constant T, light, feed) or a TOML file. All "
+                    "samples run in one batched simulation. Sobol also reruns at 2N and "
+                    "reports how much the total-order indices moved.",
+        epilog="Examples:\n  bsf-robust sensitivity --method sobol --n 1024 --out runs/sobol\n"
+               "  bsf-robust sensitivity --space climate --method morris --n 100 "
+               "--out runs/morris",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sens.add_argument("--method", choices=("sobol", "morris"), default="sobol")
+    sens.add_argument("--n", type=int, default=1024, help="base sample size (Sobol: a power "
+                      "of 2; Morris: trajectories); default 1024")
+    sens.add_argument("--space", default="parameters", metavar="SPACE",
+                      help="parameters | posterior | climate | a factor-space TOML file")
+    sens.add_argument("--posterior", metavar="PATH", help="posterior.nc (for --space posterior)")
+    sens.add_argument("--params", metavar="TOML", help="parameter set (default: the paper's)")
+    sens.add_argument("--seed", type=int, default=0)
+    sens.add_argument("--no-convergence", action="store_true",
+                      help="skip the Sobol rerun at 2N")
+    sens.add_argument("--out", required=True, metavar="DIR")
+    sens.set_defaults(handler=_cmd_sensitivity)
     return parser
+
+
+def _cmd_sensitivity(args: argparse.Namespace) -> None:
+    import json
+
+    from .report import plot_sensitivity_bars, plot_time_resolved
+    from .sensitivity import FactorSpace, run_sensitivity
+
+    if args.n < 2:
+        raise InputError(f"--n must be >= 2, got {args.n}")
+    params = ParameterSet.load(args.params) if args.params else paper_parameters()
+    if args.space == "parameters":
+        space = FactorSpace.parameters(params)
+    elif args.space == "climate":
+        space = FactorSpace.climate()
+    elif args.space == "posterior":
+        if not args.posterior:
+            raise InputError("--space posterior needs --posterior PATH")
+        from .posterior import ParameterDraws
+
+        space = FactorSpace.posterior(ParameterDraws.load(args.posterior))
+    else:
+        space = FactorSpace.load(args.space)
+    result = run_sensitivity(space, params, args.method, args.n, args.seed,
+                             check_convergence=not args.no_convergence)
+    with atomic_outputs(args.out) as out:
+        (out / f"{args.method}.csv").write_text(result.to_csv_text())
+        (out / "sensitivity.json").write_text(json.dumps({
+            "method": args.method, "n": args.n, "space": space.label,
+            "factors": dict(zip(space.names, space.bounds, strict=True)),
+            "simulations": result.n_simulations, "seconds": result.seconds,
+            "convergence_max_abs_ST_change_N_to_2N": result.convergence,
+            "time_resolved": {k: v.tolist() for k, v in result.time_resolved.items()}},
+            indent=2))
+        plot_sensitivity_bars(result, out / f"{args.method}_indices.png")
+        plot_time_resolved(result, out / "time_resolved.png")
+    key = "ST" if args.method == "sobol" else "mu_star"
+    res = result.indices["egg_mass_mg_final"]
+    order = np.argsort(-res[key])
+    print(f"egg_mass_mg_final, {args.method}, {space.label}:")
+    for j in order[:6]:
+        print(f"  {space.names[j]:>14}: {key} {res[key][j]:.3f} +- {res[key + '_conf'][j]:.3f}")
+    if result.convergence:
+        worst = max(result.convergence.values())
+        print(f"convergence: total-order indices moved by at most {worst:.3f} from N to 2N")
+    print(f"{result.n_simulations} simulations in {result.seconds:.1f} s; wrote {args.out}/")
 
 
 def _draws(args: argparse.Namespace, params: ParameterSet, n_prior: int):

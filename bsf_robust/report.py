@@ -257,3 +257,45 @@ def plot_fan(evaluation, path: str | Path) -> None:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("cumulative egg mass (mg)")
     _save(fig, path)
+
+
+# -- sensitivity ------------------------------------------------------------------------------
+
+
+def plot_sensitivity_bars(result, path: str | Path) -> None:
+    """Indices with 95 % confidence intervals per output (Sobol S1/ST or Morris mu*)."""
+    outputs = list(result.indices)
+    names = list(result.space.names)
+    fig, axes = plt.subplots(1, len(outputs), figsize=(3.2 * len(outputs), 0.32 * len(names) + 2),
+                             sharey=True, squeeze=False)
+    y = np.arange(len(names))
+    for ax, output in zip(axes[0], outputs, strict=True):
+        res = result.indices[output]
+        if result.method == "sobol":
+            ax.barh(y - 0.2, res["S1"], 0.4, xerr=res["S1_conf"], label="S1", color="C0")
+            ax.barh(y + 0.2, res["ST"], 0.4, xerr=res["ST_conf"], label="ST", color="C1")
+        else:
+            ax.barh(y, res["mu_star"], 0.6, xerr=res["mu_star_conf"], label="mu*", color="C0")
+        ax.set_title(output, fontsize=9)
+        ax.grid(alpha=0.3, axis="x")
+    axes[0][0].set_yticks(y, names)
+    axes[0][0].invert_yaxis()
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"{result.method} indices, {result.space.label}, N = {result.n}")
+    _save(fig, path)
+
+
+def plot_time_resolved(result, path: str | Path) -> None:
+    """Total-order Sobol index (or Morris mu*) of egg mass on each day, per factor."""
+    key = "ST" if result.method == "sobol" else "mu_star"
+    values = result.time_resolved[key]
+    days = np.arange(1, values.shape[0] + 1)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    order = np.argsort(-values.max(axis=0))
+    for rank, j in enumerate(order):
+        ax.plot(days, values[:, j], marker="o", ms=3, color=f"C{rank % 10}",
+                ls="-" if rank < 10 else "--", label=result.space.names[j])
+    ax.set(xlabel="day", ylabel=key, title=f"time-resolved {key} of cumulative egg mass")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    _save(fig, path)
