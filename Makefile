@@ -1,9 +1,9 @@
-# Quick start: `make run` (benchmark simulation + plot in reports/) and `make test`.
+# Quick start: `make run` (the whole pipeline -> reports/report.html) and `make test`.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run test lint bench clean
+.PHONY: run quick test bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +18,10 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.installed
 
 run: $(VENV)/.installed
-	$(BIN)/bsf-robust simulate --temperature 25 --light 16 --days 14 \
-		--out reports/benchmark.csv --plot reports/benchmark.png
+	$(BIN)/bsf-robust all
+
+quick: $(VENV)/.installed
+	$(BIN)/bsf-robust all --quick
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks
@@ -27,6 +29,9 @@ test: $(VENV)/.installed-test
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/batch_simulation.py
+	$(BIN)/python benchmarks/fit_recovery.py
+	$(BIN)/python benchmarks/calibration_speed.py
+	$(BIN)/python benchmarks/ocp_scaling.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

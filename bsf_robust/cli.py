@@ -259,7 +259,58 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="skip the Sobol rerun at 2N")
     sens.add_argument("--out", required=True, metavar="DIR")
     sens.set_defaults(handler=_cmd_sensitivity)
+
+    rep = sub.add_parser(
+        "report",
+        help="write the HTML + Markdown report of a pipeline run",
+        description="Build reports/report.html (self-contained, figures embedded) and "
+                    "reports/report.md (figures in reports/figures/) from the artefacts of a "
+                    "run folder made by 'bsf-robust all'.")
+    rep.add_argument("--run", default="runs/all", metavar="DIR",
+                     help="run folder (default runs/all)")
+    rep.add_argument("--out", default="reports", metavar="DIR", help="report folder "
+                     "(default reports)")
+    rep.set_defaults(handler=_cmd_report)
+
+    every = sub.add_parser(
+        "all",
+        help="the whole pipeline, then the report",
+        description="Data check (quick least-squares fit) -> Bayesian calibration -> "
+                    "sensitivity -> nominal, mean and CVaR optimisation -> out-of-sample "
+                    "evaluation -> report. Steps whose inputs and settings are unchanged and "
+                    "whose artefacts match their recorded hashes are reused; a corrupt or "
+                    "stale artefact is rebuilt. --quick uses small settings (minutes).")
+    every.add_argument("--quick", action="store_true", help="small sample sizes")
+    every.add_argument("--out", default="runs/all", metavar="DIR",
+                       help="run folder (default runs/all)")
+    every.add_argument("--reports", default="reports", metavar="DIR",
+                       help="report folder (default reports)")
+    every.add_argument("--data", default="data/synthetic/census.csv", metavar="CSV",
+                       help="census data (default the shipped synthetic set)")
+    every.add_argument("--seed", type=int, default=0)
+    every.set_defaults(handler=_cmd_all)
     return parser
+
+
+def _cmd_report(args: argparse.Namespace) -> None:
+    from .report import write_report
+
+    html_path, md_path = write_report(args.run, args.out)
+    print(f"wrote {html_path} and {md_path}")
+
+
+def _cmd_all(args: argparse.Namespace) -> None:
+    import time
+
+    from .pipeline import run_pipeline
+
+    clock = time.perf_counter()
+    outcome = run_pipeline(Path(args.out), Path(args.data), Path(args.reports), args.quick,
+                           args.seed)
+    ran = [k for k, v in outcome.items() if v == "ran"]
+    print(f"pipeline done in {time.perf_counter() - clock:.0f} s (ran: {', '.join(ran) or 'none'}"
+          f"; reused: {', '.join(k for k in outcome if k not in ran) or 'none'}); report: "
+          f"{args.reports}/report.html")
 
 
 def _cmd_sensitivity(args: argparse.Namespace) -> None:

@@ -291,8 +291,9 @@ class ScheduleOptimizer:
         seconds = time.perf_counter() - clock
         stats = self.solver.stats()
         status = str(stats.get("return_status", "unknown"))
-        aux = np.array(sol["x"]).ravel()[2 * n:]
-        if s.mode in ("cvar", "worst") and np.any(np.abs(aux) > 0.99 * AUX_BOUND):
+        n_aux = {"cvar": m + 1, "worst": 1}.get(s.mode, 0)
+        aux = np.array(sol["x"]).ravel()[len(np.concatenate(x0)) - n_aux:]
+        if n_aux and np.any(np.abs(aux) > 0.99 * AUX_BOUND):
             status = "Auxiliary_Variable_At_Bound"
         v_opt = np.array(sol["x"]).ravel()[: 2 * n].reshape(2, n, order="F")
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H

@@ -299,3 +299,225 @@ def plot_time_resolved(result, path: str | Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     _save(fig, path)
+
+
+# -- the report -------------------------------------------------------------------------------
+
+REPORT_FIGURES = (
+    ("model", "benchmark_vs_optimum.png", "Benchmark (25 C, 16 h, water) and the nominal "
+     "optimum of the paper's OCP, simulated with the paper's parameters."),
+    ("calibrate", "calibrate/posterior_predictive.png", "Posterior predictive: median and "
+     "5-95 % band of the calibrated model over the census data."),
+    ("calibrate", "calibrate/prior_posterior.png", "Prior (line) against posterior "
+     "(histogram) of each parameter."),
+    ("calibrate", "calibrate/trace_rank.png", "Trace and rank plots: flat, overlapping rank "
+     "bars mean the chains mix."),
+    ("calibrate", "calibrate/pair.png", "Pair plot of the most correlated parameters."),
+    ("sensitivity", "sensitivity/sobol_indices.png", "Sobol first-order (S1) and total-order "
+     "(ST) indices with 95 % confidence intervals."),
+    ("sensitivity", "sensitivity/time_resolved.png", "Total-order index of cumulative egg "
+     "mass on each day."),
+    ("plan", "evaluate/schedules.png", "Benchmark, nominal and robust schedules."),
+    ("evaluation", "evaluate/egg_mass_distributions.png", "Final egg mass on held-out "
+     "posterior draws."),
+    ("evaluation", "evaluate/egg_mass_fan.png", "Egg mass over time on held-out draws "
+     "(median, 25-75 % and 5-95 % bands)."),
+)
+
+
+def write_report(run: str | Path, out: str | Path) -> tuple[Path, Path]:
+    """``report.html`` (self-contained, figures embedded) and ``report.md`` (figures in
+    ``figures/``) from the artefacts of a pipeline run folder."""
+    import base64
+    import csv
+    import html
+    import json
+    import os
+    import platform
+    import tempfile
+    from importlib.metadata import version
+
+    from .control import Economics
+    from .errors import InputError
+    from .parameters import paper_parameters
+    from .schedule import Schedule
+    from .simulate import Simulator
+
+    run, out = Path(run), Path(out)
+
+    def need(rel: str) -> Path:
+        path = run / rel
+        if not path.exists():
+            raise InputError(f"missing artefact {rel} (run 'bsf-robust all' first)", str(run))
+        return path
+
+    def load_json(rel: str):
+        return json.loads(need(rel).read_text())
+
+    diag = load_json("calibrate/diagnostics.json")
+    with open(need("calibrate/summary.csv")) as fh:
+        summary_rows = list(csv.DictReader(fh))
+    with open(need("sensitivity/sobol.csv")) as fh:
+        sobol_rows = [r for r in csv.DictReader(fh) if r["output"] == "egg_mass_mg_final"]
+    sobol_rows.sort(key=lambda r: -float(r["ST"]))
+    nominal = load_json("nominal/summary.json")
+    robust = {m: load_json(f"{m}/summary.json") for m in ("mean", "cvar")}
+    evaluation = load_json("evaluate/evaluation.json")
+    voi = load_json("evaluate/value_of_information.json")
+    data_file = diag.get("data", "")
+
+    paper = paper_parameters()
+    sim = Simulator()
+    bench = sim.simulate(Schedule.benchmark(), paper)
+    opt_schedule = Schedule.load(need("nominal/schedule.csv"))
+    opt = sim.simulate(opt_schedule, paper)
+    econ = Economics()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        model_fig = Path(tmp) / "benchmark_vs_optimum.png"
+        plot_trajectories({"benchmark": bench, "nominal optimum": opt}, model_fig,
+                          title="benchmark vs nominal optimum (paper parameters)")
+        figures = []
+        for section, rel, caption in REPORT_FIGURES:
+            path = model_fig if rel == "benchmark_vs_optimum.png" else need(rel)
+            figures.append((section, rel.replace("/", "_"), caption, path.read_bytes()))
+
+    def table(header, rows):
+        head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row)
+                       + "</tr>" for row in rows)
+        md = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
+        md += ["| " + " | ".join(map(str, row)) + " |" for row in rows]
+        return f"<table><tr>{head}</tr>{body}</table>", "\n".join(md)
+
+    def f(value, digits=1):
+        return "never" if value is None else f"{value:.{digits}f}"
+
+    repro = table(["", "Sum T (C*d)", "Sum tau (h)", "m_e(14 d) (mg)", "day 400 mg"], [
+        ["paper: benchmark", 350, 224, 447.6, "> 10"],
+        ["paper: optimal control", 370, 72, 506.5, 6],
+        ["ours: benchmark", f(bench.schedule.sum_temperature_cd), f(bench.schedule.sum_light_h),
+         f(bench.egg_mass_mg_final), bench.day_egg_mass_reaches(400)],
+        ["ours: nominal optimum", f(opt_schedule.sum_temperature_cd),
+         f(opt_schedule.sum_light_h), f(opt.egg_mass_mg_final), opt.day_egg_mass_reaches(400)],
+    ])
+    key0 = next(iter(summary_rows[0]))
+    post = table(["parameter", "mean", "sd", "hdi 3%", "hdi 97%", "bulk ESS", "R-hat"], [
+        [r[key0], *(f"{float(r[c]):.4g}" for c in ("mean", "sd", "hdi_3%", "hdi_97%")),
+         f"{float(r['ess_bulk']):.0f}", f"{float(r['r_hat']):.3f}"] for r in summary_rows])
+    sens = table(["factor", "S1", "+-", "ST", "+-"], [
+        [r["parameter"], *(f"{float(r[c]):.3f}" for c in ("S1", "S1_conf", "ST", "ST_conf"))]
+        for r in sobol_rows[:8]])
+    plan_rows = []
+    for name, summ in [("nominal", nominal), *robust.items()]:
+        sch = Schedule.load(need(f"{name}/schedule.csv"))
+        e = econ.report(sch, summ["egg_mass_mg"])
+        plan_rows.append([name, summ["solver_status"], f(sch.sum_temperature_cd),
+                          f(sch.sum_light_h), f(summ["egg_mass_mg"]),
+                          f(e["heating_cooling_kwh"], 2), f(e["lighting_kwh"], 2),
+                          f(e["energy_cost_eur"], 2), f(summ["solve_seconds"], 2)])
+    plan = table(["schedule", "IPOPT", "Sum T", "Sum tau", "egg mass (mg, scenario mean)",
+                  "heat/cool kWh", "light kWh", "energy cost EUR", "solve s"], plan_rows)
+    oos = table(["schedule", "mean", "sd", "p05", "p50", "p95", "cvar05", "P(beats benchmark)",
+                 "Sum T", "Sum tau"], [
+        [k, *(f(v[c]) for c in ("mean", "sd", "p05", "p50", "p95", "cvar05")),
+         f(v["prob_beats_benchmark"], 2), f(v["sum_temperature_cd"], 0),
+         f(v["sum_light_h"], 0)] for k, v in evaluation.items()])
+    voi_rows = [[f"VSS {k}", f"{d['mean']:.4g}", f"{d['ci_low']:.4g} .. {d['ci_high']:.4g}",
+                 d["n"]] for k, d in voi["vss"].items()]
+    voi_rows += [[f"EVPI {k}", f"{d['mean']:.4g}", f"{d['ci_low']:.4g} .. {d['ci_high']:.4g}",
+                  d["n"]] for k, d in voi["evpi"].items()]
+    voi_table = table(["quantity", "estimate", "95 % CI", "draws"], voi_rows)
+    versions = {p: version(p) for p in ("bsf-robust", "casadi", "numpy", "scipy", "pymc",
+                                        "arviz", "SALib", "matplotlib")}
+    manifests = {p.parent.name: json.loads(p.read_text()).get("args")
+                 for p in sorted(run.glob("*/manifest.json"))}
+
+    sections = [
+        ("model", "The model and its assumptions", """
+<p>The adult black soldier fly life-cycle model of Kobelski et al.: young, active, mating,
+fertilised and old flies of both sexes, energy reserves, and temperature (Logan-10), light and
+feed effects; 11 states, daily piecewise-constant temperature and light. Decisions where the
+paper is ambiguous (SPEC section 2): mating pairs are counted once in each sex; ageing
+<code>mu = 1 - E/E0</code> with <code>E0 = N0</code>; stage rates normalised at 25 C (the printed
+curve is 5.5 there, which would lay all eggs by day 4); the other curves as printed; N0 = 500
+per sex; fixed-step Dormand-Prince integration, 12 steps per day (error &lt; 1e-5 of each
+state's range).</p>""", []),
+        ("data", "Data used", f"""
+<p>Calibration data: <code>{html.escape(str(data_file))}</code>. The shipped census set is
+<b>synthetic</b>: generated by the project's own generator from the paper's parameters (8 cages,
+20-32 C, 4-16 h light, all four feeds, one climate change mid-run; Binomial survivors,
+lognormal egg increments). The literature data behind the paper (Chia 2018, Hoc 2019,
+Bertinetti 2019, Nakamura 2016) are not reachable here; see <code>data/README.md</code> for
+how to bring them in the census format.</p>""", []),
+        ("calibrate", "Bayesian calibration", f"""
+<p>PyMC NUTS, lognormal priors (sigma_log 0.3) on the paper values; the likelihood runs the
+model for every experiment (Binomial survival from the previous count, lognormal egg
+increments). {diag['sampling_seconds']:.0f} s of sampling; worst R-hat
+{diag['max_r_hat']:.3f}, lowest bulk ESS {diag['min_ess_bulk']:.0f}, {diag['divergences']}
+divergences. {'Warnings: ' + html.escape('; '.join(diag['warnings'])) if diag['warnings']
+else 'No convergence warnings.'}</p>""", [post]),
+        ("sensitivity", "Sensitivity ranking", """
+<p>Sobol indices of the final egg mass over the 12 dynamic parameters, each uniform on
+&plusmn;30 % of its paper value, at the benchmark climate (top 8 by total order).</p>""",
+         [sens]),
+        ("reproduction", "Paper reproduction", """
+<p>Table III of the paper against this implementation (paper parameters).</p>""", [repro]),
+        ("plan", "The robust plan", """
+<p>One 14-day schedule optimised over posterior draws: <code>mean</code> (expected value) and
+<code>cvar</code> (CVaR of the egg-related loss at alpha 0.1), next to the nominal optimum.
+Energy and cost with the documented defaults of <code>Economics</code> (1.5 W/K cage, cooling
+COP 3, 40 W light, 0.30 EUR/kWh).</p>""", [plan]),
+        ("evaluation", "Out of sample: egg mass against the benchmark", f"""
+<p>Every schedule simulated on {voi['held_out_draws']} posterior draws not used by any
+optimisation (paired comparison).</p>""", [oos, voi_table]),
+        ("settings", "Settings and versions", f"""
+<p>Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v in
+versions.items()))}.</p><pre>{html.escape(json.dumps(manifests, indent=1))}</pre>""", []),
+    ]
+
+    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;"
+           "line-height:1.45}table{border-collapse:collapse;margin:1em 0;font-size:90%}"
+           "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+           "th{background:#eee}img{max-width:100%;border:1px solid #ddd}figure{margin:1em 0}"
+           "figcaption{font-size:90%;color:#444}nav a{margin-right:1em}")
+    nav = " ".join(f'<a href="#{key}">{html.escape(title)}</a>' for key, title, *_ in sections)
+    parts_html = [f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>bsf-robust "
+                  f"report</title><style>{css}</style></head><body><h1>bsf-robust report</h1>"
+                  f"<p>Planning black soldier fly egg production under uncertainty.</p>"
+                  f"<nav>{nav}</nav>"]
+    parts_md = ["# bsf-robust report", "",
+                "Planning black soldier fly egg production under uncertainty.", ""]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        staging = Path(tmp)
+        (staging / "figures").mkdir()
+        for key, title, text, tables in sections:
+            parts_html.append(f"<h2 id='{key}'>{html.escape(title)}</h2>{text}")
+            parts_md += [f"## {title}", "", html.unescape(_strip_tags(text)).strip(), ""]
+            for t_html, t_md in tables:
+                parts_html.append(t_html)
+                parts_md += [t_md, ""]
+            for section, name, caption, data in figures:
+                if section == key:
+                    b64 = base64.b64encode(data).decode()
+                    parts_html.append(f"<figure><img src='data:image/png;base64,{b64}' "
+                                      f"alt='{html.escape(caption)}'><figcaption>"
+                                      f"{html.escape(caption)}</figcaption></figure>")
+                    (staging / "figures" / name).write_bytes(data)
+                    parts_md += [f"![{caption}](figures/{name})", "", f"*{caption}*", ""]
+        parts_html.append("</body></html>")
+        (staging / "report.html").write_text("\n".join(parts_html))
+        (staging / "report.md").write_text("\n".join(parts_md))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "figures").mkdir(exist_ok=True)
+        for item in sorted(staging.rglob("*")):
+            if item.is_file():
+                os.replace(item, out / item.relative_to(staging))  # atomic per file
+    return out / "report.html", out / "report.md"
+
+
+def _strip_tags(text: str) -> str:
+    import re
+
+    return re.sub(r"<[^>]+>", "", text).replace("\n", " ")

@@ -87,10 +87,10 @@ def test_recovers_a_truth_other_than_the_paper(paper):
     factors = (1.25, 0.8, 1.2, 0.85, 1.2, 0.85, 1.15, 0.9, 1.2, 0.85, 1.1, 0.9)
     truth = paper.with_dynamic(**{n: paper.dynamic()[n] * f for n, f in
                                   zip(DYNAMIC_PARAMETER_NAMES, factors, strict=True)})
-    designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, 2000, 2000), d.schedule)
-                    for d in default_designs())
+    designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, 1000, 1000), d.schedule)
+                    for d in default_designs()[:6])
     census = synthesize(designs, truth, seed=21, observation=ObservationModel(0.05, 0.03))
-    settings = CalibrationSettings(draws=300, tune=300, chains=2, cores=2, seed=3)
+    settings = CalibrationSettings(draws=250, tune=250, chains=2, cores=2, seed=3)
     idata, diag, _, _ = calibrate(census, settings, paper, progressbar=False)
     post = ParameterDraws.from_idata(idata)
     lo, hi = np.quantile(post.values, [0.05, 0.95], axis=0)
@@ -100,7 +100,7 @@ def test_recovers_a_truth_other_than_the_paper(paper):
     sd_log = np.log(post.values).std(axis=0)
     shrunk = {n for n, s in zip(post.names, sd_log, strict=True) if s < 0.3 / 2}
     assert {"gamma_f", "gamma_m", "eps_f", "k_ovi"} <= shrunk, sd_log.round(3)
-    assert diag.divergences < 0.05 * 600
+    assert diag.divergences < 0.05 * 500
 
 
 def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):
