@@ -129,3 +129,24 @@ def test_interrupted_run_leaves_no_posterior(tmp_path, monkeypatch, small_census
               "--tune", "10", "--chains", "1", "--cores", "1", "--no-progress"])
     assert not (out / "posterior.nc").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["c.csv"]
+
+
+def test_curve_parameters_and_positivity_guard(small_census, paper):
+    from bsf_robust.calibrate import CURVE_PARAMETER_NAMES
+
+    cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
+    names = [v.name for v in cal.model.free_RVs]
+    assert set(CURVE_PARAMETER_NAMES) <= set(names)
+    logp = cal.model.compile_logp()
+    point = cal.model.initial_point()
+    assert np.isfinite(logp(point))
+    # p_energy = -0.1 makes the energy curve's denominator negative on [15, 40] C: rejected
+    # (NUTS treats a non-finite log density as an impossible point).
+    assert paper.logan_energy.__class__(**{**paper.logan_energy.__dict__, "p": -0.1}
+                                        ).min_denominator() < 0
+    bad = dict(point)
+    bad["p_energy"] = -0.1
+    assert not np.isfinite(logp(bad))
+    nearby = dict(point)
+    nearby["p_energy"] = point["p_energy"] * 1.05
+    assert np.isfinite(logp(nearby))
