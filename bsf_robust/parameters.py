@@ -6,7 +6,6 @@ that the model function takes as input (:data:`bsf_robust.model.THETA_NAMES`).
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import numpy as np
 import tomli_w
 
 from .errors import InputError
-from .io import atomic_write_text
+from .io import atomic_write_text, read_toml
 from .model import (
     DYNAMIC_PARAMETER_NAMES,
     LOGAN_CURVES,
@@ -203,14 +202,7 @@ class ParameterSet:
     @classmethod
     def load(cls, path: str | Path) -> ParameterSet:
         """Read a parameter TOML file; any problem is an :class:`InputError` naming the key."""
-        path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError("file not found", str(path)) from None
-        except tomllib.TOMLDecodeError as err:
-            raise InputError(f"not valid TOML: {err}", str(path)) from None
-        return cls.from_dict(doc, str(path))
+        return cls.from_dict(read_toml(path), str(path))
 
     @classmethod
     def from_dict(cls, doc: dict, file: str | None = None) -> ParameterSet:

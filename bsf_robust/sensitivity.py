@@ -8,7 +8,6 @@ are simulated in one call of :class:`bsf_robust.simulate.BatchSimulator` (no Pyt
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 from SALib import ProblemSpec
 
 from .errors import InputError
+from .io import read_toml
 from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C, THETA_INDEX
 from .parameters import FEEDS, Cage, ParameterSet
 from .posterior import ParameterDraws
@@ -78,12 +78,7 @@ class FactorSpace:
         """A user factor space: ``[factors.NAME] lower = .. upper = ..`` and optional
         ``[baseline] temperature_c, light_h, feed, days``."""
         path = Path(path)
-        try:
-            doc = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise InputError("file not found", str(path)) from None
-        except tomllib.TOMLDecodeError as err:
-            raise InputError(f"not valid TOML: {err}", str(path)) from None
+        doc = read_toml(path)
         factors = doc.get("factors")
         if not isinstance(factors, dict) or not factors:
             raise InputError("needs a [factors.NAME] table with lower and upper", str(path))
