@@ -193,7 +193,7 @@ def _build_parser() -> argparse.ArgumentParser:
     opt.add_argument("--alpha", type=float, default=0.1, help="CVaR tail share (default 0.1)")
     opt.add_argument("--objective", choices=("paper", "profit"), default="paper",
                      help="paper: the weighted egg/effort objective; profit: egg value minus "
-                          "energy cost (see --help of the Economics defaults in the README)")
+                          "energy cost (defaults of control.Economics, listed in the README)")
     opt.add_argument("--days", type=int, default=14, help="horizon in days (default 14)")
     opt.add_argument("--feed", choices=FEEDS, default="water")
     opt.add_argument("--n0", type=float, default=500.0, help="pupae per sex (default 500)")
@@ -371,8 +371,6 @@ def _draws(args: argparse.Namespace, params: ParameterSet, n_prior: int):
 
 def _cmd_optimize(args: argparse.Namespace) -> None:
     import json
-
-    import numpy as np
 
     from .control import Economics, OCPSettings, optimize
     from .report import plot_trajectories
