@@ -28,9 +28,9 @@ from bsf_robust.calibrate import (
     EGG_SIGMA_NAME,
     Calibration,
     CalibrationSettings,
-    _observation_pairs,
 )
 from bsf_robust.data import CensusData
+from bsf_robust.fit import observation_pairs
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, N_STATES, THETA_NAMES, derivatives
 from bsf_robust.parameters import paper_parameters
 from bsf_robust.simulate import FEMALE_STATES, MALE_STATES, STATE_INDEX
@@ -38,7 +38,7 @@ from bsf_robust.simulate import FEMALE_STATES, MALE_STATES, STATE_INDEX
 
 def pymc_ode_model(census: CensusData, sigma_log: float = 0.3) -> pm.Model:
     base = paper_parameters()
-    pairs = _observation_pairs(census)
+    pairs = observation_pairs(census)
     with pm.Model() as model:
         rvs = [pm.LogNormal(n, mu=math.log(base.dynamic()[n]), sigma=sigma_log)
                for n in DYNAMIC_PARAMETER_NAMES]

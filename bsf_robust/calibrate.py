@@ -10,7 +10,6 @@ an estimated scale. Missing cells are skipped.
 
 from __future__ import annotations
 
-import itertools
 import math
 import sys
 import time
@@ -28,7 +27,7 @@ from pytensor.graph.op import Op
 from .compiled import PortableFunction
 from .data import CensusData
 from .errors import InputError, NumericalError
-from .fit import CensusPredictor
+from .fit import CensusPredictor, observation_pairs
 from .model import (
     DYNAMIC_PARAMETER_NAMES,
     LOGAN_CURVES,
@@ -152,7 +151,7 @@ class Calibration:
 
     def _build(self, names: Sequence[str]) -> pm.Model:
         sigma = self.settings.prior_sigma_log
-        pairs = _observation_pairs(self.census)
+        pairs = observation_pairs(self.census)
         with pm.Model() as model:
             rvs = []
             for name in names:
@@ -196,63 +195,12 @@ class Calibration:
         bad = [k for k, v in logps.items() if not np.isfinite(v)]
         if not bad:
             return
-        pairs = _observation_pairs(self.census)
+        pairs = observation_pairs(self.census)
         levels = np.asarray(self.predictor.predict([self.nominal(n) for n in
                                                     self.settings.parameter_names()])).ravel()
         culprit = pairs.first_impossible(levels)
         raise NumericalError(f"the likelihood is not finite at the prior centre ({', '.join(bad)})"
                              + (f"; first impossible observation: {culprit}" if culprit else ""))
-
-
-@dataclass(frozen=True)
-class _Pairs:
-    """Index arrays into the stacked predictions for consecutive observed days."""
-
-    count_prev: np.ndarray
-    count_now: np.ndarray
-    count_n: np.ndarray
-    count_obs: np.ndarray
-    count_where: tuple[str, ...]
-    egg_prev: np.ndarray
-    egg_now: np.ndarray
-    egg_obs: np.ndarray
-    egg_offset: np.ndarray
-
-    def first_impossible(self, levels: np.ndarray) -> str | None:
-        survival = levels[self.count_now] / levels[self.count_prev]
-        bad = np.flatnonzero(~np.isfinite(survival) | (survival <= 0) & (self.count_obs > 0))
-        return self.count_where[bad[0]] if bad.size else None
-
-
-def _observation_pairs(census: CensusData) -> _Pairs:
-    cp, cn, n, obs, where, ep, en, eo, off = ([] for _ in range(9))
-    start = 0
-    for exp in census:
-        observed = exp.observations().T  # (days, 3), stacked day-major
-        days = exp.n_days + 1
-        offset = 1e-3 * max(float(np.nanmax(observed[:, 2], initial=0.0)), 1.0)
-        for q, column in enumerate(("females_alive", "males_alive", "egg_mass_mg")):
-            seen = np.flatnonzero(np.isfinite(observed[:, q]))
-            for prev, day in itertools.pairwise(seen):
-                i_prev, i_now = start + 3 * prev + q, start + 3 * day + q
-                if q < 2:
-                    cp.append(i_prev)
-                    cn.append(i_now)
-                    n.append(observed[prev, q])
-                    obs.append(observed[day, q])
-                    where.append(f"experiment '{exp.name}', day {day}, {column}")
-                else:
-                    ep.append(i_prev)
-                    en.append(i_now)
-                    eo.append(math.log(observed[day, 2] - observed[prev, 2] + offset))
-                    off.append(offset)
-        start += 3 * days
-    if not cp or not ep:
-        raise InputError("census data need counts and egg masses on at least two days",
-                         census.source)
-    return _Pairs(np.array(cp), np.array(cn), np.array(n, dtype="int64"),
-                  np.array(obs, dtype="int64"), tuple(where), np.array(ep), np.array(en),
-                  np.array(eo), np.array(off))
 
 
 def _logan_guard(rvs, names: Sequence[str], base: ParameterSet):

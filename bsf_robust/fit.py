@@ -85,30 +85,75 @@ class CensusPredictor:
         Counts: Pearson residuals of Binomial survival from the last observed count,
         ``(c_d - c_p S) / sqrt(c_p S (1 - S) + 1)`` with ``S = N_model(d) / N_model(p)``.
         Egg mass: log ratio of observed to model increments between observed days, over
-        ``egg_sigma_log`` (a small offset keeps zero increments finite). Cumulative levels
-        would be autocorrelated and make standard errors far too small.
-        Returns the residual expression and a flag per residual (True for egg residuals).
+        ``egg_sigma_log``. Cumulative levels would be autocorrelated and make standard errors
+        far too small. Returns the residuals and a flag per residual (True for egg mass).
         """
-        residuals, is_egg = [], []
-        for exp, level in zip(self.census, self.levels, strict=True):
-            observed = exp.observations().T
-            offset = 1e-3 * max(float(np.nanmax(observed[:, 2], initial=0.0)), 1.0)
-            for q in range(3):
-                seen = np.flatnonzero(np.isfinite(observed[:, q]))
-                for prev, day in itertools.pairwise(seen):
-                    if q < 2:
-                        count_prev = observed[prev, q]
-                        survival = level[day, q] / level[prev, q]
-                        var = count_prev * survival * (1 - survival) + 1.0
-                        residuals.append((observed[day, q] - count_prev * survival)
-                                         / ca.sqrt(var))
-                    else:
-                        model_inc = level[day, 2] - level[prev, 2]
-                        obs_inc = observed[day, 2] - observed[prev, 2]
-                        residuals.append(ca.log((obs_inc + offset) / (model_inc + offset))
-                                         / egg_sigma_log)
-                    is_egg.append(q == 2)
-        return ca.vertcat(*residuals), np.array(is_egg)
+        pairs = observation_pairs(self.census)
+        levels = self.predict(self.values)
+        survival = (levels[pairs.count_now.tolist()] / levels[pairs.count_prev.tolist()])
+        mean = pairs.count_n * survival
+        counts = (pairs.count_obs - mean) / ca.sqrt(mean * (1 - survival) + 1.0)
+        increment = levels[pairs.egg_now.tolist()] - levels[pairs.egg_prev.tolist()]
+        eggs = (pairs.egg_obs - ca.log(increment + pairs.egg_offset)) / egg_sigma_log
+        flags = np.r_[np.zeros(pairs.count_obs.size, bool), np.ones(pairs.egg_obs.size, bool)]
+        return ca.vertcat(counts, eggs), flags
+
+
+@dataclass(frozen=True)
+class ObservationPairs:
+    """Consecutive observed days of every census column, as index arrays into the stacked
+    predictions of :class:`CensusPredictor` (SPEC section 3's observation model).
+
+    Counts: Binomial survival from the previous observed count (``count_n``) to
+    ``count_obs``; egg mass: ``egg_obs`` is the log of the observed increment plus a small
+    offset (so a zero increment stays finite). Missing cells are skipped.
+    """
+
+    count_prev: np.ndarray
+    count_now: np.ndarray
+    count_n: np.ndarray
+    count_obs: np.ndarray
+    count_where: tuple[str, ...]
+    egg_prev: np.ndarray
+    egg_now: np.ndarray
+    egg_obs: np.ndarray
+    egg_offset: np.ndarray
+
+    def first_impossible(self, levels: np.ndarray) -> str | None:
+        survival = levels[self.count_now] / levels[self.count_prev]
+        bad = np.flatnonzero(~np.isfinite(survival) | (survival <= 0) & (self.count_obs > 0))
+        return self.count_where[bad[0]] if bad.size else None
+
+
+def observation_pairs(census: CensusData) -> ObservationPairs:
+    cp, cn, n, obs, where, ep, en, eo, off = ([] for _ in range(9))
+    start = 0
+    for exp in census:
+        observed = exp.observations().T  # (days, 3), stacked day-major
+        days = exp.n_days + 1
+        offset = 1e-3 * max(float(np.nanmax(observed[:, 2], initial=0.0)), 1.0)
+        for q, column in enumerate(("females_alive", "males_alive", "egg_mass_mg")):
+            seen = np.flatnonzero(np.isfinite(observed[:, q]))
+            for prev, day in itertools.pairwise(seen):
+                i_prev, i_now = start + 3 * prev + q, start + 3 * day + q
+                if q < 2:
+                    cp.append(i_prev)
+                    cn.append(i_now)
+                    n.append(observed[prev, q])
+                    obs.append(observed[day, q])
+                    where.append(f"experiment '{exp.name}', day {day}, {column}")
+                else:
+                    ep.append(i_prev)
+                    en.append(i_now)
+                    eo.append(math.log(observed[day, 2] - observed[prev, 2] + offset))
+                    off.append(offset)
+        start += 3 * days
+    if not cp or not ep:
+        raise InputError("census data need counts and egg masses on at least two days",
+                         census.source)
+    return ObservationPairs(np.array(cp), np.array(cn), np.array(n, dtype="int64"),
+                  np.array(obs, dtype="int64"), tuple(where), np.array(ep), np.array(en),
+                  np.array(eo), np.array(off))
 
 
 @dataclass(frozen=True)
@@ -185,9 +230,6 @@ def fit_census(census: CensusData, names: Sequence[str] = DYNAMIC_PARAMETER_NAME
     predictor = CensusPredictor(census, names, base)
     sigma = ca.MX.sym("egg_sigma_log")
     expr, is_egg = predictor.conditional_residuals(sigma)
-    if is_egg.all() or not is_egg.any():
-        raise InputError("census data need both counts and egg masses on at least two days",
-                         census.source)
     res_fn = ca.Function("residuals", [predictor.values, sigma], [expr])
     jac_fn = ca.Function("residuals_jac", [predictor.values, sigma],
                          [ca.jacobian(expr, predictor.values)])
