@@ -274,7 +274,7 @@ def predictive_bands(cal: Calibration, draws, n_draws: int = 200, seed: int = 0,
     Returns, per experiment, (len(quantiles), n_days + 1, 3) of females_alive, males_alive and
     egg_mass_mg.
     """
-    from .simulate import FEMALE_STATES, MALE_STATES, BatchSimulator
+    from .simulate import BatchSimulator, live_flies
 
     rng = np.random.default_rng(seed)
     index = rng.choice(len(draws), size=min(n_draws, len(draws)), replace=False)
@@ -282,8 +282,7 @@ def predictive_bands(cal: Calibration, draws, n_draws: int = 200, seed: int = 0,
     for exp in cal.census:
         states = BatchSimulator(exp.n_days).run(draws.theta(cal.base, exp.cage, index),
                                                 exp.schedule)
-        outputs = np.stack([states[:, :, [STATE_INDEX[s] for s in FEMALE_STATES]].sum(-1),
-                            states[:, :, [STATE_INDEX[s] for s in MALE_STATES]].sum(-1),
-                            states[:, :, STATE_INDEX["egg_mass_mg"]]], axis=-1)
+        outputs = np.stack([*live_flies(states), states[:, :, STATE_INDEX["egg_mass_mg"]]],
+                           axis=-1)
         bands.append(np.quantile(outputs, quantiles, axis=0))
     return bands

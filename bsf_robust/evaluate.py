@@ -15,15 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .control import ObjectiveWeights, OCPSettings, ScheduleOptimizer, paper_objective
+from .control import EGG, ObjectiveWeights, OCPSettings, ScheduleOptimizer, paper_objective
 from .errors import InputError
-from .model import STATE_INDEX
 from .parameters import Cage, ParameterSet
 from .posterior import ParameterDraws
 from .schedule import Schedule
 from .simulate import BatchSimulator
-
-EGG = STATE_INDEX["egg_mass_mg"]
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,16 @@ from SALib import ProblemSpec
 
 from .errors import InputError
 from .io import read_toml
-from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C, THETA_INDEX
+from .model import (
+    DYNAMIC_PARAMETER_NAMES,
+    LIGHT_BOUNDS_H,
+    STATE_INDEX,
+    TEMPERATURE_BOUNDS_C,
+    THETA_INDEX,
+)
 from .parameters import FEEDS, Cage, ParameterSet
 from .posterior import ParameterDraws
-from .simulate import FEMALE_STATES, STATE_INDEX, BatchSimulator
+from .simulate import BatchSimulator, live_flies
 
 CLIMATE_FACTORS = ("temperature_c", "light_h", "feed")
 SCALAR_OUTPUTS = ("egg_mass_mg_final", "day_egg_mass_90pct", "sum_temperature_cd",
@@ -159,7 +165,7 @@ class ModelOutputs:
                              np.repeat(light[:, None], space.n_days, 1)], axis=1)
         states = self.sim.run(theta, controls)
         eggs = states[:, :, STATE_INDEX["egg_mass_mg"]]
-        females = states[:, -1, [STATE_INDEX[s] for s in FEMALE_STATES]].sum(axis=1)
+        females = live_flies(states[:, -1])[0]
         scalars = np.column_stack([eggs[:, -1], _day_reaching(eggs, 0.9),
                                    temp * space.n_days, light * space.n_days, females])
         return scalars, eggs

@@ -64,6 +64,13 @@ DEFAULT_INTEGRATOR = Integrator()
 
 FEMALE_STATES = ("N_f_young", "N_f_active", "N_mate", "N_fert", "N_f_old")
 MALE_STATES = ("N_m_young", "N_m_active", "N_mate", "N_m_old")
+_FEMALE_INDEX = [STATE_INDEX[s] for s in FEMALE_STATES]
+_MALE_INDEX = [STATE_INDEX[s] for s in MALE_STATES]
+
+
+def live_flies(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Live females and males from state arrays whose last axis is STATE_NAMES."""
+    return states[..., _FEMALE_INDEX].sum(axis=-1), states[..., _MALE_INDEX].sum(axis=-1)
 
 
 @lru_cache(maxsize=8)
@@ -125,11 +132,11 @@ class Trajectory:
 
     @property
     def females_alive(self) -> np.ndarray:
-        return self.states[:, [STATE_INDEX[s] for s in FEMALE_STATES]].sum(axis=1)
+        return live_flies(self.states)[0]
 
     @property
     def males_alive(self) -> np.ndarray:
-        return self.states[:, [STATE_INDEX[s] for s in MALE_STATES]].sum(axis=1)
+        return live_flies(self.states)[1]
 
     def day_egg_mass_reaches(self, egg_mass_mg: float) -> int | None:
         """First day whose cumulative egg mass is at least ``egg_mass_mg`` (None if never)."""
