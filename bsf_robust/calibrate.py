@@ -26,21 +26,19 @@ from pytensor.graph.op import Op
 
 from .compiled import PortableFunction
 from .data import CensusData
-from .errors import InputError, NumericalError
-from .fit import CensusPredictor, observation_pairs
+from .errors import NumericalError
+from .fit import CensusPredictor
 from .model import (
-    DYNAMIC_PARAMETER_NAMES,
+    GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
-    STATE_INDEX,
-    TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
+    logan_denominator,
 )
+from .observation import OBSERVED_COLUMNS, ObservationNoise, ObservationPairs, measure
 from .parameters import ParameterSet, paper_parameters
-
-#: Extra parameters with ``curves=True``: Logan-10 alpha and p of each curve, light a1, a2.
-CURVE_PARAMETER_NAMES: tuple[str, ...] = (
-    *(f"{f}_{c}" for c in LOGAN_CURVES for f in ("alpha", "p")), "a1", "a2")
-EGG_SIGMA_NAME = "egg_sigma_log"
+from .posterior import ParameterDraws
+from .priors import EGG_SIGMA_NAME, CalibrationSettings
+from .simulate import BatchSimulator
 
 
 class CasadiPredictOp(Op):
@@ -98,25 +96,6 @@ class _CasadiVJPOp(Op):
         self.__init__(state["vjp"])
 
 
-@dataclass(frozen=True)
-class CalibrationSettings:
-    """What to calibrate and how (defaults: SPEC section 4 / the Bayesian issue)."""
-
-    names: tuple[str, ...] = DYNAMIC_PARAMETER_NAMES
-    prior_sigma_log: float = 0.3
-    curves: bool = False  # add Logan alpha/p and light a1/a2 (with the positivity guard)
-    draws: int = 1000
-    tune: int = 1000
-    chains: int = 4
-    cores: int = 2
-    seed: int = 0
-    target_accept: float = 0.9
-    init: str = "jitter+adapt_full"  # dense mass matrix: the posterior is correlated
-
-    def parameter_names(self) -> tuple[str, ...]:
-        return self.names + (CURVE_PARAMETER_NAMES if self.curves else ())
-
-
 @dataclass
 class Calibration:
     """A PyMC model of a census file, ready to sample."""
@@ -130,11 +109,6 @@ class Calibration:
 
     def __post_init__(self):
         names = self.settings.parameter_names()
-        unknown = [n for n in self.settings.names if n not in DYNAMIC_PARAMETER_NAMES]
-        if unknown:
-            raise InputError(f"unknown dynamic parameter(s): {', '.join(unknown)}")
-        if self.settings.prior_sigma_log <= 0:
-            raise InputError("the prior sigma_log must be positive")
         self.predictor = CensusPredictor(self.census, names, self.base)
         values = self.predictor.values
         prediction = self.predictor.predict(values)
@@ -151,7 +125,7 @@ class Calibration:
 
     def _build(self, names: Sequence[str]) -> pm.Model:
         sigma = self.settings.prior_sigma_log
-        pairs = observation_pairs(self.census)
+        pairs = ObservationPairs.of(self.census)
         with pm.Model() as model:
             rvs = []
             for name in names:
@@ -165,27 +139,21 @@ class Calibration:
             levels = self.op(values)
             if self.settings.curves:
                 pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
-            prev, now = levels[pairs.count_prev], levels[pairs.count_now]
-            survival = pt.clip(now / prev, 1e-12, 1 - 1e-12)
-            pm.Binomial("survivors", n=pairs.count_n, p=survival, observed=pairs.count_obs)
-            model_inc = levels[pairs.egg_now] - levels[pairs.egg_prev]
-            pm.Normal("egg_log_increment", mu=pt.log(pt.maximum(model_inc, 0) + pairs.egg_offset),
-                      sigma=egg_sigma, observed=pairs.egg_obs)
+            pairs.likelihood(levels, egg_sigma)
         return model
 
     def sample(self, progressbar: bool = True) -> az.InferenceData:
-        """NUTS draws, then posterior predictive draws; same seed, same numbers."""
+        """NUTS draws plus the census groups with named dims (SPEC section 4); same seed,
+        same numbers."""
         s = self.settings
         self.check_start()
         with self.model:
             idata = pm.sample(draws=s.draws, tune=s.tune, chains=s.chains,
                               cores=min(s.cores, s.chains), random_seed=s.seed,
                               target_accept=s.target_accept, progressbar=progressbar,
-                              init=s.init,
-                              compute_convergence_checks=False)
-            pm.sample_posterior_predictive(idata, random_seed=s.seed + 1, extend_inferencedata=True,
-                                           progressbar=False)
-        return idata
+                              init=s.init, compute_convergence_checks=False)
+        return census_inference_data(idata, self.census, self.base,
+                                     self.settings.parameter_names(), s.seed + 1)
 
     def check_start(self) -> None:
         """Fail early, naming the experiment, if the likelihood is not finite at the prior
@@ -195,7 +163,7 @@ class Calibration:
         bad = [k for k, v in logps.items() if not np.isfinite(v)]
         if not bad:
             return
-        pairs = observation_pairs(self.census)
+        pairs = ObservationPairs.of(self.census)
         levels = np.asarray(self.predictor.predict([self.nominal(n) for n in
                                                     self.settings.parameter_names()])).ravel()
         culprit = pairs.first_impossible(levels)
@@ -204,15 +172,15 @@ class Calibration:
 
 
 def _logan_guard(rvs, names: Sequence[str], base: ParameterSet):
-    """0 where every Logan-10 denominator is positive on [15, 40] C, -inf elsewhere."""
-    temp = np.linspace(*TEMPERATURE_BOUNDS_C, 101)
+    """0 where every Logan-10 denominator is positive on the guard grid, -inf elsewhere:
+    the same test as :func:`bsf_robust.parameters.positive_logan_mask` on the same grid."""
     by_name = dict(zip(names, rvs, strict=True))
     penalties = []
     for c in LOGAN_CURVES:
         curve = base.curve(c)
-        p = by_name.get(f"p_{c}", curve.p)
-        den = (1 + curve.k_L * pt.exp(-p * (temp - curve.T_R))
-               + np.exp(-(curve.T_let - temp) / curve.dT))
+        args = [by_name.get(f"{f}_{c}", getattr(curve, f))
+                for f in ("k_L", "p", "T_let", "T_R", "dT")]
+        den = logan_denominator(GUARD_TEMPERATURES_C, *args, exp=pt.exp)
         penalties.append(pt.switch(pt.all(den > 0), 0.0, -np.inf))
     return pt.sum(penalties)
 
@@ -267,22 +235,72 @@ def calibrate(census: CensusData, settings: CalibrationSettings = CalibrationSet
     return idata, diag, summary, cal
 
 
-def predictive_bands(cal: Calibration, draws, n_draws: int = 200, seed: int = 0,
-                     quantiles=(0.05, 0.5, 0.95)) -> list[np.ndarray]:
-    """Model trajectories of a random subset of draws per experiment, as quantile bands.
+def census_predictive(census: CensusData, draws: ParameterDraws, base: ParameterSet,
+                      egg_sigma_log: np.ndarray | None, seed: int) -> np.ndarray:
+    """What each draw predicts a census sees: (n_draws, experiment, day, 3) of
+    :data:`OBSERVED_COLUMNS`, NaN after an experiment's last day.
 
-    Returns, per experiment, (len(quantiles), n_days + 1, 3) of females_alive, males_alive and
-    egg_mass_mg.
+    With ``egg_sigma_log`` (one per draw) the observation noise of
+    :class:`ObservationNoise` is drawn on top (the posterior predictive); without it the
+    values are the model's trajectories (the noise-free band).
     """
-    from .simulate import BatchSimulator, live_flies
-
     rng = np.random.default_rng(seed)
-    index = rng.choice(len(draws), size=min(n_draws, len(draws)), replace=False)
-    bands = []
-    for exp in cal.census:
-        states = BatchSimulator(exp.n_days).run(draws.theta(cal.base, exp.cage, index),
-                                                exp.schedule)
-        outputs = np.stack([*live_flies(states), states[:, :, STATE_INDEX["egg_mass_mg"]]],
-                           axis=-1)
-        bands.append(np.quantile(outputs, quantiles, axis=0))
-    return bands
+    days = max(exp.n_days for exp in census) + 1
+    out = np.full((len(draws), len(census), days, len(OBSERVED_COLUMNS)), np.nan)
+    noise = ObservationNoise(missing_fraction=0.0)
+    for e, exp in enumerate(census):
+        levels = measure(BatchSimulator(exp.n_days).run(draws.theta(base, exp.cage),
+                                                        exp.schedule))
+        if egg_sigma_log is not None:
+            levels = noise.sample(levels, rng, egg_sigma_log, blanks=False)
+        out[:, e, : exp.n_days + 1] = levels
+    return out
+
+
+def census_inference_data(idata: az.InferenceData, census: CensusData, base: ParameterSet,
+                          names: Sequence[str], seed: int) -> az.InferenceData:
+    """``idata`` with observed_data, constant_data and posterior_predictive on the census's
+    dims and coords (``experiment``, ``day``), so ArviZ selects and plots them by name.
+
+    observed_data keeps the likelihood's pair variables and adds the census columns;
+    posterior_predictive is the census a new run of each experiment would record under each
+    draw (model plus observation noise).
+    """
+    import xarray as xr
+
+    experiments = [exp.name for exp in census]
+    days = np.arange(max(exp.n_days for exp in census) + 1)
+    coords = {"experiment": experiments, "day": days}
+    observed = np.full((len(census), days.size, len(OBSERVED_COLUMNS)), np.nan)
+    climate = np.full((len(census), days.size, 2), np.nan)
+    for e, exp in enumerate(census):
+        observed[e, : exp.n_days + 1] = exp.observations().T
+        climate[e, : exp.n_days] = exp.schedule.controls().T
+    draws = ParameterDraws.from_idata(idata, "posterior", tuple(names))
+    sigma = idata.posterior[EGG_SIGMA_NAME].values.reshape(-1)
+    predicted = census_predictive(census, draws, base, sigma, seed)
+    chains, n_draws = idata.posterior.sizes["chain"], idata.posterior.sizes["draw"]
+    dims = ("experiment", "day")
+    pp = xr.Dataset({c: (("chain", "draw", *dims), predicted[..., q].reshape(
+        chains, n_draws, len(census), days.size)) for q, c in enumerate(OBSERVED_COLUMNS)},
+        coords={"chain": idata.posterior.chain, "draw": idata.posterior.draw, **coords})
+    obs = idata.observed_data.assign({c: (dims, observed[..., q]) for q, c in
+                                      enumerate(OBSERVED_COLUMNS)}).assign_coords(coords)
+    const = xr.Dataset({
+        "temperature_c": (dims, climate[..., 0]), "light_h": (dims, climate[..., 1]),
+        "feed": (("experiment",), [exp.cage.feed for exp in census]),
+        "n_female_0": (("experiment",), [exp.cage.n_female_0 for exp in census]),
+        "n_male_0": (("experiment",), [exp.cage.n_male_0 for exp in census])}, coords=coords)
+    return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
+                            observed_data=obs, constant_data=const, posterior_predictive=pp)
+
+
+def band_coverage(observed: np.ndarray, predicted: np.ndarray,
+                  level: float = 0.9) -> float:
+    """Share of observed cells inside the central ``level`` band of the predictive draws
+    (observed: (experiment, day, 3), predicted: (draws, experiment, day, 3))."""
+    lo, hi = np.nanquantile(predicted, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    seen = np.isfinite(observed) & np.isfinite(lo)
+    seen[:, 0, :] = False  # day 0 is the set-up, not an observation
+    inside = (observed >= lo) & (observed <= hi)
+    return float(inside[seen].mean())

@@ -1,6 +1,9 @@
-"""The ``bsf-robust`` command line (SPEC section 5).
+"""The ``bsf-robust`` command line (SPEC section 5): a thin shell over the stages.
 
-Exit codes: 0 success, 2 bad input (one line on stderr, no traceback), 1 numerical failure.
+Each command's options are generated from its settings dataclass (:mod:`bsf_robust.stages`,
+:mod:`bsf_robust.settings`); the input files (``--data``, ``--params``, ``--posterior``, ...)
+are defined once in :data:`INPUTS`. Exit codes: 0 success, 2 bad input (one line on stderr,
+no traceback), 1 numerical failure.
 """
 
 from __future__ import annotations
@@ -9,21 +12,41 @@ import argparse
 import csv
 import io
 import sys
-from collections.abc import Sequence
-from dataclasses import replace
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from .control import MODES
+from .artefacts import input_hash
 from .errors import InputError, NumericalError
-from .io import atomic_outputs, atomic_write_text
-from .model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
-from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
+from .io import atomic_write_text, read_text
+from .parameters import ParameterSet, paper_parameters
+from .pipeline import PipelineSettings, run_pipeline
+from .priors import CalibrationSettings
+from .report import ReportSettings, RunArtefacts, render
 from .schedule import Schedule
-from .simulate import DEFAULT_INTEGRATOR, TABLEAUS, Integrator, Simulator, Trajectory
+from .settings import add_options, from_args
+from .simulate import Simulator, Trajectory
+from .stages import (
+    EvaluateSettings,
+    FitSettings,
+    OptimizeSettings,
+    SensitivitySettings,
+    SimulateSettings,
+    SynthSettings,
+)
 
 PROG = "bsf-robust"
+
+#: The input and output options, defined once: (flag, metavar, help).
+INPUTS: dict[str, tuple[str, str, str]] = {
+    "data": ("--data", "CSV", "census CSV (SPEC section 3)"),
+    "params": ("--params", "TOML", "parameter set (default: the paper's Tables I-III)"),
+    "posterior": ("--posterior", "PATH", "posterior.nc or its folder (without it, draws from "
+                  "the prior: lognormal, sigma_log 0.3)"),
+    "schedule": ("--schedule", "CSV", "schedule CSV: day,temperature_c,light_h"),
+    "out": ("--out", "DIR", "output folder (written atomically)"),
+}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,593 +56,70 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def _build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog=PROG,
-        description="Plan black soldier fly egg production under uncertainty, with the adult "
-                    "life-cycle model of Kobelski et al. (daily temperature and light schedules).",
-    )
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
-                                metavar="COMMAND")
-    sim = sub.add_parser(
-        "simulate",
-        help="simulate one cage under a daily schedule",
-        description="Simulate one breeding cage (N0 female and N0 male pupae) under a daily "
-                    "temperature/light schedule and report live flies, life stages and "
-                    "cumulative egg mass per day. Without --schedule the climate is constant "
-                    "(default: the paper's benchmark, 25 C and 16 h light for 14 days).",
-        epilog="Examples:\n"
-               "  bsf-robust simulate --temperature 25 --light 16 --days 14\n"
-               "  bsf-robust simulate --schedule plan.csv --feed milk --out run.csv "
-               "--plot run.png\n\n"
-               "A schedule CSV has the header day,temperature_c,light_h with days 0..N-1;\n"
-               "temperature 15-40 C and light 2-24 h apply from that day to the next.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    climate = sim.add_argument_group("climate (either a schedule file or a constant climate)")
-    climate.add_argument("--schedule", metavar="CSV", help="daily schedule CSV "
-                         "(day,temperature_c,light_h)")
-    climate.add_argument("--temperature", type=float, metavar="C",
-                         help="constant temperature in C, 15-40 (default 25)")
-    climate.add_argument("--light", type=float, metavar="H",
-                         help="constant light hours per day, 2-24 (default 16)")
-    climate.add_argument("--days", type=int, metavar="N", help="number of days (default 14)")
-    sim.add_argument("--feed", choices=FEEDS, default="water",
-                     help="liquid offered in the cage (default water, as in the benchmark)")
-    sim.add_argument("--n0", type=float, default=500.0, metavar="N",
-                     help="pupae per sex at set-up (default 500)")
-    sim.add_argument("--params", metavar="TOML",
-                     help="parameter set (default: the paper's Tables I-III)")
-    sim.add_argument("--method", choices=TABLEAUS, default=DEFAULT_INTEGRATOR.method,
-                     help="fixed-step Runge-Kutta method (default dp5: Dormand-Prince 5th order)")
-    sim.add_argument("--steps-per-day", type=int, default=DEFAULT_INTEGRATOR.steps_per_day,
-                     metavar="M", help=f"integrator steps per day (default "
-                     f"{DEFAULT_INTEGRATOR.steps_per_day}: error < 1e-5 of each state's range)")
-    sim.add_argument("--out", metavar="CSV", help="write the daily states to this CSV "
-                     "(otherwise a readable table is printed)")
-    sim.add_argument("--plot", metavar="PNG", help="also plot the trajectories to this file")
-    sim.set_defaults(handler=_cmd_simulate)
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: its settings class, the inputs it reads and what it does."""
 
-    synth = sub.add_parser(
-        "synth",
-        help="generate synthetic census experiments from the model",
-        description="Simulate cage experiments with the model and draw census observations: "
-                    "flies alive on day d are Binomial survivors of those counted on day d-1 "
-                    "(with the model's survival ratio), daily egg-mass increments carry "
-                    "lognormal noise, and a few cells are left blank. The default design is "
-                    "the shipped set: 8 experiments, 20-32 C, 4-16 h light, all four feeds, "
-                    "one climate change mid-run.",
-        epilog="Example:\n  bsf-robust synth --out data/synthetic/census.csv --seed 20261212",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    synth.add_argument("--out", required=True, metavar="CSV", help="census CSV to write")
-    synth.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    synth.add_argument("--params", metavar="TOML", help="parameter set to simulate "
-                       "(default: the paper's)")
-    synth.add_argument("--egg-sigma", type=float, default=0.1, metavar="S",
-                       help="log-scale noise of daily egg increments (default 0.1)")
-    synth.add_argument("--missing", type=float, default=0.03, metavar="F",
-                       help="fraction of observation cells left blank (default 0.03)")
-    synth.add_argument("--response", choices=(*LOGAN_CURVES, "light"),
-                       help="instead of census data, write response-curve data of this "
-                            "curve (temperature_c,response or light_h,response)")
-    synth.set_defaults(handler=_cmd_synth)
-
-    fit = sub.add_parser(
-        "fit",
-        help="least-squares parameter identification",
-        description="Least-squares identification (the paper's lsqcurvefit step) with exact "
-                    "CasADi Jacobians. A census CSV fits dynamic parameters (default the 12 "
-                    "of Table III) in log-scaled, bounded variables with multistart; a "
-                    "response-curve CSV (temperature_c,response or light_h,response) fits a "
-                    "Logan-10 or the light curve. Writes estimates, a JSON report, the fitted "
-                    "parameter TOML and plots to --out.",
-        epilog="Examples:\n"
-               "  bsf-robust fit --data data/synthetic/census.csv --out runs/fit\n"
-               "  bsf-robust fit --data data/synthetic/census.csv --out runs/fit "
-               "--parameters k1,k3,k_ovi\n"
-               "  bsf-robust fit --data data/synthetic/logan_stage_response.csv --curve stage "
-               "--out runs/curve",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    fit.add_argument("--data", required=True, metavar="CSV",
-                     help="census CSV, or response-curve CSV")
-    fit.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    fit.add_argument("--params", metavar="TOML", help="initial/fixed parameter set "
-                     "(default: the paper's)")
-    fit.add_argument("--parameters", metavar="NAMES", default=",".join(DYNAMIC_PARAMETER_NAMES),
-                     help="comma-separated dynamic parameters to fit (default: all 12)")
-    fit.add_argument("--starts", type=int, default=4, metavar="N",
-                     help="multistart: number of starting points (default 4)")
-    fit.add_argument("--seed", type=int, default=0, help="seed of the multistart points")
-    fit.add_argument("--curve", choices=LOGAN_CURVES, help="which Logan-10 curve "
-                     "temperature response data describe (needed for temperature_c data)")
-    fit.set_defaults(handler=_cmd_fit)
-
-    cal = sub.add_parser(
-        "calibrate",
-        help="Bayesian calibration (PyMC NUTS) on census data",
-        description="Bayesian calibration of the 12 dynamic parameters (Table III) on a census "
-                    "file with PyMC's NUTS. Priors are lognormal around the paper's values "
-                    "(sigma_log 0.3); the likelihood runs the model for every experiment: "
-                    "flies alive on day d are Binomial survivors of the previous count with "
-                    "the model's survival ratio, daily egg-mass increments have lognormal noise "
-                    "of estimated scale. Gradients are CasADi's exact adjoint, compiled to C. "
-                    "Writes posterior.nc (ArviZ InferenceData), summary.csv, diagnostics.json "
-                    "and figures; warns where R-hat > 1.01, bulk ESS < 400 or NUTS diverged.",
-        epilog="Example:\n  bsf-robust calibrate --data data/synthetic/census.csv "
-               "--out runs/posterior\n  (4 chains x 1000 draws on 2 cores: a few minutes)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    cal.add_argument("--data", required=True, metavar="CSV", help="census CSV")
-    cal.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    cal.add_argument("--draws", type=int, default=1000, help="draws per chain (default 1000)")
-    cal.add_argument("--tune", type=int, default=1000, help="tuning steps per chain "
-                     "(default 1000)")
-    cal.add_argument("--chains", type=int, default=4, help="chains (default 4)")
-    cal.add_argument("--cores", type=int, default=2, help="parallel chains (default 2)")
-    cal.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    cal.add_argument("--params", metavar="TOML", help="prior centres and fixed parameters "
-                     "(default: the paper's)")
-    cal.add_argument("--prior-sigma", type=float, default=0.3, metavar="S",
-                     help="lognormal prior sigma_log of each parameter (default 0.3)")
-    cal.add_argument("--curves", action="store_true", help="also calibrate Logan alpha/p of "
-                     "the three curves and light a1/a2 (with the positivity guard)")
-    cal.add_argument("--target-accept", type=float, default=0.9, metavar="A",
-                     help="NUTS target acceptance (default 0.9)")
-    cal.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    cal.set_defaults(handler=_cmd_calibrate)
-
-    opt = sub.add_parser(
-        "optimize",
-        help="optimise a daily temperature/light schedule (nominal or robust)",
-        description="Optimise ONE 14-day schedule with CasADi + IPOPT. 'nominal' is the "
-                    "paper's OCP for one parameter set; 'mean', 'cvar' and 'worst' optimise "
-                    "over S posterior draws (scenarios), minimising the expected egg-related "
-                    "loss, its CVaR at level alpha (the mean of the worst alpha share) or the "
-                    "worst case. Writes schedule.csv and summary.json (with the draws used, "
-                    "so 'evaluate' can hold them out) and schedule.png.",
-        epilog="Examples:\n"
-               "  bsf-robust optimize --mode nominal --out runs/nominal\n"
-               "  bsf-robust optimize --mode cvar --alpha 0.1 --posterior runs/posterior "
-               "--scenarios 100 --out runs/cvar",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    opt.add_argument("--mode", choices=MODES, default="nominal")
-    opt.add_argument("--posterior", metavar="PATH", help="posterior.nc or its folder "
-                     "(without it, robust modes draw scenarios from the prior)")
-    opt.add_argument("--scenarios", type=int, default=100, metavar="S",
-                     help="posterior draws optimised over (default 100)")
-    opt.add_argument("--alpha", type=float, default=0.1, help="CVaR tail share (default 0.1)")
-    opt.add_argument("--objective", choices=("paper", "profit"), default="paper",
-                     help="paper: the weighted egg/effort objective; profit: egg value minus "
-                          "energy cost (defaults of control.Economics, listed in the README)")
-    opt.add_argument("--days", type=int, default=14, help="horizon in days (default 14)")
-    opt.add_argument("--feed", choices=FEEDS, default="water")
-    opt.add_argument("--n0", type=float, default=500.0, help="pupae per sex (default 500)")
-    opt.add_argument("--params", metavar="TOML", help="parameter set (default: the paper's)")
-    opt.add_argument("--seed", type=int, default=0, help="seed for choosing the scenarios")
-    opt.add_argument("--transcription", choices=("single", "multiple"), default="single",
-                     help="single shooting (default, faster) or multiple shooting")
-    opt.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    opt.set_defaults(handler=_cmd_optimize)
-
-    ev = sub.add_parser(
-        "evaluate",
-        help="compare schedules out of sample on held-out posterior draws",
-        description="Simulate the benchmark and each --schedule on posterior draws NOT used "
-                    "by any of the optimisations (read from the summary.json beside each "
-                    "schedule.csv), and report the egg-mass distribution of each: mean, sd, "
-                    "p05, p50, p95, cvar05 (mean of the worst 5 %), P(beats benchmark). Also "
-                    "the value of the stochastic solution (robust vs nominal) and the "
-                    "expected value of perfect information, with 95 % confidence intervals.",
-        epilog="Example:\n  bsf-robust evaluate --schedule runs/nominal/schedule.csv "
-               "--schedule runs/mean/schedule.csv --posterior runs/posterior --out runs/eval",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    ev.add_argument("--schedule", action="append", required=True, metavar="CSV",
-                    help="schedule CSV (repeatable)")
-    ev.add_argument("--posterior", metavar="PATH", help="posterior.nc or its folder "
-                    "(without it: draws from the prior)")
-    ev.add_argument("--draws", type=int, metavar="N", help="use N held-out draws (default all)")
-    ev.add_argument("--evpi-draws", type=int, default=20, metavar="K",
-                    help="draws for the EVPI estimate, one OCP each (default 20; 0 skips)")
-    ev.add_argument("--feed", choices=FEEDS, default="water")
-    ev.add_argument("--n0", type=float, default=500.0)
-    ev.add_argument("--params", metavar="TOML")
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--out", required=True, metavar="DIR")
-    ev.set_defaults(handler=_cmd_evaluate)
-
-    sens = sub.add_parser(
-        "sensitivity",
-        help="global sensitivity analysis (SALib Sobol or Morris)",
-        description="Global sensitivity of final egg mass (egg_mass_mg_final), the day egg "
-                    "mass reaches 90 % of its final value, Sum T, Sum tau and final live "
-                    "females, plus time-resolved indices of egg mass, to a factor space: "
-                    "'parameters' (default: the 12 dynamic parameters uniform on +-30 %), "
-                    "'posterior' (between posterior 5 and 95 % quantiles; needs "
-                    "--posterior), 'climate' (constant T, light, feed) or a TOML file. All "
-                    "samples run in one batched simulation. Sobol also reruns at 2N and "
-                    "reports how much the total-order indices moved.",
-        epilog="Examples:\n  bsf-robust sensitivity --method sobol --n 1024 --out runs/sobol\n"
-               "  bsf-robust sensitivity --space climate --method morris --n 100 "
-               "--out runs/morris",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sens.add_argument("--method", choices=("sobol", "morris"), default="sobol")
-    sens.add_argument("--n", type=int, default=1024, help="base sample size (Sobol: a power "
-                      "of 2; Morris: trajectories); default 1024")
-    sens.add_argument("--space", default="parameters", metavar="SPACE",
-                      help="parameters | posterior | climate | a factor-space TOML file")
-    sens.add_argument("--posterior", metavar="PATH", help="posterior.nc (for --space posterior)")
-    sens.add_argument("--params", metavar="TOML", help="parameter set (default: the paper's)")
-    sens.add_argument("--seed", type=int, default=0)
-    sens.add_argument("--no-convergence", action="store_true",
-                      help="skip the Sobol rerun at 2N")
-    sens.add_argument("--out", required=True, metavar="DIR")
-    sens.set_defaults(handler=_cmd_sensitivity)
-
-    rep = sub.add_parser(
-        "report",
-        help="write the HTML + Markdown report of a pipeline run",
-        description="Build reports/report.html (self-contained, figures embedded) and "
-                    "reports/report.md (figures in reports/figures/) from the artefacts of a "
-                    "run folder made by 'bsf-robust all'.")
-    rep.add_argument("--run", default="runs/all", metavar="DIR",
-                     help="run folder (default runs/all)")
-    rep.add_argument("--out", default="reports", metavar="DIR", help="report folder "
-                     "(default reports)")
-    rep.set_defaults(handler=_cmd_report)
-
-    every = sub.add_parser(
-        "all",
-        help="the whole pipeline, then the report",
-        description="Data check (quick least-squares fit) -> Bayesian calibration -> "
-                    "sensitivity -> nominal, mean and CVaR optimisation -> out-of-sample "
-                    "evaluation -> report. Steps whose inputs and settings are unchanged and "
-                    "whose artefacts match their recorded hashes are reused; a corrupt or "
-                    "stale artefact is rebuilt. --quick uses small settings (minutes).")
-    every.add_argument("--quick", action="store_true", help="small sample sizes")
-    every.add_argument("--out", default="runs/all", metavar="DIR",
-                       help="run folder (default runs/all)")
-    every.add_argument("--reports", default="reports", metavar="DIR",
-                       help="report folder (default reports)")
-    every.add_argument("--data", default="data/synthetic/census.csv", metavar="CSV",
-                       help="census data (default the shipped synthetic set)")
-    every.add_argument("--seed", type=int, default=0)
-    every.set_defaults(handler=_cmd_all)
-    return parser
+    name: str
+    help: str
+    description: str
+    settings: type | None
+    inputs: dict[str, bool]  # input name -> required
+    handler: Callable[[object, argparse.Namespace, Callable[[str], None]], None]
+    epilog: str = ""
 
 
-def _cmd_report(args: argparse.Namespace) -> None:
-    from .report import write_report
-
-    html_path, md_path = write_report(args.run, args.out)
-    print(f"wrote {html_path} and {md_path}")
+def _params(args) -> ParameterSet:
+    return ParameterSet.load(args.params) if getattr(args, "params", None) else \
+        paper_parameters()
 
 
-def _cmd_all(args: argparse.Namespace) -> None:
-    import time
-
-    from .pipeline import run_pipeline
-
-    clock = time.perf_counter()
-    outcome = run_pipeline(Path(args.out), Path(args.data), Path(args.reports), args.quick,
-                           args.seed)
-    ran = [k for k, v in outcome.items() if v == "ran"]
-    print(f"pipeline done in {time.perf_counter() - clock:.0f} s (ran: {', '.join(ran) or 'none'}"
-          f"; reused: {', '.join(k for k in outcome if k not in ran) or 'none'}); report: "
-          f"{args.reports}/report.html")
-
-
-def _cmd_sensitivity(args: argparse.Namespace) -> None:
-    import json
-
-    from .report import plot_sensitivity_bars, plot_time_resolved
-    from .sensitivity import FactorSpace, run_sensitivity
-
-    if args.n < 2:
-        raise InputError(f"--n must be >= 2, got {args.n}")
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    if args.space == "parameters":
-        space = FactorSpace.parameters(params)
-    elif args.space == "climate":
-        space = FactorSpace.climate()
-    elif args.space == "posterior":
-        if not args.posterior:
-            raise InputError("--space posterior needs --posterior PATH")
-        from .posterior import ParameterDraws
-
-        space = FactorSpace.posterior(ParameterDraws.load(args.posterior))
-    else:
-        space = FactorSpace.load(args.space)
-    result = run_sensitivity(space, params, args.method, args.n, args.seed,
-                             check_convergence=not args.no_convergence)
-    with atomic_outputs(args.out) as out:
-        (out / f"{args.method}.csv").write_text(result.to_csv_text())
-        (out / "sensitivity.json").write_text(json.dumps({
-            "method": args.method, "n": args.n, "space": space.label,
-            "factors": dict(zip(space.names, space.bounds, strict=True)),
-            "simulations": result.n_simulations, "seconds": result.seconds,
-            "convergence_max_abs_ST_change_N_to_2N": result.convergence,
-            "time_resolved": {k: v.tolist() for k, v in result.time_resolved.items()}},
-            indent=2))
-        plot_sensitivity_bars(result, out / f"{args.method}_indices.png")
-        plot_time_resolved(result, out / "time_resolved.png")
-    key = "ST" if args.method == "sobol" else "mu_star"
-    res = result.indices["egg_mass_mg_final"]
-    order = np.argsort(-res[key])
-    print(f"egg_mass_mg_final, {args.method}, {space.label}:")
-    for j in order[:6]:
-        print(f"  {space.names[j]:>14}: {key} {res[key][j]:.3f} +- {res[key + '_conf'][j]:.3f}")
-    if result.convergence:
-        worst = max(result.convergence.values())
-        print(f"convergence: total-order indices moved by at most {worst:.3f} from N to 2N")
-    print(f"{result.n_simulations} simulations in {result.seconds:.1f} s; wrote {args.out}/")
+def _provenance(args, *names: str) -> dict[str, str]:
+    out = {}
+    for name in names:
+        value = getattr(args, name, None)
+        if isinstance(value, list):
+            for k, item in enumerate(value):
+                out[f"{name}[{k}]"] = input_hash(Path(item))
+                summary = Path(item).with_name("summary.json")
+                if summary.exists():
+                    out[f"{name}[{k}].summary"] = input_hash(summary)
+        else:
+            out[name] = input_hash(value)
+    return out
 
 
-def _draws(args: argparse.Namespace, params: ParameterSet, n_prior: int):
+def _draws(args, params: ParameterSet, say):
     from .posterior import ParameterDraws
 
     if args.posterior:
         return ParameterDraws.load(args.posterior)
-    print("note: no --posterior given; using draws from the prior (lognormal, sigma_log 0.3)",
-          file=sys.stderr)
-    return ParameterDraws.from_prior(params, n_prior, seed=1)
+    say("no --posterior given; using draws from the prior (lognormal, sigma_log 0.3)")
+    return ParameterDraws.from_prior(params, 4000, seed=1)
 
 
-def _cmd_optimize(args: argparse.Namespace) -> None:
-    import json
-
-    from .control import Economics, OCPSettings, optimize
-    from .report import plot_trajectories
-
-    if args.n0 <= 0 or args.scenarios < 1 or args.days < 1:
-        raise InputError("--n0, --scenarios and --days must be positive")
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
-    settings = OCPSettings(n_days=args.days, mode=args.mode, alpha=args.alpha,
-                           objective=args.objective, transcription=args.transcription)
-    if args.mode == "nominal":
-        theta, used, source = params.theta(cage)[None, :], None, "parameter set"
-    else:
-        draws = _draws(args, params, 4000)
-        valid = np.flatnonzero(draws.valid(params))
-        if args.scenarios > valid.size:
-            raise InputError(f"--scenarios {args.scenarios} exceeds the {valid.size} usable "
-                             "draws")
-        used = np.sort(np.random.default_rng(args.seed).choice(valid, args.scenarios,
-                                                               replace=False))
-        theta, source = draws.theta(params, cage, used), draws.source
-        used = used.tolist()
-    result = optimize(theta, settings,
-                      progress=lambda msg: print(f"optimize: {msg}", file=sys.stderr))
-    summary = result.summary(used, source) | {
-        "economics_report": Economics().report(result.schedule, float(np.mean(
-            result.egg_mass_mg))), "feed": args.feed, "n0": args.n0}
-    with atomic_outputs(args.out) as out:
-        result.schedule.save(out / "schedule.csv")
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        sim = Simulator()
-        plot_trajectories({"benchmark": sim.simulate(Schedule.benchmark(args.days), params, cage),
-                           args.mode: sim.simulate(result.schedule, params, cage)},
-                          out / "schedule.png",
-                          title=f"{args.mode} schedule vs benchmark (simulated with the "
-                                "parameter set)")
-    print(f"{args.mode}: {result.status}, objective {result.objective:.6g}, "
-          f"Sum T {result.schedule.sum_temperature_cd:.1f} C*d, Sum tau "
-          f"{result.schedule.sum_light_h:.1f} h, egg mass {np.mean(result.egg_mass_mg):.1f} mg "
-          f"(mean over {result.egg_mass_mg.size} scenario(s)), {result.solve_seconds:.1f} s; "
-          f"wrote {args.out}/")
+# -- handlers -------------------------------------------------------------------------------
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> None:
-    from .evaluate import NamedSchedule, evaluate
-    from .report import plot_egg_distributions, plot_fan, plot_schedules
-
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
-    schedules = [NamedSchedule.load(p) for p in args.schedule]
-    draws = _draws(args, params, 4000)
-    if args.draws is not None and args.draws < 2:
-        raise InputError("--draws must be >= 2")
-    result = evaluate(schedules, draws, params, cage, args.draws, args.seed, args.evpi_draws,
-                      progress=lambda msg: print(f"evaluate: {msg}", file=sys.stderr))
-    with atomic_outputs(args.out) as out:
-        (out / "evaluation.json").write_text(result.to_json())
-        (out / "value_of_information.json").write_text(
-            result.value_of_information_json(draws.source))
-        plot_egg_distributions(result, out / "egg_mass_distributions.png")
-        plot_fan(result, out / "egg_mass_fan.png")
-        plot_schedules(result.schedules, out / "schedules.png")
-    print(f"{'schedule':>12} {'mean':>7} {'sd':>6} {'p05':>7} {'p50':>7} {'p95':>7} "
-          f"{'cvar05':>7} {'P(>bench)':>9} {'Sum T':>6} {'Sum tau':>7}")
-    for name, s in result.stats.items():
-        print(f"{name:>12} {s.mean:>7.1f} {s.sd:>6.1f} {s.p05:>7.1f} {s.p50:>7.1f} "
-              f"{s.p95:>7.1f} {s.cvar05:>7.1f} {s.prob_beats_benchmark:>9.2f} "
-              f"{s.sum_temperature_cd:>6.0f} {s.sum_light_h:>7.0f}")
-    for label, group in (("VSS", result.vss), ("EVPI", result.evpi)):
-        for key, d in group.items():
-            print(f"{label} {key}: {d.mean:.4g} (95% CI {d.ci_low:.4g} .. {d.ci_high:.4g}, "
-                  f"n={d.n})")
-    print(f"{result.held_out.size} held-out draws; wrote {args.out}/")
-
-
-def _cmd_calibrate(args: argparse.Namespace) -> None:
-    import json
-
-    from .data import CensusData
-
-    for flag, value in (("--draws", args.draws), ("--chains", args.chains),
-                        ("--cores", args.cores)):
-        if value < 1:
-            raise InputError(f"{flag} must be >= 1, got {value}")
-    if args.tune < 0 or not 0 < args.target_accept < 1 or args.prior_sigma <= 0:
-        raise InputError("--tune must be >= 0, --target-accept in (0, 1), --prior-sigma > 0")
-    census = CensusData.load(args.data)
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    print(f"calibrate: {len(census)} experiments from {args.data}; building the model "
-          "(compiles C once per machine)...", file=sys.stderr)
-    from .calibrate import CalibrationSettings, calibrate, predictive_bands
-    from .posterior import ParameterDraws
-    from .report import (
-        most_correlated,
-        plot_pair,
-        plot_predictive_bands,
-        plot_prior_posterior,
-        plot_rank,
-    )
-
-    settings = CalibrationSettings(prior_sigma_log=args.prior_sigma, curves=args.curves,
-                                   draws=args.draws, tune=args.tune, chains=args.chains,
-                                   cores=args.cores, seed=args.seed,
-                                   target_accept=args.target_accept)
-    idata, diag, summary, cal = calibrate(census, settings, params,
-                                          progressbar=not args.no_progress)
-    names = settings.parameter_names()
-    draws = ParameterDraws.from_idata(idata, args.data, names)
-    with atomic_outputs(args.out) as out:
-        idata.to_netcdf(str(out / "posterior.nc"), engine="h5netcdf")
-        summary.to_csv(out / "summary.csv")
-        (out / "diagnostics.json").write_text(json.dumps(
-            diag.to_dict() | {"settings": settings.__dict__ | {"names": list(names)},
-                              "data": args.data}, indent=2, default=str))
-        plot_rank(idata, names, out / "trace_rank.png")
-        plot_pair(idata, most_correlated(draws.values, names), out / "pair.png")
-        plot_predictive_bands(census, predictive_bands(cal, draws, seed=args.seed),
-                              out / "posterior_predictive.png")
-        plot_prior_posterior(draws.values, names, [cal.nominal(n) for n in names],
-                             settings.prior_sigma_log, out / "prior_posterior.png")
-    print(summary[["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]].to_string(
-        float_format=lambda v: f"{v:.4g}"))
-    print(f"\n{len(draws)} draws in {diag.sampling_seconds:.0f} s; worst R-hat "
-          f"{diag.max_r_hat:.3f}, lowest bulk ESS {diag.min_ess_bulk:.0f}, "
-          f"{diag.divergences} divergences; wrote {args.out}/posterior.nc")
-
-
-def _cmd_synth(args: argparse.Namespace) -> None:
-    from .data import ObservationModel, synthesize, synthesize_response
-
-    if args.egg_sigma < 0 or not 0 <= args.missing < 1:
-        raise InputError("--egg-sigma must be >= 0 and --missing in [0, 1)")
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    if args.response:
-        atomic_write_text(args.out, synthesize_response(args.response, params, args.seed))
-        print(f"wrote {args.out}: {args.response} response curve, seed {args.seed}")
-        return
-    label = f"{args.params}" if args.params else "paper (data/parameters/paper.toml)"
-    census = synthesize(params=params, seed=args.seed, params_label=label,
-                        observation=ObservationModel(args.egg_sigma, args.missing))
-    census.save(args.out)
-    print(f"wrote {args.out}: {len(census)} experiments, seed {args.seed}")
-
-
-def _cmd_fit(args: argparse.Namespace) -> None:
-    import json
-
-    from .data import CENSUS_COLUMNS, CensusData
-    from .fit import ResponseData, fit_census, fit_light_curve, fit_logan_curve
-    from .report import plot_census_fit, plot_curve_fit, plot_fit_residuals
-
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    header = _first_header(args.data)
-    if header != ",".join(CENSUS_COLUMNS):
-        curve_data = ResponseData.load(args.data)
-        if curve_data.variable == "temperature_c":
-            if args.curve is None:
-                raise InputError("temperature response data need --curve energy|stage|egg",
-                                 args.data)
-            result = fit_logan_curve(curve_data, params.curve(args.curve))
-            fitted = replace(params, **{f"logan_{args.curve}": result.curve})
-        else:
-            result = fit_light_curve(curve_data, params.light)
-            fitted = replace(params, light=result.curve)
-        with atomic_outputs(args.out) as out:
-            (out / "curve_fit.json").write_text(json.dumps(result.to_dict(), indent=2))
-            (out / "parameters.toml").write_text(fitted.validate().to_toml())
-            plot_curve_fit(result, out / "curve_fit.png")
-        for name in result.free:
-            print(f"{name:>8}: {getattr(result.curve, name):.6g} "
-                  f"+- {result.standard_errors[name]:.2g}")
-        print(f"RMSE {result.rmse:.4g}; wrote {args.out}/curve_fit.json, parameters.toml, "
-              "curve_fit.png")
-        return
-
-    census = CensusData.load(args.data)
-    names = [n.strip() for n in args.parameters.split(",") if n.strip()]
-    if args.starts < 1:
-        raise InputError(f"--starts must be >= 1, got {args.starts}")
-    fit = fit_census(census, names, params, starts=args.starts, seed=args.seed,
-                     progress=lambda msg: print(f"fit: {msg}", file=sys.stderr))
-    report = fit.to_dict() | {"data": args.data, "seed": args.seed, "starts": args.starts}
-    with atomic_outputs(args.out) as out:
-        (out / "fit_report.json").write_text(json.dumps(report, indent=2))
-        rows = ["parameter,initial,estimate,standard_error,relative_se"]
-        rows += [f"{n},{i:.6g},{e:.6g},{s:.6g},{s / e:.4g}" for n, i, e, s in
-                 zip(fit.names, fit.initial, fit.estimates, fit.standard_errors, strict=True)]
-        (out / "estimates.csv").write_text("\n".join(rows) + "\n")
-        (out / "parameters.toml").write_text(fit.parameters(params).to_toml())
-        plot_census_fit(census, fit.predictions, out / "fit_trajectories.png",
-                        title=f"least-squares fit to {Path(args.data).name}")
-        plot_fit_residuals(census, fit.predictions, out / "fit_residuals.png")
-    print(f"{'parameter':>10} {'initial':>11} {'estimate':>11} {'std.err':>10} {'rel.se':>8}")
-    for n, i, e, s in zip(fit.names, fit.initial, fit.estimates, fit.standard_errors,
-                          strict=True):
-        print(f"{n:>10} {i:>11.5g} {e:>11.5g} {s:>10.3g} {s / e:>8.1%}")
-    print(f"\n{'experiment':>30} {'RMSE females':>13} {'RMSE males':>11} {'RMSE eggs (mg)':>15}")
-    for exp in fit.experiments:
-        print(f"{exp.name:>30} {exp.rmse_females:>13.2f} {exp.rmse_males:>11.2f} "
-              f"{exp.rmse_egg_mass_mg:>15.2f}")
-    print(f"\negg noise (log sd) {fit.egg_sigma_log:.3f}, count dispersion "
-          f"{fit.count_dispersion:.2f}, {fit.runtime_s:.1f} s; wrote {args.out}/")
-
-
-def _first_header(path: str) -> str:
-    """The first line of a CSV that is not a '#' note (used to tell file kinds apart)."""
-    try:
-        with open(path) as fh:
-            for line in fh:
-                if not line.lstrip().startswith("#"):
-                    return ",".join(c.strip() for c in line.strip().split(","))
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"cannot read: {err.__class__.__name__}", path) from None
-    return ""
-
-
-def _cmd_simulate(args: argparse.Namespace) -> None:
-    if args.schedule and any(v is not None for v in (args.temperature, args.light, args.days)):
+def _simulate(settings: SimulateSettings, args, say) -> None:
+    given = {"temperature", "light", "days"} & set(vars(args))
+    if args.schedule and given:
         raise InputError("give either --schedule or --temperature/--light/--days, not both")
-    if args.n0 <= 0:
-        raise InputError(f"--n0 must be positive, got {args.n0:g}")
-    if args.steps_per_day < 1:
-        raise InputError(f"--steps-per-day must be >= 1, got {args.steps_per_day}")
-    integrator = Integrator(args.method, args.steps_per_day)
     if args.schedule:
         schedule = Schedule.load(args.schedule)
         label = Path(args.schedule).stem
     else:
-        temperature_c = 25.0 if args.temperature is None else args.temperature
-        light_h = 16.0 if args.light is None else args.light
-        days = 14 if args.days is None else args.days
-        for flag, value, (lo, hi) in (("--temperature", temperature_c, TEMPERATURE_BOUNDS_C),
-                                      ("--light", light_h, LIGHT_BOUNDS_H), ("--days", days,
-                                                                             (1, 10_000))):
-            if not lo <= value <= hi:
-                raise InputError(f"{flag} {value:g} is outside [{lo:g}, {hi:g}]")
-        schedule = Schedule.constant(temperature_c, light_h, days)
-        label = f"constant {temperature_c:g} C, {light_h:g} h"
-        if (temperature_c, light_h) == (25.0, 16.0):
+        schedule = Schedule.constant(settings.temperature, settings.light, settings.days)
+        label = f"constant {settings.temperature:g} C, {settings.light:g} h"
+        if (settings.temperature, settings.light) == (25.0, 16.0):
             label = f"benchmark ({label})"
-    params = ParameterSet.load(args.params) if args.params else paper_parameters()
-    cage = Cage(feed=args.feed, n_female_0=args.n0, n_male_0=args.n0)
-    traj = Simulator(integrator=integrator).simulate(schedule, params, cage)
-
+    cage = settings.cage.cage()
+    traj = Simulator(integrator=settings.integrator).simulate(schedule, _params(args), cage)
     if args.plot:
-        from .report import plot_trajectories
+        from .plots import plot_trajectories
 
-        plot_trajectories({label: traj}, args.plot,
-                          title=f"{schedule.n_days} days, feed {cage.feed}, N0 = {args.n0:g}")
+        plot_trajectories({label: traj}, args.plot, title=f"{schedule.n_days} days, feed "
+                          f"{cage.feed}, N0 = {settings.cage.n0:g}")
     if args.out:
         atomic_write_text(args.out, _csv_text(traj))
         print(f"wrote {args.out} ({schedule.n_days + 1} rows)")
@@ -627,6 +127,285 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
         print(_readable_table(traj))
     for key, value in traj.summary().items():
         print(f"{key:>30}: {_fmt(value)}")
+
+
+def _synth(settings: SynthSettings, args, say) -> None:
+    from .data import synthesize, synthesize_response
+
+    params = _params(args)
+    if settings.response:
+        atomic_write_text(args.out, synthesize_response(settings.response, params,
+                                                        settings.seed))
+        print(f"wrote {args.out}: {settings.response} response curve, seed {settings.seed}")
+        return
+    label = f"{args.params}" if args.params else "paper (data/parameters/paper.toml)"
+    census = synthesize(params=params, seed=settings.seed, params_label=label,
+                        observation=settings.noise)
+    census.save(args.out)
+    print(f"wrote {args.out}: {len(census)} experiments, seed {settings.seed}")
+
+
+def _fit(settings: FitSettings, args, say) -> None:
+    from .data import CENSUS_COLUMNS, CensusData
+    from .stages import run_curve_fit, run_fit
+
+    params = _params(args)
+    provenance = _provenance(args, "data", "params")
+    if _first_header(args.data) != ",".join(CENSUS_COLUMNS):
+        from .fit import ResponseData
+
+        artefact = run_curve_fit(settings, ResponseData.load(args.data), params, provenance)
+        artefact.save(args.out)
+        for name, se in artefact.report["standard_errors"].items():
+            print(f"{name:>8}: {artefact.report['values'][name]:.6g} +- {se:.2g}")
+        print(f"RMSE {artefact.report['rmse']:.4g}; wrote {args.out}/")
+        return
+    census = CensusData.load(args.data)
+    clock = time.perf_counter()
+    artefact = run_fit(settings, census, params, provenance, progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    report = artefact.report
+    print(f"{'parameter':>10} {'initial':>11} {'estimate':>11} {'std.err':>10} {'rel.se':>8}")
+    for n, p in report["parameters"].items():
+        print(f"{n:>10} {p['initial']:>11.5g} {p['estimate']:>11.5g} "
+              f"{p['standard_error']:>10.3g} {p['relative_se']:>8.1%}")
+    print(f"\n{'experiment':>30} {'RMSE females':>13} {'RMSE males':>11} {'RMSE eggs (mg)':>15}")
+    for exp in report["experiments"]:
+        print(f"{exp['name']:>30} {exp['rmse_females']:>13.2f} {exp['rmse_males']:>11.2f} "
+              f"{exp['rmse_egg_mass_mg']:>15.2f}")
+    print(f"\negg noise (log sd) {report['egg_sigma_log']:.3f}, count dispersion "
+          f"{report['count_dispersion']:.2f}, {report['runtime_s']:.1f} s; wrote {args.out}/")
+
+
+def _first_header(path: str) -> str:
+    """The first line of a CSV that is not a '#' note (used to tell file kinds apart)."""
+    for line in read_text(path).splitlines():
+        if not line.lstrip().startswith("#"):
+            return ",".join(c.strip() for c in line.strip().split(","))
+    return ""
+
+
+def _calibrate(settings: CalibrationSettings, args, say) -> None:
+    from .data import CensusData
+    from .stages import run_calibrate
+
+    census = CensusData.load(args.data)
+    clock = time.perf_counter()
+    artefact = run_calibrate(settings, census, _params(args), _provenance(args, "data", "params"),
+                             progressbar=args.progress and not args.quiet, progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    summary, diag = artefact.summary, artefact.diagnostics
+    print(summary[["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]].to_string(
+        float_format=lambda v: f"{v:.4g}"))
+    print(f"\n{summary.shape[0]} variables, {settings.chains} x {settings.draws} draws in "
+          f"{diag['sampling_seconds']:.0f} s; worst R-hat {diag['max_r_hat']:.3f}, lowest bulk "
+          f"ESS {diag['min_ess_bulk']:.0f}, {diag['divergences']} divergences; "
+          f"{diag['predictive_coverage_90']:.0%} of observations inside the 90 % predictive "
+          f"band; wrote {args.out}/posterior.nc")
+
+
+def _sensitivity(settings: SensitivitySettings, args, say) -> None:
+    from .posterior import ParameterDraws
+    from .stages import run_sensitivity_stage
+
+    draws = ParameterDraws.load(args.posterior) if args.posterior else None
+    names = ["params", "posterior"]
+    if settings.space not in ("parameters", "climate", "posterior"):
+        args.space_file = settings.space
+        names.append("space_file")
+    clock = time.perf_counter()
+    artefact = run_sensitivity_stage(settings, _params(args), draws,
+                                     _provenance(args, *names), progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    key = "ST" if settings.method == "sobol" else "mu_star"
+    details = artefact.details
+    print(f"egg_mass_mg_final, {settings.method}, {details['space']}:")
+    for row in artefact.rows()[:6]:
+        print(f"  {row['parameter']:>14}: {key} {float(row[key]):.3f} "
+              f"+- {float(row[key + '_conf']):.3f}")
+    if details["convergence_max_abs_ST_change_N_to_2N"]:
+        worst = max(details["convergence_max_abs_ST_change_N_to_2N"].values())
+        print(f"convergence: total-order indices moved by at most {worst:.3f} from N to 2N")
+    print(f"{details['simulations']} simulations in {details['seconds']:.1f} s; "
+          f"wrote {args.out}/")
+
+
+def _optimize(settings: OptimizeSettings, args, say) -> None:
+    from .stages import run_optimize
+
+    params = _params(args)
+    robust = settings.ocp.mode != "nominal"
+    draws = _draws(args, params, say) if robust else None
+    clock = time.perf_counter()
+    artefact = run_optimize(settings, params, draws,
+                            _provenance(args, "params", *(["posterior"] if robust else [])),
+                            progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    s = artefact.summary
+    print(f"{s['mode']}: {s['solver_status']}, objective {s['objective']:.6g}, Sum T "
+          f"{s['sum_temperature_cd']:.1f} C*d, Sum tau {s['sum_light_h']:.1f} h, egg mass "
+          f"{s['egg_mass_mg']:.1f} mg (mean over {s['n_scenarios']} scenario(s)), "
+          f"{s['solve_seconds']:.1f} s; wrote {args.out}/")
+
+
+def _evaluate(settings: EvaluateSettings, args, say) -> None:
+    from .evaluate import NamedSchedule
+    from .stages import run_evaluate
+
+    params = _params(args)
+    schedules = [NamedSchedule.load(p) for p in args.schedule]
+    draws = _draws(args, params, say)
+    clock = time.perf_counter()
+    artefact = run_evaluate(settings, schedules, draws, params,
+                            _provenance(args, "params", "posterior", "schedule"), progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    print(f"{'schedule':>12} {'mean':>7} {'sd':>6} {'p05':>7} {'p50':>7} {'p95':>7} "
+          f"{'cvar05':>7} {'P(>bench)':>9} {'Sum T':>6} {'Sum tau':>7}")
+    for name, s in artefact.stats.items():
+        print(f"{name:>12} {s['mean']:>7.1f} {s['sd']:>6.1f} {s['p05']:>7.1f} "
+              f"{s['p50']:>7.1f} {s['p95']:>7.1f} {s['cvar05']:>7.1f} "
+              f"{s['prob_beats_benchmark']:>9.2f} {s['sum_temperature_cd']:>6.0f} "
+              f"{s['sum_light_h']:>7.0f}")
+    voi = artefact.value_of_information
+    for label in ("vss", "evpi"):
+        for key, d in voi[label].items():
+            print(f"{label.upper()} {key}: {d['mean']:.4g} (95% CI {d['ci_low']:.4g} .. "
+                  f"{d['ci_high']:.4g}, n={d['n']})")
+    print(f"{voi['held_out_draws']} held-out draws; wrote {args.out}/")
+
+
+def _report(settings: ReportSettings, args, say) -> None:
+    from .artefacts import Manifest
+
+    run = Path(args.run)
+    provenance = {p.parent.name: Manifest.read(p.parent).key
+                  for p in sorted(run.glob("*/manifest.json"))}
+    artefact = render(RunArtefacts.load(run), provenance, settings)
+    artefact.save(args.out)
+    print(f"wrote {args.out}/report.html and {args.out}/report.md")
+
+
+def _all(settings: PipelineSettings, args, say) -> None:
+    clock = time.perf_counter()
+    outcome = run_pipeline(settings, log=say)
+    ran = [k for k, v in outcome.items() if v == "ran"]
+    print(f"pipeline done in {time.perf_counter() - clock:.0f} s (ran: {', '.join(ran) or 'none'}"
+          f"; reused: {', '.join(k for k in outcome if k not in ran) or 'none'}); report: "
+          f"{settings.reports}/report.html")
+
+
+COMMANDS: tuple[Command, ...] = (
+    Command("simulate", "simulate one cage under a daily schedule",
+            "Simulate one breeding cage (N0 female and N0 male pupae) under a daily "
+            "temperature/light schedule and report live flies, life stages and cumulative egg "
+            "mass per day. Without --schedule the climate is constant (default: the paper's "
+            "benchmark, 25 C and 16 h light for 14 days).",
+            SimulateSettings, {"schedule": False, "params": False}, _simulate,
+            "Examples:\n  bsf-robust simulate --temperature 25 --light 16 --days 14\n"
+            "  bsf-robust simulate --schedule plan.csv --feed milk --out run.csv --plot run.png"
+            "\n\nA schedule CSV has the header day,temperature_c,light_h with days 0..N-1;\n"
+            "temperature 15-40 C and light 2-24 h apply from that day to the next."),
+    Command("synth", "generate synthetic census experiments from the model",
+            "Simulate cage experiments with the model and draw census observations with the "
+            "observation model (bsf_robust.observation): flies alive on day d are Binomial "
+            "survivors of those counted on day d-1, daily egg-mass increments carry lognormal "
+            "noise, and a few cells are left blank.",
+            SynthSettings, {"params": False}, _synth,
+            "Example:\n  bsf-robust synth --out data/synthetic/census.csv --seed 20261212"),
+    Command("fit", "least-squares parameter identification",
+            "Least-squares identification (the paper's lsqcurvefit step) with exact CasADi "
+            "Jacobians. A census CSV fits dynamic parameters (default the 12 of Table III) in "
+            "log-scaled, bounded variables with multistart; a response-curve CSV "
+            "(temperature_c,response or light_h,response) fits a Logan-10 or the light curve.",
+            FitSettings, {"data": True, "params": False}, _fit,
+            "Examples:\n  bsf-robust fit --data data/synthetic/census.csv --out runs/fit\n"
+            "  bsf-robust fit --data data/synthetic/logan_stage_response.csv --curve stage "
+            "--out runs/curve"),
+    Command("calibrate", "Bayesian calibration (PyMC NUTS) on census data",
+            "Bayesian calibration on a census file with PyMC's NUTS: lognormal priors around "
+            "the parameter set, the likelihood of bsf_robust.observation (Binomial survivors, "
+            "lognormal egg increments of estimated scale), gradients by CasADi's exact adjoint "
+            "compiled to C. Writes posterior.nc (ArviZ InferenceData with experiment/day "
+            "dims), summary.csv, diagnostics.json and figures; warns where R-hat > 1.01, bulk "
+            "ESS < 400 or NUTS diverged.",
+            CalibrationSettings, {"data": True, "params": False}, _calibrate,
+            "Example:\n  bsf-robust calibrate --data data/synthetic/census.csv --out "
+            "runs/posterior\n  (4 chains x 1000 draws on 2 cores: a few minutes)"),
+    Command("sensitivity", "global sensitivity analysis (SALib Sobol or Morris)",
+            "Global sensitivity of final egg mass (egg_mass_mg_final), the day egg mass "
+            "reaches 90 % of its final value, Sum T, Sum tau and final live females, plus "
+            "time-resolved indices of egg mass, to a factor space. All samples run in one "
+            "batched simulation.",
+            SensitivitySettings, {"posterior": False, "params": False}, _sensitivity,
+            "Examples:\n  bsf-robust sensitivity --method sobol --n 1024 --out runs/sobol\n"
+            "  bsf-robust sensitivity --space climate --method morris --n 100 --out runs/morris"),
+    Command("optimize", "optimise a daily temperature/light schedule (nominal or robust)",
+            "Optimise ONE schedule with CasADi + IPOPT. 'nominal' is the paper's OCP for one "
+            "parameter set; 'mean', 'cvar' and 'worst' optimise over S posterior draws "
+            "(scenarios). Writes schedule.csv, summary.json (with the draws used, so "
+            "'evaluate' can hold them out) and schedule.png.",
+            OptimizeSettings, {"posterior": False, "params": False}, _optimize,
+            "Examples:\n  bsf-robust optimize --mode nominal --out runs/nominal\n"
+            "  bsf-robust optimize --mode cvar --alpha 0.1 --posterior runs/posterior "
+            "--scenarios 100 --out runs/cvar"),
+    Command("evaluate", "compare schedules out of sample on held-out posterior draws",
+            "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
+            "the optimisations (read from the summary.json beside each schedule.csv): mean, "
+            "sd, p05, p50, p95, cvar05, P(beats benchmark), the value of the stochastic "
+            "solution and the expected value of perfect information with 95 % CIs.",
+            EvaluateSettings, {"schedule": True, "posterior": False, "params": False},
+            _evaluate,
+            "Example:\n  bsf-robust evaluate --schedule runs/nominal/schedule.csv --schedule "
+            "runs/mean/schedule.csv --posterior runs/posterior --out runs/eval"),
+    Command("report", "write the HTML + Markdown report of a pipeline run",
+            "Build report.html (self-contained, figures embedded) and report.md (figures in "
+            "figures/) from the artefacts of a run folder made by 'bsf-robust all'.",
+            ReportSettings, {}, _report),
+    Command("all", "the whole pipeline, then the report",
+            "Data check (quick least-squares fit) -> Bayesian calibration -> sensitivity -> "
+            "nominal, mean and CVaR optimisation -> out-of-sample evaluation -> report. Steps "
+            "whose settings, inputs and code are unchanged and whose artefacts match their "
+            "recorded hashes are reused; a corrupt or stale artefact is rebuilt.",
+            PipelineSettings, {}, _all),
+)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Plan black soldier fly egg production under "
+                     "uncertainty, with the adult life-cycle model of Kobelski et al. (daily "
+                     "temperature and light schedules).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser,
+                                metavar="COMMAND")
+    for cmd in COMMANDS:
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.description,
+                           epilog=cmd.epilog, formatter_class=argparse.RawDescriptionHelpFormatter)
+        files = p.add_argument_group("input and output")
+        for name, required in cmd.inputs.items():
+            flag, metavar, text = INPUTS[name]
+            kwargs = {"action": "append"} if name == "schedule" and required else {}
+            files.add_argument(flag, metavar=metavar, help=text, required=required, **kwargs)
+        if cmd.name in ("simulate", "synth"):
+            files.add_argument("--out", metavar="CSV", required=cmd.name == "synth",
+                               help="CSV to write" + (" (otherwise a readable table is printed)"
+                                                      if cmd.name == "simulate" else ""))
+        elif cmd.name == "report":
+            files.add_argument("--run", default="runs/all", metavar="DIR",
+                               help="run folder (default runs/all)")
+            files.add_argument("--out", default="reports", metavar="DIR",
+                               help="report folder (default reports)")
+        elif cmd.name != "all":
+            flag, metavar, text = INPUTS["out"]
+            files.add_argument(flag, metavar=metavar, help=text, required=True)
+        if cmd.name == "simulate":
+            files.add_argument("--plot", metavar="PNG", help="also plot the trajectories")
+        if cmd.name == "calibrate":
+            p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                           help="show the sampler's progress bar")
+        p.add_argument("--quiet", action="store_true", help="no progress messages")
+        if cmd.settings is not None:
+            add_options(p, cmd.settings)
+        p.set_defaults(command=cmd)
+    return parser
 
 
 def _csv_text(traj: Trajectory) -> str:
@@ -663,8 +442,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = _build_parser().parse_args(argv)
     except SystemExit as done:  # --help or a usage error, already printed
         return int(done.code or 0)
+    cmd: Command = args.command
+
+    def say(message: str) -> None:
+        if not args.quiet:
+            print(f"{cmd.name}: {message}", file=sys.stderr, flush=True)
+
     try:
-        args.handler(args)
+        settings = from_args(cmd.settings, args) if cmd.settings is not None else None
+        cmd.handler(settings, args, say)
     except InputError as err:
         print(f"{PROG}: error: {err.one_line()}", file=sys.stderr)
         return 2

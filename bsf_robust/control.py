@@ -32,6 +32,7 @@ from .model import (
     initial_state,
 )
 from .schedule import Schedule
+from .settings import check, group, option
 from .simulate import DEFAULT_INTEGRATOR, Integrator, day_step, horizon_function
 
 MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
@@ -46,11 +47,39 @@ EGG = STATE_INDEX["egg_mass_mg"]
 class ObjectiveWeights:
     """Weights of the paper's objective (section III); egg mass enters in grams."""
 
-    Q: float = 1e4  # running egg mass, per g and day
-    S: float = 1e5  # final egg mass, per g
-    R11: float = 1.0  # temperature effort, per (C)^2 and day
-    R22: float = 1.0  # light effort, per h^2 and day
-    T_amb: float = 20.0  # ambient temperature: holding it costs nothing
+    Q: float = option(1e4, "weight Q of the running egg mass, per g and day", minimum=0.0,
+                      flag="--weight-q")
+    S: float = option(1e5, "weight S of the final egg mass, per g", minimum=0.0,
+                      flag="--weight-s")
+    R11: float = option(1.0, "weight R11 of the temperature effort, per C^2 and day",
+                        minimum=0.0, flag="--weight-r11")
+    R22: float = option(1.0, "weight R22 of the light effort, per h^2 and day", minimum=0.0,
+                        flag="--weight-r22")
+    T_amb: float = option(20.0, "ambient temperature: holding it costs nothing", unit="C",
+                          flag="--ambient-c")
+
+    def __post_init__(self):
+        check(self)
+
+    def effort(self, temperature_c, light_h):
+        """Input cost ``sum_k R11 (T_k - T_amb)^2 + R22 tau_k^2`` (numpy or CasADi rows)."""
+        terms = self.R11 * (temperature_c - self.T_amb) ** 2 + self.R22 * light_h ** 2
+        return ca.sum2(terms) if isinstance(terms, (ca.SX, ca.MX)) else np.sum(terms, axis=-1)
+
+
+def egg_loss(eggs_mg, q: float, s: float):
+    """Egg part of the objective, the one loss of every transcription and of evaluation:
+    ``-(S m_e(t_N) + Q sum_{k=0}^{N-1} m_e(t_k)) / 1000`` (egg mass in grams, SPEC section 2).
+
+    eggs_mg: egg mass at days 0..N, one row per scenario (numpy (..., N+1) or CasADi (m, N+1));
+    returns one loss per row.
+    """
+    if isinstance(eggs_mg, (ca.SX, ca.MX)):
+        n = eggs_mg.size2() - 1
+        return -(s * eggs_mg[:, n] + q * ca.sum2(eggs_mg[:, :n])) / 1000
+    eggs_mg = np.asarray(eggs_mg)
+    n = eggs_mg.shape[-1] - 1
+    return -(s * eggs_mg[..., n] + q * eggs_mg[..., :n].sum(axis=-1)) / 1000
 
 
 @dataclass(frozen=True)
@@ -97,31 +126,28 @@ class Economics:
 
 @dataclass(frozen=True)
 class OCPSettings:
-    """Problem and solver settings."""
+    """The optimal control problem and its solver (paper section III, SPEC section 2)."""
 
-    n_days: int = 14
-    mode: str = "nominal"
-    alpha: float = 0.1  # CVaR tail fraction (alpha = 1 is the mean)
-    objective: str = "paper"  # or "profit"
-    weights: ObjectiveWeights = field(default_factory=ObjectiveWeights)
+    n_days: int = option(14, "horizon in days", minimum=1, maximum=366, flag="--days",
+                         metavar="N")
+    mode: str = option("nominal", "nominal: one parameter set (the paper's OCP); mean, cvar, "
+                       "worst: one schedule over S scenarios", choices=MODES)
+    alpha: float = option(0.1, "CVaR tail share (the mean of the worst alpha share of "
+                          "losses; 1 is the mean)", above=0.0, maximum=1.0)
+    objective: str = option("paper", "paper: the weighted egg/effort objective; profit: egg "
+                            "value minus energy cost (control.Economics)",
+                            choices=("paper", "profit"))
+    transcription: str = option("single", "single shooting (faster) or multiple shooting",
+                                choices=("single", "multiple"))
+    tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
+    max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
+    weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
     economics: Economics = field(default_factory=Economics)
     integrator: Integrator = DEFAULT_INTEGRATOR
-    transcription: str = "single"  # single shooting, or "multiple" shooting
-    tol: float = 1e-8
-    max_iter: int = 500
     threads: int = 2
 
     def __post_init__(self):
-        if self.mode not in MODES:
-            raise InputError(f"unknown mode '{self.mode}' ({', '.join(MODES)})")
-        if self.objective not in ("paper", "profit"):
-            raise InputError(f"unknown objective '{self.objective}' (paper, profit)")
-        if not 0 < self.alpha <= 1:
-            raise InputError(f"alpha must be in (0, 1], got {self.alpha}")
-        if self.transcription not in ("single", "multiple"):
-            raise InputError(f"unknown transcription '{self.transcription}'")
-        if self.n_days < 1:
-            raise InputError(f"days must be >= 1, got {self.n_days}")
+        check(self)
 
 
 @dataclass(frozen=True)
@@ -138,6 +164,7 @@ class OCPResult:
     egg_mass_mg: np.ndarray  # final egg mass per scenario under the schedule
     scenario_objectives: np.ndarray  # the paper/profit objective per scenario
     kkt: dict[str, float]
+    scaled_controls: np.ndarray  # IPOPT's control variables in [0, 1], before any clipping
 
     def summary(self, scenarios_used: list[int] | None = None, source: str = "") -> dict:
         """``summary.json`` of SPEC section 4."""
@@ -192,7 +219,7 @@ class ScheduleOptimizer:
         w = s.weights
         if s.objective == "paper":
             egg_weights = ca.DM([w.Q, w.S])
-            effort = ca.sum2(w.R11 * (temperature_c - w.T_amb) ** 2 + w.R22 * light_h ** 2)
+            effort = w.effort(temperature_c, light_h)
         else:
             egg_weights = ca.DM([0.0, s.economics.egg_value_eur_per_g])
             effort = s.economics.symbolic_cost_eur(temperature_c.T, light_h.T)
@@ -204,7 +231,7 @@ class ScheduleOptimizer:
         else:
             loss, states_var, g, bounds = self._multiple_shooting(controls, theta, egg_weights)
             loss = loss / scale
-            extra.append((states_var, 0.0, np.inf))
+            extra.append(("states", states_var, 0.0, np.inf))
             g_parts.append(g)
             lbg.append(bounds)
             ubg.append(bounds)
@@ -212,7 +239,7 @@ class ScheduleOptimizer:
             risk = ca.sum2(loss) / m
         elif s.mode == "cvar":
             eta, z = ca.MX.sym("eta"), ca.MX.sym("z", 1, m)
-            extra += [(eta, -AUX_BOUND, AUX_BOUND), (z.T, 0.0, AUX_BOUND)]
+            extra += [("eta", eta, -AUX_BOUND, AUX_BOUND), ("z", z.T, 0.0, AUX_BOUND)]
             risk = eta + ca.sum2(z) / (s.alpha * m)
             # repmat: MX does not broadcast a 1x1 symbol over a row here (only entry 0 got it).
             g_parts.append((z - loss + ca.repmat(eta, 1, m)).T)  # z_s >= L_s - eta
@@ -220,12 +247,12 @@ class ScheduleOptimizer:
             ubg.append(np.full(m, np.inf))
         else:
             t = ca.MX.sym("t")
-            extra.append((t, -AUX_BOUND, AUX_BOUND))
+            extra.append(("t", t, -AUX_BOUND, AUX_BOUND))
             risk = t
             g_parts.append((ca.repmat(t, 1, m) - loss).T)  # t >= L_s
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
-        variables = ca.vertcat(ca.vec(v), *[e[0] for e in extra])
+        variables = ca.vertcat(ca.vec(v), *[e[1] for e in extra])
         nlp = {"x": variables, "p": ca.vertcat(ca.vec(theta), scale), "f": risk + effort / scale,
                "g": ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)}
         options = {"ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter, "ipopt.print_level": 0,
@@ -237,7 +264,7 @@ class ScheduleOptimizer:
         self.solver = ca.nlpsol("ocp", "ipopt", nlp, options)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
-        self._extra = [(int(e[0].numel()), e[1], e[2]) for e in extra]
+        self._extra = [(role, int(var.numel()), lo, hi) for role, var, lo, hi in extra]
         self._effort = ca.Function("effort", [v], [effort])
         self._egg_weights = np.array(egg_weights).ravel()
         self._horizon = horizon_function(day_step(integrator=s.integrator), n)
@@ -255,10 +282,32 @@ class ScheduleOptimizer:
         nxt = step(previous, ca.repmat(controls, 1, m), theta[:, per_day])
         n0 = theta[THETA_INDEX["n_female_0"], per_day]
         gap = (nxt - states) / ca.repmat(n0, N_STATES, 1)  # scaled by the cage size
-        eggs = ca.reshape(states[EGG, :], n, m)  # day 1..n
-        egg_sum = ca.sum1(eggs[: n - 1, :])  # m_e(t_1..t_{n-1}); m_e(t_0) = 0
-        loss = -(egg_weights[1] * eggs[n - 1, :] + egg_weights[0] * egg_sum) / 1000
+        eggs = ca.vertcat(ca.MX.zeros(1, m), ca.reshape(states[EGG, :], n, m))  # day 0..n
+        loss = egg_loss(eggs.T, egg_weights[0], egg_weights[1]).T
         return loss, ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
+
+    def warm_start(self, theta: np.ndarray, start: Schedule) -> dict[str, np.ndarray]:
+        """NLP start point and bounds from a schedule: each auxiliary variable by its role
+        (multiple-shooting states, CVaR's eta and z, the epigraph t), never by its size."""
+        s, n = self.settings, self.settings.n_days
+        v0 = self._scale(start)
+        states0 = self._simulate(start, theta)  # m x (n+1) x 11
+        loss_scale = max(float(np.abs(self._losses(states0[:, :, EGG])).mean()), 1e-9)
+        loss0 = self._losses(states0[:, :, EGG]) / loss_scale
+        var = np.quantile(loss0, 1 - s.alpha)
+        warm = {"states": states0[:, 1:, :].reshape(-1),  # the warm start's trajectories
+                "eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
+                "z": np.maximum(loss0 - var, 0.0),  # excess over VaR: the tightest feasible z
+                "t": np.full(1, loss0.max())}  # epigraph at the worst loss
+        x0, lbx, ubx = [v0.ravel(order="F")], [np.zeros(2 * n)], [np.ones(2 * n)]
+        for role, size, lo, hi in self._extra:
+            lbx.append(np.full(size, lo))
+            ubx.append(np.full(size, hi))
+            x0.append(warm[role])
+        return {"x0": np.concatenate(x0), "lbx": np.concatenate(lbx),
+                "ubx": np.concatenate(ubx), "loss_scale": np.array(loss_scale),
+                "roles": np.concatenate([[role] * size for role, size, *_ in
+                                         [("controls", 2 * n), *self._extra]])}
 
     def solve(self, theta: np.ndarray, start: Schedule | None = None) -> OCPResult:
         """Optimise one schedule for the scenarios ``theta`` (m x N_THETA)."""
@@ -269,33 +318,19 @@ class ScheduleOptimizer:
         start = start or Schedule.benchmark(n)
         if start.n_days != n:
             raise InputError(f"warm start has {start.n_days} days, the problem {n}")
-        v0 = self._scale(start)
-        states0 = self._simulate(start, theta)  # m x (n+1) x 11
-        loss_scale = max(float(np.abs(self._losses(states0[:, :, EGG])).mean()), 1e-9)
-        loss0 = self._losses(states0[:, :, EGG]) / loss_scale
-        x0, lbx, ubx = [v0.ravel(order="F")], [np.zeros(2 * n)], [np.ones(2 * n)]
-        for size, lo, hi in self._extra:
-            lbx.append(np.full(size, lo))
-            ubx.append(np.full(size, hi))
-            if size == N_STATES * n * m:  # multiple shooting: the warm start's trajectories
-                x0.append(states0[:, 1:, :].reshape(-1))
-            elif size == 1:  # eta at the alpha-quantile (VaR), t at the worst loss
-                x0.append(np.full(1, np.quantile(loss0, 1 - s.alpha) if s.mode == "cvar"
-                                  else loss0.max()))
-            else:  # z at the excess over VaR: the tightest feasible start
-                x0.append(np.maximum(loss0 - np.quantile(loss0, 1 - s.alpha), 0.0))
+        warm = self.warm_start(theta, start)
+        loss_scale = float(warm["loss_scale"])
         clock = time.perf_counter()
-        sol = self.solver(x0=np.concatenate(x0), lbx=np.concatenate(lbx),
-                          ubx=np.concatenate(ubx), lbg=self._lbg, ubg=self._ubg,
-                          p=np.r_[theta.T.ravel(order="F"), loss_scale])
+        sol = self.solver(x0=warm["x0"], lbx=warm["lbx"], ubx=warm["ubx"], lbg=self._lbg,
+                          ubg=self._ubg, p=np.r_[theta.T.ravel(order="F"), loss_scale])
         seconds = time.perf_counter() - clock
         stats = self.solver.stats()
         status = str(stats.get("return_status", "unknown"))
-        n_aux = {"cvar": m + 1, "worst": 1}.get(s.mode, 0)
-        aux = np.array(sol["x"]).ravel()[len(np.concatenate(x0)) - n_aux:]
-        if n_aux and np.any(np.abs(aux) > 0.99 * AUX_BOUND):
+        x_opt = np.array(sol["x"]).ravel()
+        aux = x_opt[np.isin(warm["roles"], ("eta", "z", "t"))]
+        if np.any(np.abs(aux) > 0.99 * AUX_BOUND):
             status = "Auxiliary_Variable_At_Bound"
-        v_opt = np.array(sol["x"]).ravel()[: 2 * n].reshape(2, n, order="F")
+        v_opt = x_opt[: 2 * n].reshape(2, n, order="F")
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
         schedule = Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
                             np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo, l_hi))
@@ -307,7 +342,7 @@ class ScheduleOptimizer:
         return OCPResult(schedule, s, status,
                          bool(stats.get("success", False)), float(sol["f"]) * loss_scale,
                          int(stats.get("iter_count", -1)), seconds, states[:, -1, EGG],
-                         per_scenario, kkt)
+                         per_scenario, kkt, v_opt)
 
     def _scale(self, schedule: Schedule) -> np.ndarray:
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
@@ -316,9 +351,7 @@ class ScheduleOptimizer:
 
     def _losses(self, eggs_mg: np.ndarray) -> np.ndarray:
         """Egg-related loss per scenario from egg trajectories (m x n+1), as in the NLP."""
-        q, s_final = self._egg_weights
-        n = self.settings.n_days
-        return -(s_final * eggs_mg[:, n] + q * eggs_mg[:, :n].sum(axis=1)) / 1000
+        return egg_loss(eggs_mg, *self._egg_weights)
 
     def _simulate(self, schedule: Schedule, theta: np.ndarray) -> np.ndarray:
         controls = schedule.controls()
@@ -337,7 +370,7 @@ def scenario_loss(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> c
     theta = ca.MX.sym("theta", N_THETA)
     weights = ca.MX.sym("egg_weights", 2)
     eggs = horizon_function(day_step(integrator=integrator), n_days)(controls, theta)[EGG, :]
-    loss = -(weights[1] * eggs[n_days] + weights[0] * ca.sum2(eggs[:n_days])) / 1000
+    loss = egg_loss(eggs, weights[0], weights[1])
     fn = ca.Function(f"scenario_loss_{n_days}d", [controls, theta, weights], [loss])
     return compiled(fn, ("-O1",), with_jacobian=True)
 
@@ -383,7 +416,5 @@ def paper_objective(egg_mass_mg: np.ndarray, schedule: Schedule,
                     weights: ObjectiveWeights = ObjectiveWeights()) -> np.ndarray:
     """The paper objective for egg-mass trajectories (..., n_days + 1) under a schedule:
     ``-S m_e(t_N) + sum_{k=0}^{N-1} [-Q m_e(t_k) + R11 (T_k - T_amb)^2 + R22 tau_k^2]``."""
-    egg_g = np.asarray(egg_mass_mg) / 1000
-    effort = np.sum(weights.R11 * (schedule.temperature_c - weights.T_amb) ** 2
-                    + weights.R22 * schedule.light_h ** 2)
-    return -weights.S * egg_g[..., -1] - weights.Q * egg_g[..., :-1].sum(axis=-1) + effort
+    return (egg_loss(egg_mass_mg, weights.Q, weights.S)
+            + weights.effort(schedule.temperature_c, schedule.light_h))

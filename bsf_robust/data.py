@@ -18,8 +18,9 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-from .io import atomic_write_text
+from .io import atomic_write_text, read_text
 from .model import LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C
+from .observation import OBSERVED_COLUMNS, ObservationNoise, measure
 from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
 from .simulate import Simulator
@@ -28,7 +29,6 @@ CENSUS_COLUMNS: tuple[str, ...] = (
     "experiment", "day", "temperature_c", "light_h", "feed", "n_female_0", "n_male_0",
     "females_alive", "males_alive", "egg_mass_mg",
 )
-OBSERVED_COLUMNS: tuple[str, ...] = ("females_alive", "males_alive", "egg_mass_mg")
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,12 +87,7 @@ class CensusData:
     @classmethod
     def load(cls, path: str | Path) -> CensusData:
         """Read and validate a census CSV; every violation names file, line, column and rule."""
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except (OSError, UnicodeDecodeError) as err:
-            raise InputError(f"cannot read: {err.__class__.__name__}", str(path)) from None
-        return _CensusParser(str(path)).parse(text)
+        return _CensusParser(str(path)).parse(read_text(path))
 
 
 def _num(value: float) -> str:
@@ -295,45 +290,20 @@ def default_designs() -> tuple[ExperimentDesign, ...]:
     )
 
 
-@dataclass(frozen=True)
-class ObservationModel:
-    """How census observations arise from the model (SPEC section 3).
-
-    Flies alive on day d are survivors of those counted alive on day d-1:
-    Binomial(alive_{d-1}, N_model(d) / N_model(d-1)) per sex. Daily egg-mass increments are the
-    model's increments times LogNormal(0, egg_sigma_log) (median-unbiased), then accumulated.
-    ``missing_fraction`` of the observation cells after day 0 are left blank.
-    """
-
-    egg_sigma_log: float = 0.1
-    missing_fraction: float = 0.03
-
-
 def synthesize(designs: tuple[ExperimentDesign, ...] = (), params: ParameterSet | None = None,
-               seed: int = 0, observation: ObservationModel = ObservationModel(),
+               seed: int = 0, observation: ObservationNoise = ObservationNoise(),
                params_label: str = "paper") -> CensusData:
-    """Simulate census experiments from the model and draw observations (seeded)."""
+    """Simulate census experiments from the model and draw observations (seeded) with the
+    observation model of :mod:`bsf_robust.observation`."""
     designs = designs or default_designs()
     params = params or paper_parameters()
     rng = np.random.default_rng(seed)
     sim = Simulator()
     experiments = []
     for design in designs:
-        traj = sim.simulate(design.schedule, params, design.cage)
-        counts = []
-        for model_alive in (traj.females_alive, traj.males_alive):
-            survival = np.clip(model_alive[1:] / model_alive[:-1], 0.0, 1.0)
-            alive = [round(model_alive[0])]
-            for s in survival:
-                alive.append(int(rng.binomial(alive[-1], s)))
-            counts.append(np.array(alive, dtype=float))
-        increments = np.diff(traj.egg_mass_mg).clip(min=0.0)
-        noise = np.exp(observation.egg_sigma_log * rng.standard_normal(increments.size))
-        eggs = np.r_[0.0, np.cumsum(increments * noise)].round(3)
-        observed = np.vstack([*counts, eggs])
-        blank = rng.random(observed[:, 1:].shape) < observation.missing_fraction
-        observed[:, 1:][blank] = np.nan
-        experiments.append(Experiment(design.name, design.cage, design.schedule, *observed))
+        levels = measure(sim.simulate(design.schedule, params, design.cage).states)
+        observed = observation.sample(levels, rng)
+        experiments.append(Experiment(design.name, design.cage, design.schedule, *observed.T))
     provenance = (
         f"generator: bsf-robust {__version__} synth; seed: {seed}; parameter set: "
         f"{params_label}",

@@ -17,6 +17,7 @@ import numpy as np
 
 from .control import EGG, ObjectiveWeights, OCPSettings, ScheduleOptimizer, paper_objective
 from .errors import InputError
+from .io import read_text
 from .parameters import Cage, ParameterSet
 from .posterior import ParameterDraws
 from .schedule import Schedule
@@ -41,7 +42,7 @@ class NamedSchedule:
         if not summary_path.exists():
             return cls(path.parent.name or path.stem, schedule)
         try:
-            summary = json.loads(summary_path.read_text())
+            summary = json.loads(read_text(summary_path))
         except json.JSONDecodeError as err:
             raise InputError(f"not valid JSON: {err.msg}", str(summary_path), err.lineno) from None
         used = summary.get("scenarios_used") or []
@@ -104,6 +105,7 @@ class Evaluation:
     held_out: np.ndarray = field(repr=False)
     vss: dict[str, PairedDifference] = field(default_factory=dict)
     evpi: dict[str, PairedDifference] = field(default_factory=dict)
+    evpi_draws: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int), repr=False)
 
     def to_json(self) -> str:
         """``evaluation.json``: keyed by schedule name, benchmark always present."""
@@ -112,6 +114,7 @@ class Evaluation:
     def value_of_information_json(self, source: str) -> str:
         return json.dumps({
             "held_out_draws": int(self.held_out.size),
+            "evpi_draw_indices": self.evpi_draws.tolist(),
             "posterior": source,
             "vss": {k: v.__dict__ for k, v in self.vss.items()},
             "evpi": {k: v.__dict__ for k, v in self.evpi.items()},
@@ -175,7 +178,12 @@ def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: Parame
             result.vss[f"{r.name}_vs_{nominal}_paper_objective"] = PairedDifference.of(
                 objective[nominal] - objective[r.name])
     if evpi_draws > 0 and robust:
-        subset = held_out[:evpi_draws]
+        # A seeded random subset of the held-out draws: consecutive draws of one chain are
+        # autocorrelated, and the confidence interval assumes independent ones.
+        positions = np.sort(np.random.default_rng([seed, 1]).choice(
+            held_out.size, size=min(evpi_draws, held_out.size), replace=False))
+        subset = held_out[positions]
+        result.evpi_draws = subset
         optimizer = ScheduleOptimizer(OCPSettings(n_days=n_days, weights=weights), 1)
         perfect = []
         for k, idx in enumerate(subset):
@@ -186,5 +194,5 @@ def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: Parame
                 progress(f"EVPI: per-draw optimum {k + 1}/{subset.size}")
         perfect = np.array(perfect)
         for r in robust:
-            result.evpi[r.name] = PairedDifference.of(objective[r.name][:subset.size] - perfect)
+            result.evpi[r.name] = PairedDifference.of(objective[r.name][positions] - perfect)
     return result

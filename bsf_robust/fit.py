@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import io
-import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -23,17 +22,18 @@ from scipy.optimize import least_squares
 
 from .data import CensusData
 from .errors import InputError, NumericalError
+from .io import read_text
 from .model import (
     DYNAMIC_PARAMETER_NAMES,
     LIGHT_DOMAIN_H,
-    STATE_INDEX,
     TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
     light_factor,
     logan10,
 )
+from .observation import ObservationPairs, measure
 from .parameters import LightCurve, LoganCurve, ParameterSet, paper_parameters
-from .simulate import FEMALE_STATES, MALE_STATES, day_step, horizon_function
+from .simulate import day_step, horizon_function
 
 #: Log-scale bounds of a fitted parameter around its initial value: a factor of 10 either way.
 LOG_BOUND = math.log(10.0)
@@ -64,9 +64,7 @@ class CensusPredictor:
             if exp.n_days not in horizons:
                 horizons[exp.n_days] = horizon_function(step, exp.n_days)
             states = horizons[exp.n_days](exp.schedule.controls(), ca.vertcat(*theta))
-            female = sum(states[STATE_INDEX[s], :] for s in FEMALE_STATES)
-            male = sum(states[STATE_INDEX[s], :] for s in MALE_STATES)
-            self.levels.append(ca.vertcat(female, male, states[STATE_INDEX["egg_mass_mg"], :]).T)
+            self.levels.append(measure(states).T)
         self.predict = ca.Function("predict", [self.values],
                                    [ca.vertcat(*[ca.vec(b.T) for b in self.levels])])
 
@@ -79,81 +77,10 @@ class CensusPredictor:
             start += 3 * n
         return out
 
-    def conditional_residuals(self, egg_sigma_log: ca.MX) -> tuple[ca.MX, np.ndarray]:
-        """Residuals that are independent under the observation model (SPEC section 3).
-
-        Counts: Pearson residuals of Binomial survival from the last observed count,
-        ``(c_d - c_p S) / sqrt(c_p S (1 - S) + 1)`` with ``S = N_model(d) / N_model(p)``.
-        Egg mass: log ratio of observed to model increments between observed days, over
-        ``egg_sigma_log``. Cumulative levels would be autocorrelated and make standard errors
-        far too small. Returns the residuals and a flag per residual (True for egg mass).
-        """
-        pairs = observation_pairs(self.census)
-        levels = self.predict(self.values)
-        survival = (levels[pairs.count_now.tolist()] / levels[pairs.count_prev.tolist()])
-        mean = pairs.count_n * survival
-        counts = (pairs.count_obs - mean) / ca.sqrt(mean * (1 - survival) + 1.0)
-        increment = levels[pairs.egg_now.tolist()] - levels[pairs.egg_prev.tolist()]
-        eggs = (pairs.egg_obs - ca.log(increment + pairs.egg_offset)) / egg_sigma_log
-        flags = np.r_[np.zeros(pairs.count_obs.size, bool), np.ones(pairs.egg_obs.size, bool)]
-        return ca.vertcat(counts, eggs), flags
-
-
-@dataclass(frozen=True)
-class ObservationPairs:
-    """Consecutive observed days of every census column, as index arrays into the stacked
-    predictions of :class:`CensusPredictor` (SPEC section 3's observation model).
-
-    Counts: Binomial survival from the previous observed count (``count_n``) to
-    ``count_obs``; egg mass: ``egg_obs`` is the log of the observed increment plus a small
-    offset (so a zero increment stays finite). Missing cells are skipped.
-    """
-
-    count_prev: np.ndarray
-    count_now: np.ndarray
-    count_n: np.ndarray
-    count_obs: np.ndarray
-    count_where: tuple[str, ...]
-    egg_prev: np.ndarray
-    egg_now: np.ndarray
-    egg_obs: np.ndarray
-    egg_offset: np.ndarray
-
-    def first_impossible(self, levels: np.ndarray) -> str | None:
-        survival = levels[self.count_now] / levels[self.count_prev]
-        bad = np.flatnonzero(~np.isfinite(survival) | (survival <= 0) & (self.count_obs > 0))
-        return self.count_where[bad[0]] if bad.size else None
-
-
-def observation_pairs(census: CensusData) -> ObservationPairs:
-    cp, cn, n, obs, where, ep, en, eo, off = ([] for _ in range(9))
-    start = 0
-    for exp in census:
-        observed = exp.observations().T  # (days, 3), stacked day-major
-        days = exp.n_days + 1
-        offset = 1e-3 * max(float(np.nanmax(observed[:, 2], initial=0.0)), 1.0)
-        for q, column in enumerate(("females_alive", "males_alive", "egg_mass_mg")):
-            seen = np.flatnonzero(np.isfinite(observed[:, q]))
-            for prev, day in itertools.pairwise(seen):
-                i_prev, i_now = start + 3 * prev + q, start + 3 * day + q
-                if q < 2:
-                    cp.append(i_prev)
-                    cn.append(i_now)
-                    n.append(observed[prev, q])
-                    obs.append(observed[day, q])
-                    where.append(f"experiment '{exp.name}', day {day}, {column}")
-                else:
-                    ep.append(i_prev)
-                    en.append(i_now)
-                    eo.append(math.log(observed[day, 2] - observed[prev, 2] + offset))
-                    off.append(offset)
-        start += 3 * days
-    if not cp or not ep:
-        raise InputError("census data need counts and egg masses on at least two days",
-                         census.source)
-    return ObservationPairs(np.array(cp), np.array(cn), np.array(n, dtype="int64"),
-                  np.array(obs, dtype="int64"), tuple(where), np.array(ep), np.array(en),
-                  np.array(eo), np.array(off))
+    def residuals(self, egg_sigma_log: ca.MX) -> tuple[ca.MX, np.ndarray]:
+        """Conditional residuals of :meth:`ObservationPairs.residuals` at ``values``."""
+        return ObservationPairs.of(self.census).residuals(self.predict(self.values),
+                                                          egg_sigma_log)
 
 
 @dataclass(frozen=True)
@@ -217,7 +144,7 @@ def fit_census(census: CensusData, names: Sequence[str] = DYNAMIC_PARAMETER_NAME
 
     Variables are ``z = log(value / initial)``, bounded to a factor of 10 around ``base``, with
     the exact Jacobian from CasADi. Residuals are the conditional ones of
-    :meth:`CensusPredictor.conditional_residuals`; the egg noise scale is estimated from the
+    :meth:`ObservationPairs.residuals`; the egg noise scale is estimated from the
     residuals and the fit repeated once with it. Start 0 is ``base`` itself, further starts are
     lognormal around it (``seed``); the best is kept.
     """
@@ -229,7 +156,7 @@ def fit_census(census: CensusData, names: Sequence[str] = DYNAMIC_PARAMETER_NAME
     clock = time.perf_counter()
     predictor = CensusPredictor(census, names, base)
     sigma = ca.MX.sym("egg_sigma_log")
-    expr, is_egg = predictor.conditional_residuals(sigma)
+    expr, is_egg = predictor.residuals(sigma)
     res_fn = ca.Function("residuals", [predictor.values, sigma], [expr])
     jac_fn = ca.Function("residuals_jac", [predictor.values, sigma],
                          [ca.jacobian(expr, predictor.values)])
@@ -308,10 +235,7 @@ class ResponseData:
     @classmethod
     def load(cls, path: str | Path) -> ResponseData:
         path = Path(path)
-        try:
-            rows = list(csv.reader(io.StringIO(path.read_text())))
-        except (OSError, UnicodeDecodeError) as err:
-            raise InputError(f"cannot read: {err.__class__.__name__}", str(path)) from None
+        rows = list(csv.reader(io.StringIO(read_text(path))))
         rows = [r for r in rows if r and not r[0].lstrip().startswith("#")]
         header = tuple(h.strip() for h in rows[0]) if rows else ()
         if header not in (("temperature_c", "response"), ("light_h", "response")):

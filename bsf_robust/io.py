@@ -1,7 +1,14 @@
-"""Atomic file output: a failed run never leaves a half-written or overwritten artefact."""
+"""File input and atomic output.
+
+Every reader goes through :func:`read_text`, so an unreadable file (missing, a folder, not
+UTF-8, no permission) is one :class:`InputError` naming the file, never a traceback. Every
+writer goes through :func:`atomic_path` or :func:`atomic_outputs`: a failed run never leaves a
+half-written or overwritten artefact.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -9,6 +16,43 @@ import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+from .errors import InputError
+
+#: What reading a user's file can raise; all of it is bad input (exit code 2).
+READ_ERRORS = (OSError, UnicodeDecodeError)
+
+
+def read_text(path: str | Path) -> str:
+    """The text of a UTF-8 file, or an :class:`InputError` that names the file and why."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("file not found", str(path)) from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not a file", str(path)) from None
+    except UnicodeDecodeError as err:
+        raise InputError(f"not UTF-8 text (byte {err.start}: {err.reason})", str(path)) from None
+    except OSError as err:
+        raise InputError(f"cannot read: {err.strerror or err.__class__.__name__}",
+                         str(path)) from None
+
+
+def read_toml(path: str | Path) -> dict:
+    """Parse a TOML file; an unreadable file or bad syntax is an :class:`InputError`."""
+    try:
+        return tomllib.loads(read_text(path))
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(f"not valid TOML: {err}", str(path)) from None
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 @contextmanager
@@ -29,7 +73,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     with atomic_path(path) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
 
 
 def _umask() -> int:
@@ -59,16 +103,3 @@ def atomic_outputs(folder: str | Path) -> Iterator[Path]:
                 os.replace(item, target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-
-
-def read_toml(path: str | Path) -> dict:
-    """Parse a TOML file; a missing file or bad syntax is an :class:`InputError`."""
-    from .errors import InputError
-
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError("file not found", str(path)) from None
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(f"not valid TOML: {err}", str(path)) from None

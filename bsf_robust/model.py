@@ -28,6 +28,9 @@ STATE_NAMES: tuple[str, ...] = (
     "egg_mass_mg",
 )
 CONTROL_NAMES: tuple[str, ...] = ("temperature_c", "light_h")
+#: Live flies (SPEC section 2): a mating pair counts once in each sex.
+FEMALE_STATES: tuple[str, ...] = ("N_f_young", "N_f_active", "N_mate", "N_fert", "N_f_old")
+MALE_STATES: tuple[str, ...] = ("N_m_young", "N_m_active", "N_mate", "N_m_old")
 
 #: The 12 dynamic parameters of Table III, in the order used everywhere (SPEC section 4).
 DYNAMIC_PARAMETER_NAMES: tuple[str, ...] = (
@@ -66,14 +69,27 @@ LIGHT_BOUNDS_H = (2.0, 24.0)
 LIGHT_DOMAIN_H = (0.0, 24.0)
 
 
-def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT, exp=None):
-    """Logan-10 temperature response, Eqs. (1)-(2).
+#: Where every Logan-10 curve must be positive (SPEC section 2): the one grid of the one
+#: positivity guard, used by parameter files, fits, the PyMC prior and sampled draws alike.
+GUARD_TEMPERATURES_C = np.linspace(*TEMPERATURE_BOUNDS_C, 251)
 
-    ``r(T) = alpha / (1 + k_L exp(-p (T - T_R)) + exp(-(T_let - T) / dT))``.
-    Works on floats, numpy arrays and CasADi expressions alike (or any ``exp`` given).
+
+def logan_denominator(temperature_c, k_L, p, T_let, T_R, dT, exp=None):
+    """Denominator of Eq. (1), ``1 + k_L exp(-p (T - T_R)) + exp(-(T_let - T) / dT)``.
+
+    A difference of near-equal terms when k_L is near -1: it must stay positive on the
+    model's domain (:data:`GUARD_TEMPERATURES_C`), or rates turn negative or infinite.
     """
     exp = exp or _exp_for(temperature_c)
-    return alpha / (1 + k_L * exp(-p * (temperature_c - T_R)) + exp(-(T_let - temperature_c) / dT))
+    return 1 + k_L * exp(-p * (temperature_c - T_R)) + exp(-(T_let - temperature_c) / dT)
+
+
+def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT, exp=None):
+    """Logan-10 temperature response, Eqs. (1)-(2): ``r(T) = alpha / denominator``.
+
+    Works on floats, numpy arrays and CasADi expressions alike (or any ``exp`` given).
+    """
+    return alpha / logan_denominator(temperature_c, k_L, p, T_let, T_R, dT, exp)
 
 
 def light_factor(light_h, a1, a2, exp=None):
@@ -120,6 +136,7 @@ def derivatives(x, u, theta, options: ModelOptions = ModelOptions(), exp=ca.exp)
     project uses these equations through :func:`build_rhs`.
     """
     th = dict(zip(THETA_NAMES, theta, strict=True))
+    state = dict(zip(STATE_NAMES, x, strict=True))
     n_fy, n_my, n_fa, n_ma, n_mate, n_fert, n_fo, n_mo, e_f, e_m, _egg = x
     temperature_c, light_h = u
 
@@ -142,8 +159,8 @@ def derivatives(x, u, theta, options: ModelOptions = ModelOptions(), exp=ca.exp)
     mu_f = 1 - e_f / n_f0
     mu_m = 1 - e_m / n_m0
     mu_fm = (mu_f + mu_m) / 2
-    live_f = n_fy + n_fa + n_mate + n_fert + n_fo
-    live_m = n_my + n_ma + n_mate + n_mo
+    live_f = sum(state[s] for s in FEMALE_STATES)
+    live_m = sum(state[s] for s in MALE_STATES)
 
     mating = k3 * n_fa * n_ma / n_m0
     egg_rate = r_egg * th["k_fed2"] * th["k_ovi"] * n_fert  # Eq. (21)

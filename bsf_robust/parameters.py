@@ -16,15 +16,17 @@ from .errors import InputError
 from .io import atomic_write_text, read_toml
 from .model import (
     DYNAMIC_PARAMETER_NAMES,
+    GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
     LOGAN_FIELDS,
     N_THETA,
-    TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
     THETA_NAMES,
     light_factor,
     logan10,
+    logan_denominator,
 )
+from .settings import check, option
 
 FEEDS: tuple[str, ...] = ("none", "water", "agar", "milk")
 
@@ -77,10 +79,9 @@ class LoganCurve:
         return logan10(temperature_c, self.alpha, self.k_L, self.p, self.T_let, self.T_R, self.dT)
 
     def min_denominator(self) -> float:
-        """Smallest denominator of Eq. (1) on [15, 40] C; must be > 0 (SPEC section 2)."""
-        temp = np.linspace(*TEMPERATURE_BOUNDS_C, 251)
-        return float(np.min(1 + self.k_L * np.exp(-self.p * (temp - self.T_R))
-                            + np.exp(-(self.T_let - temp) / self.dT)))
+        """Smallest denominator of Eq. (1) on the guard grid; must be > 0 (SPEC section 2)."""
+        return float(np.min(logan_denominator(GUARD_TEMPERATURES_C, self.k_L, self.p,
+                                              self.T_let, self.T_R, self.dT)))
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,21 @@ class Cage:
         if not (self.n_female_0 > 0 and self.n_male_0 > 0):
             raise InputError(f"start counts must be positive, got N0 = {self.n_female_0}, "
                              f"{self.n_male_0}")
+
+
+@dataclass(frozen=True)
+class CageOptions:
+    """The cage a command plans or simulates for (the shared ``--feed``/``--n0`` options)."""
+
+    feed: str = option("water", "liquid offered in the cage (water as in the benchmark)",
+                       choices=FEEDS)
+    n0: float = option(500.0, "pupae per sex at set-up", above=0.0, metavar="N")
+
+    def __post_init__(self):
+        check(self)
+
+    def cage(self) -> Cage:
+        return Cage(feed=self.feed, n_female_0=self.n0, n_male_0=self.n0)
 
 
 @dataclass(frozen=True)
@@ -288,19 +304,18 @@ def paper_parameters() -> ParameterSet:
 def logan_denominators(theta: np.ndarray) -> np.ndarray:
     """Logan-10 denominators for a batch of parameter vectors.
 
-    theta: (B, N_THETA). Returns (B, 3, 251) over a grid on [15, 40] C;
+    theta: (B, N_THETA). Returns (B, 3, len(GUARD_TEMPERATURES_C)) over the guard grid;
     :func:`positive_logan_mask` turns it into the accept/reject test for sampled sets.
     """
     theta = np.atleast_2d(theta)
     if theta.shape[1] != N_THETA:
         raise ValueError(f"theta needs {N_THETA} columns, got {theta.shape[1]}")
-    temp = np.linspace(*TEMPERATURE_BOUNDS_C, 251)[None, None, :]
 
     def col(name):
         return theta[:, [THETA_INDEX[f"{name}_{c}"] for c in LOGAN_CURVES]][:, :, None]
 
-    return (1 + col("k_L") * np.exp(-col("p") * (temp - col("T_R")))
-            + np.exp(-(col("T_let") - temp) / col("dT")))
+    return logan_denominator(GUARD_TEMPERATURES_C[None, None, :], col("k_L"), col("p"),
+                             col("T_let"), col("T_R"), col("dT"))
 
 
 def positive_logan_mask(theta: np.ndarray) -> np.ndarray:

@@ -1,152 +1,170 @@
 """The main job: data check -> calibration -> sensitivity -> nominal + robust optimisation ->
 out-of-sample evaluation -> report, reusing fresh artefacts.
 
-Each step runs one ``bsf-robust`` command into its own folder of the run directory and then
-writes ``manifest.json``: a key (hash of the command, the package version and the manifests or
-files it reads) and the SHA-256 of every file it wrote. A step is reused only if its key is
-unchanged and every file still has its recorded hash; a corrupt or stale artefact is rebuilt,
-never silently used. A failed step stops the pipeline with the step named; the steps before
-it, and the failed step's previous outputs, stay as they were (outputs are atomic).
+Steps are chained in Python: each step is a stage (:mod:`bsf_robust.stages`) with its settings,
+the files it reads and the steps it builds on. Its key is the manifest key of what it would
+write (stage, settings, the hashes of its input files and the keys of its upstream artefacts,
+and the hash of the package's source). A step is reused only when its folder's manifest has
+that key and every recorded file still has its hash; otherwise it runs, and so does every
+step after it that reads it. A failed step stops the pipeline with the step and the original
+error named; the steps before it, and the failed step's previous outputs, stay as they were
+(artefacts save atomically).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import __version__
+from .artefacts import Artefact, Manifest, freshness, input_hash
+from .control import OCPSettings
 from .errors import InputError, NumericalError
-from .io import atomic_write_text
+from .priors import CalibrationSettings
+from .report import ReportSettings
+from .settings import check, option, to_dict
+from .stages import EvaluateSettings, FitSettings, OptimizeSettings, SensitivitySettings
 
-MANIFEST = "manifest.json"
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """``bsf-robust all``: where things are and how big the run is."""
+
+    quick: bool = option(False, "small sample sizes (minutes): 2 chains x 150 draws, Sobol "
+                         "N 256, 30 scenarios, 400 held-out draws, 5 EVPI draws")
+    data: str = option("data/synthetic/census.csv", "census data", metavar="CSV")
+    params: str | None = option(None, "parameter set TOML (default: the paper's)",
+                                metavar="TOML")
+    out: str = option("runs/all", "run folder", metavar="DIR")
+    reports: str = option("reports", "report folder", metavar="DIR")
+    seed: int = option(0, "seed of every random step")
+
+    def __post_init__(self):
+        check(self)
 
 
 @dataclass(frozen=True)
 class Step:
-    """One pipeline step: a folder, the CLI arguments that fill it, and what it reads."""
+    """One pipeline step: a stage with its settings, input files and upstream steps."""
 
     name: str
-    args: tuple[str, ...]
-    reads: tuple[str, ...] = ()  # files (data) or earlier step names
+    stage: str
+    settings: object
+    files: dict[str, str | None] = field(default_factory=dict)
+    after: tuple[str, ...] = ()
 
 
-def pipeline_steps(run: Path, data: Path, reports: Path, quick: bool, seed: int) -> list[Step]:
+def pipeline_steps(settings: PipelineSettings) -> list[Step]:
     """The steps of ``bsf-robust all`` with their settings (quick: minutes; default: more)."""
-    draws, tune, chains = (150, 150, 2) if quick else (1000, 1000, 4)
-    sobol_n = "256" if quick else "1024"
-    scenarios = "30" if quick else "100"
-    eval_draws = ["--draws", "400"] if quick else []
-    evpi = "5" if quick else "20"
-    post = str(run / "calibrate")
+    quick, seed = settings.quick, settings.seed
+    files = {"data": settings.data, "params": settings.params}
+    params = {"params": settings.params}
+    scenarios = 30 if quick else 100
+    calibration = CalibrationSettings(draws=150, tune=150, chains=2, seed=seed) if quick else \
+        CalibrationSettings(seed=seed)
     return [
-        Step("data", ("fit", "--data", str(data), "--out", str(run / "data"), "--starts", "1",
-                      "--parameters", "k_ovi,gamma_f,gamma_m"), (str(data),)),
-        Step("calibrate", ("calibrate", "--data", str(data), "--out", post, "--draws",
-                           str(draws), "--tune", str(tune), "--chains", str(chains), "--seed",
-                           str(seed), "--no-progress"), (str(data),)),
-        Step("sensitivity", ("sensitivity", "--method", "sobol", "--n", sobol_n, "--out",
-                             str(run / "sensitivity"), "--seed", str(seed))),
-        Step("nominal", ("optimize", "--mode", "nominal", "--out", str(run / "nominal"))),
-        Step("mean", ("optimize", "--mode", "mean", "--posterior", post, "--scenarios",
-                      scenarios, "--seed", str(seed), "--out", str(run / "mean")),
-             ("calibrate",)),
-        Step("cvar", ("optimize", "--mode", "cvar", "--alpha", "0.1", "--posterior", post,
-                      "--scenarios", scenarios, "--seed", str(seed + 1), "--out",
-                      str(run / "cvar")), ("calibrate",)),
-        Step("evaluate", ("evaluate", "--schedule", str(run / "nominal" / "schedule.csv"),
-                          "--schedule", str(run / "mean" / "schedule.csv"), "--schedule",
-                          str(run / "cvar" / "schedule.csv"), "--posterior", post,
-                          "--evpi-draws", evpi, "--seed", str(seed), *eval_draws, "--out",
-                          str(run / "evaluate")), ("calibrate", "nominal", "mean", "cvar")),
-        Step("report", ("report", "--run", str(run), "--out", str(reports)),
+        Step("data", "fit", FitSettings(parameters=("k_ovi", "gamma_f", "gamma_m"), starts=1),
+             files),
+        Step("calibrate", "calibrate", calibration, files),
+        Step("sensitivity", "sensitivity",
+             SensitivitySettings(n=256 if quick else 1024, seed=seed), params),
+        Step("nominal", "optimize", OptimizeSettings(), params),
+        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios, seed),
+             params, ("calibrate",)),
+        Step("cvar", "optimize", OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1),
+                                                  scenarios, seed + 1), params, ("calibrate",)),
+        Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
+                                                      evpi_draws=5 if quick else 20, seed=seed),
+             params, ("calibrate", "nominal", "mean", "cvar")),
+        Step("report", "report", ReportSettings(), {},
              ("data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "evaluate")),
     ]
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+def step_folder(step: Step, settings: PipelineSettings) -> Path:
+    return Path(settings.reports) if step.stage == "report" else Path(settings.out) / step.name
 
 
-def _files(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): _sha256(p) for p in sorted(folder.rglob("*"))
-            if p.is_file() and p.name != MANIFEST}
+def provenance(step: Step, settings: PipelineSettings) -> dict[str, str]:
+    """Input name -> hash: input files by content, upstream steps by their manifest key."""
+    out = {name: input_hash(path) for name, path in step.files.items()}
+    for name in step.after:
+        folder = Path(settings.out) / name
+        out[name] = Manifest.read(folder).key if (folder / "manifest.json").exists() else \
+            "missing"
+    return out
 
 
-def _key(step: Step, run: Path) -> str:
-    parts = [__version__, *step.args]
-    for item in step.reads:
-        manifest = run / item / MANIFEST
-        if manifest.exists():
-            parts.append(manifest.read_text())
-        elif Path(item).is_file():
-            parts.append(_sha256(Path(item)))
-        else:
-            parts.append(f"missing:{item}")
-    return hashlib.sha256("\0".join(parts).encode()).hexdigest()
+def step_key(step: Step, settings: PipelineSettings) -> str:
+    return Manifest(step.stage, to_dict(step.settings), provenance(step, settings)).key
 
 
-def step_folder(step: Step, run: Path, reports: Path) -> Path:
-    return reports if step.name == "report" else run / step.name
+Runner = Callable[[Step, PipelineSettings, dict[str, str], Callable[[str], None]], Artefact]
 
 
-def freshness(step: Step, run: Path, reports: Path) -> tuple[bool, str]:
-    """(reusable, why) for a step's existing artefacts."""
-    folder = step_folder(step, run, reports)
-    manifest_path = folder / MANIFEST
-    if not manifest_path.exists():
-        return False, "no artefacts yet"
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError:
-        return False, "unreadable manifest"
-    if manifest.get("key") != _key(step, run):
-        return False, "inputs or settings changed"
-    for name, digest in manifest.get("files", {}).items():
-        path = folder / name
-        if not path.exists():
-            return False, f"missing artefact {name}"
-        if _sha256(path) != digest:
-            return False, f"corrupt artefact {name} (hash mismatch)"
-    return True, "fresh"
+def run_step(step: Step, settings: PipelineSettings, inputs: dict[str, str],
+             log: Callable[[str], None]) -> Artefact:
+    """Run one step's stage on its inputs (the real runner; tests pass fakes)."""
+    from . import stages
+    from .data import CensusData
+    from .parameters import ParameterSet, paper_parameters
+    from .report import RunArtefacts, render
+
+    params = ParameterSet.load(step.files["params"]) if step.files.get("params") else \
+        paper_parameters()
+    run = Path(settings.out)
+    if step.stage == "fit":
+        return stages.run_fit(step.settings, CensusData.load(step.files["data"]), params,
+                              inputs, log)
+    if step.stage == "calibrate":
+        return stages.run_calibrate(step.settings, CensusData.load(step.files["data"]), params,
+                                    inputs, progressbar=False, progress=log)
+    if step.stage == "sensitivity":
+        return stages.run_sensitivity_stage(step.settings, params, None, inputs, log)
+    draws = (stages.PosteriorArtefact.load(run / "calibrate").draws()
+             if "calibrate" in step.after else None)
+    if step.stage == "optimize":
+        return stages.run_optimize(step.settings, params, draws, inputs, log)
+    if step.stage == "evaluate":
+        plans = [stages.PlanArtefact.load(run / name).named() for name in step.after
+                 if name != "calibrate"]
+        return stages.run_evaluate(step.settings, plans, draws, params, inputs, log)
+    if step.stage == "report":
+        return render(RunArtefacts.load(run), inputs, step.settings)
+    raise ValueError(f"unknown stage {step.stage}")
 
 
-def run_pipeline(run: Path, data: Path, reports: Path, quick: bool = False, seed: int = 0,
-                 runner: Callable[[list[str]], int] | None = None,
-                 log: Callable[[str], None] | None = None) -> dict[str, str]:
+def run_pipeline(settings: PipelineSettings = PipelineSettings(), runner: Runner = run_step,
+                 log: Callable[[str], None] | None = None,
+                 steps: list[Step] | None = None) -> dict[str, str]:
     """Run every step that is not fresh; returns step -> 'reused' | 'ran'."""
-    from .cli import main as cli_main
-
-    runner = runner or cli_main
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    steps = pipeline_steps(run, data, reports, quick, seed)
+    log = log or (lambda msg: None)
+    steps = steps if steps is not None else pipeline_steps(settings)
     outcome = {}
     for number, step in enumerate(steps, start=1):
         prefix = f"[{number}/{len(steps)}] {step.name}"
-        fresh, why = freshness(step, run, reports)
+        folder = step_folder(step, settings)
+        inputs = provenance(step, settings)
+        key = step_key(step, settings)
+        fresh, why = freshness(folder, key)
         if fresh:
             log(f"{prefix}: reused (fresh artefacts)")
             outcome[step.name] = "reused"
             continue
         log(f"{prefix}: running ({why}) ...")
         clock = time.perf_counter()
-        code = runner(list(step.args))
-        if code != 0:
-            error = InputError if code == 2 else NumericalError
-            raise error(f"pipeline stopped at step '{step.name}' (exit code {code}); earlier "
-                        "artefacts are intact")
-        folder = step_folder(step, run, reports)
-        atomic_write_text(folder / MANIFEST, json.dumps(
-            {"step": step.name, "key": _key(step, run), "args": list(step.args),
-             "files": _files(folder), "seconds": time.perf_counter() - clock}, indent=2))
+        try:
+            artefact = runner(step, settings, inputs, lambda msg, p=prefix: log(f"{p}: {msg}"))
+        except InputError as err:
+            raise InputError(f"pipeline stopped at step '{step.name}': {err.one_line()}; "
+                             "earlier artefacts are intact") from None
+        except NumericalError as err:
+            raise NumericalError(f"pipeline stopped at step '{step.name}': {err}; earlier "
+                                 "artefacts are intact") from None
+        manifest = artefact.save(folder, time.perf_counter() - clock)
+        if manifest.key != key:
+            raise RuntimeError(f"step '{step.name}' wrote a manifest of other inputs or settings")
         log(f"{prefix}: done in {time.perf_counter() - clock:.0f} s")
         outcome[step.name] = "ran"
     return outcome

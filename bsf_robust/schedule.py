@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .io import atomic_write_text
+from .io import atomic_write_text, read_text
 from .model import LIGHT_BOUNDS_H, LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C
 
 SCHEDULE_COLUMNS: tuple[str, ...] = ("day", "temperature_c", "light_h")
@@ -88,11 +88,7 @@ class Schedule:
     def load(cls, path: str | Path) -> Schedule:
         """Read a schedule CSV; every problem is an :class:`InputError` naming file and line."""
         path = Path(path)
-        try:
-            text = path.read_text()
-        except (FileNotFoundError, IsADirectoryError, UnicodeDecodeError) as err:
-            raise InputError(f"cannot read: {err.__class__.__name__}", str(path)) from None
-        rows = list(csv.reader(io.StringIO(text)))
+        rows = list(csv.reader(io.StringIO(read_text(path))))
         if not rows:
             raise InputError("empty file (expected header day,temperature_c,light_h)", str(path), 1)
         header = [h.strip() for h in rows[0]]

@@ -115,6 +115,7 @@ class SensitivityResult:
     convergence: dict[str, float]
     n_simulations: int
     seconds: float
+    constant_outputs: tuple[str, ...] = ()  # outputs the factors do not move at all
 
     def table(self) -> list[dict]:
         rows = []
@@ -183,39 +184,73 @@ def _day_reaching(eggs: np.ndarray, fraction: float) -> np.ndarray:
     return np.where(k > 0, prev + frac, 0.0)
 
 
-def _sobol(problem_factory, evaluate, n: int, seed: int):
-    sp = problem_factory()
-    sp.sample_sobol(n, calc_second_order=False, seed=seed)
-    scalars, eggs = evaluate(sp.samples)
-    indices = {}
-    for j, output in enumerate(SCALAR_OUTPUTS):
-        indices[output] = _analyze_sobol(problem_factory, sp.samples, scalars[:, j], seed)
-    time_resolved = {"S1": [], "ST": [], "S1_conf": [], "ST_conf": []}
-    for day in range(1, eggs.shape[1]):
-        res = _analyze_sobol(problem_factory, sp.samples, eggs[:, day], seed)
-        for key in time_resolved:
-            time_resolved[key].append(res[key])
-    return indices, {k: np.array(v) for k, v in time_resolved.items()}, sp.samples.shape[0]
+def _bootstrap_seed(seed: int) -> int:
+    """SALib's Sobol analysis seeds its bootstrap only ``if seed:``, so seed 0 would draw
+    unseeded confidence intervals: derive a nonzero seed from the user's."""
+    return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]) | 1
 
 
-def _analyze_sobol(problem_factory, samples, y, seed):
+def _day_outputs(n_days: int) -> list[str]:
+    return [f"egg_mass_mg_day_{day}" for day in range(1, n_days + 1)]
+
+
+def _analyze(problem_factory, samples: np.ndarray, results: np.ndarray, outputs, method: str,
+             seed: int) -> tuple[dict[str, dict[str, np.ndarray]], set[str]]:
+    """Indices of every named output from one SALib ``ProblemSpec`` with ``outputs``.
+
+    An exactly constant output has nothing to explain (its variance is 0 and SALib would
+    divide by it): its indices are 0, and it is returned among the constant outputs.
+    """
+    keys = ("S1", "S1_conf", "ST", "ST_conf") if method == "sobol" else (
+        "mu_star", "mu_star_conf", "sigma")
+    scale = np.maximum(1.0, np.abs(results).max(axis=0))
+    constant = {o for o, span, sc in zip(outputs, np.ptp(results, axis=0), scale, strict=True)
+                if span <= 1e-12 * sc}
+    varying = [j for j, o in enumerate(outputs) if o not in constant]
     d = samples.shape[1]
-    if np.ptp(y) <= 1e-12 * max(1.0, np.abs(y).max()):  # constant output: nothing to explain
-        zeros = np.zeros(d)
-        return {"S1": zeros, "S1_conf": zeros, "ST": zeros, "ST_conf": zeros}
+    indices = {o: {k: np.zeros(d) for k in keys} for o in constant}
+    if varying:
+        sp = problem_factory()
+        sp["outputs"] = [outputs[j] for j in varying]
+        sp.set_samples(samples)
+        sp.set_results(results[:, varying] if len(varying) > 1 else results[:, varying[0]])
+        if method == "sobol":
+            sp.analyze_sobol(calc_second_order=False, conf_level=0.95,
+                             seed=_bootstrap_seed(seed), print_to_console=False)
+        else:
+            sp.analyze_morris(num_levels=4, seed=seed, print_to_console=False,
+                              conf_level=0.95)
+        analysis = sp.analysis if len(varying) > 1 else {outputs[varying[0]]: sp.analysis}
+        for output, res in analysis.items():
+            indices[output] = {k: np.asarray(res[k], dtype=float) for k in keys}
+    return {o: indices[o] for o in outputs}, constant
+
+
+def _sample_and_analyze(problem_factory, evaluate, method: str, n: int, seed: int):
     sp = problem_factory()
-    sp.set_samples(samples)
-    sp.set_results(y)
-    sp.analyze_sobol(calc_second_order=False, conf_level=0.95, seed=seed, print_to_console=False)
-    res = sp.analysis
-    res = res[next(iter(res))] if "S1" not in res else res
-    return {k: np.asarray(res[k], dtype=float) for k in ("S1", "S1_conf", "ST", "ST_conf")}
+    if method == "sobol":
+        sp.sample_sobol(n, calc_second_order=False, seed=seed)
+    else:
+        sp.sample_morris(n, num_levels=4, seed=seed)
+    scalars, eggs = evaluate(sp.samples)
+    indices, constant = _analyze(problem_factory, sp.samples, scalars, SCALAR_OUTPUTS, method,
+                                 seed)
+    days = _day_outputs(eggs.shape[1] - 1)
+    by_day, _ = _analyze(problem_factory, sp.samples, eggs[:, 1:], days, method, seed)
+    keys = next(iter(by_day.values())).keys()
+    time_resolved = {k: np.array([by_day[day][k] for day in days]) for k in keys}
+    return indices, time_resolved, sp.samples.shape[0], constant
 
 
 def run_sensitivity(space: FactorSpace, base: ParameterSet, method: str = "sobol",
                     n: int = 1024, seed: int = 0, check_convergence: bool = True,
                     problem_factory=None, evaluate=None) -> SensitivityResult:
-    """Sobol (first/total order with 95 % CIs; N a power of 2) or Morris over ``space``."""
+    """Sobol (first/total order with 95 % CIs; N a power of 2) or Morris over ``space``.
+
+    Outputs are the named outputs of one SALib ``ProblemSpec`` each: :data:`SCALAR_OUTPUTS`,
+    and the egg mass of each day for the time-resolved indices. Same seed, same indices and
+    confidence intervals.
+    """
     import time
 
     if method not in ("sobol", "morris"):
@@ -225,36 +260,14 @@ def run_sensitivity(space: FactorSpace, base: ParameterSet, method: str = "sobol
     problem_factory = problem_factory or space.problem
     evaluate = evaluate or ModelOutputs(space, base)
     clock = time.perf_counter()
-    if method == "sobol":
-        indices, time_resolved, count = _sobol(problem_factory, evaluate, n, seed)
-        convergence = {}
-        if check_convergence:
-            doubled, _, count2 = _sobol(problem_factory, evaluate, 2 * n, seed)
-            count += count2
-            for output in indices:
-                convergence[output] = float(np.max(np.abs(doubled[output]["ST"]
-                                                          - indices[output]["ST"])))
-    else:
-        sp = problem_factory()
-        sp.sample_morris(n, num_levels=4, seed=seed)
-        scalars, eggs = evaluate(sp.samples)
-        count = sp.samples.shape[0]
-        indices, time_resolved, convergence = {}, {"mu_star": []}, {}
-        for j, output in enumerate(SCALAR_OUTPUTS):
-            indices[output] = _analyze_morris(problem_factory, sp.samples, scalars[:, j], seed)
-        for day in range(1, eggs.shape[1]):
-            time_resolved["mu_star"].append(
-                _analyze_morris(problem_factory, sp.samples, eggs[:, day], seed)["mu_star"])
-        time_resolved = {k: np.array(v) for k, v in time_resolved.items()}
+    indices, time_resolved, count, constant = _sample_and_analyze(problem_factory, evaluate,
+                                                                  method, n, seed)
+    convergence = {}
+    if method == "sobol" and check_convergence:
+        doubled, _, count2, _ = _sample_and_analyze(problem_factory, evaluate, method, 2 * n,
+                                                    seed)
+        count += count2
+        convergence = {o: float(np.max(np.abs(doubled[o]["ST"] - indices[o]["ST"])))
+                       for o in indices if o not in constant}
     return SensitivityResult(method, space, n, indices, time_resolved, convergence, count,
-                             time.perf_counter() - clock)
-
-
-def _analyze_morris(problem_factory, samples, y, seed):
-    sp = problem_factory()
-    sp.set_samples(samples)
-    sp.set_results(y)
-    sp.analyze_morris(num_levels=4, seed=seed, print_to_console=False, conf_level=0.95)
-    res = sp.analysis
-    res = res[next(iter(res))] if "mu_star" not in res else res
-    return {k: np.asarray(res[k], dtype=float) for k in ("mu_star", "mu_star_conf", "sigma")}
+                             time.perf_counter() - clock, tuple(sorted(constant)))

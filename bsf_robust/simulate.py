@@ -26,8 +26,10 @@ from .model import (
     build_rhs,
     initial_state,
 )
+from .observation import live_flies
 from .parameters import Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
+from .settings import check, option
 
 #: Explicit Runge-Kutta tableaus (A, b) for the fixed-step day integrator.
 TABLEAUS: dict[str, tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]] = {
@@ -50,28 +52,16 @@ class Integrator:
     steps 5.9e-6; DP5 at 12 steps 5.2e-6 with 34 % fewer operations than RK4 at 40.
     """
 
-    method: str = "dp5"
-    steps_per_day: int = 12
+    method: str = option("dp5", "fixed-step Runge-Kutta method (dp5: Dormand-Prince 5th "
+                         "order)", choices=tuple(TABLEAUS))
+    steps_per_day: int = option(12, "integrator steps per day (12 with dp5: error < 1e-5 of "
+                                "each state's range)", minimum=1, metavar="M")
 
     def __post_init__(self):
-        if self.method not in TABLEAUS:
-            raise InputError(f"unknown integrator '{self.method}' ({', '.join(TABLEAUS)})")
-        if self.steps_per_day < 1:
-            raise InputError(f"steps per day must be >= 1, got {self.steps_per_day}")
+        check(self)
 
 
 DEFAULT_INTEGRATOR = Integrator()
-
-FEMALE_STATES = ("N_f_young", "N_f_active", "N_mate", "N_fert", "N_f_old")
-MALE_STATES = ("N_m_young", "N_m_active", "N_mate", "N_m_old")
-_FEMALE_INDEX = [STATE_INDEX[s] for s in FEMALE_STATES]
-_MALE_INDEX = [STATE_INDEX[s] for s in MALE_STATES]
-
-
-def live_flies(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Live females and males from state arrays whose last axis is STATE_NAMES."""
-    return states[..., _FEMALE_INDEX].sum(axis=-1), states[..., _MALE_INDEX].sum(axis=-1)
-
 
 @lru_cache(maxsize=8)
 def day_step(options: ModelOptions = ModelOptions(),

@@ -1,0 +1,483 @@
+"""The stages of the pipeline: for each, its settings, a ``run`` function and its artefact.
+
+A stage's settings dataclass is the one source of its defaults, bounds and help text (the
+CLI is generated from it, :mod:`bsf_robust.settings`). ``run_*(settings, inputs...,
+provenance)`` computes from domain objects (a census, a parameter set, posterior draws,
+schedules) and returns an artefact that can ``save(folder)`` and ``load(folder)`` itself with
+a manifest (:mod:`bsf_robust.artefacts`). ``provenance`` maps each input's name to its hash
+for the manifest. Neither the CLI nor the pipeline knows a file name of another stage.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .artefacts import Artefact, Manifest
+from .control import Economics, OCPSettings, optimize
+from .data import CensusData
+from .errors import InputError
+from .evaluate import NamedSchedule, evaluate
+from .io import read_text
+from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
+from .observation import ObservationNoise
+from .parameters import CageOptions, ParameterSet
+from .plots import (
+    most_correlated,
+    plot_census_fit,
+    plot_curve_fit,
+    plot_egg_distributions,
+    plot_fan,
+    plot_fit_residuals,
+    plot_pair,
+    plot_predictive_bands,
+    plot_prior_posterior,
+    plot_rank,
+    plot_schedules,
+    plot_sensitivity_bars,
+    plot_time_resolved,
+    plot_trajectories,
+    png,
+)
+from .posterior import ParameterDraws
+from .schedule import Schedule
+from .settings import check, group, option, to_dict
+from .simulate import Integrator, Simulator
+
+Progress = Callable[[str], None] | None
+
+
+def _say(progress: Progress, message: str) -> None:
+    if progress:
+        progress(message)
+
+
+# -- data check and least squares -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Least-squares identification (the paper's lsqcurvefit step)."""
+
+    parameters: tuple[str, ...] = option(DYNAMIC_PARAMETER_NAMES, "comma-separated dynamic "
+                                         "parameters to fit to a census", metavar="NAMES")
+    starts: int = option(4, "multistart: number of starting points", minimum=1)
+    seed: int = option(0, "seed of the multistart points")
+    curve: str | None = option(None, "which Logan-10 curve temperature response data "
+                               "describe (needed for temperature_c,response data)",
+                               choices=LOGAN_CURVES)
+
+    def __post_init__(self):
+        check(self)
+
+
+@dataclass(frozen=True, eq=False)
+class FitArtefact(Artefact):
+    """A census fit: estimates, goodness of fit and the fitted parameter set."""
+
+    STAGE = "fit"
+    report: dict
+    parameters_toml: str
+
+    def write_files(self, out: Path) -> None:
+        (out / "fit_report.json").write_text(json.dumps(self.report, indent=2))
+        rows = ["parameter,initial,estimate,standard_error,relative_se"]
+        rows += [f"{n},{p['initial']:.6g},{p['estimate']:.6g},{p['standard_error']:.6g},"
+                 f"{p['relative_se']:.4g}" for n, p in self.report["parameters"].items()]
+        (out / "estimates.csv").write_text("\n".join(rows) + "\n")
+        (out / "parameters.toml").write_text(self.parameters_toml)
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        return cls(manifest, figures, json.loads(read_text(folder / "fit_report.json")),
+                   read_text(folder / "parameters.toml"))
+
+
+def run_fit(settings: FitSettings, census: CensusData, params: ParameterSet,
+            provenance: dict[str, str], progress: Progress = None) -> FitArtefact:
+    from .fit import fit_census
+
+    fit = fit_census(census, settings.parameters, params, starts=settings.starts,
+                     seed=settings.seed, progress=progress)
+    report = fit.to_dict() | {"data": census.source, "seed": settings.seed,
+                              "starts": settings.starts}
+    title = f"least-squares fit to {Path(census.source or 'census').name}"
+    figures = {"fit_trajectories.png": png(plot_census_fit, census, fit.predictions,
+                                           title=title),
+               "fit_residuals.png": png(plot_fit_residuals, census, fit.predictions)}
+    return FitArtefact(Manifest("fit", to_dict(settings), provenance), figures, report,
+                       fit.parameters(params).to_toml())
+
+
+@dataclass(frozen=True, eq=False)
+class CurveFitArtefact(Artefact):
+    """A Logan-10 or light-curve fit to response data."""
+
+    STAGE = "curve-fit"
+    report: dict
+    parameters_toml: str
+
+    def write_files(self, out: Path) -> None:
+        (out / "curve_fit.json").write_text(json.dumps(self.report, indent=2))
+        (out / "parameters.toml").write_text(self.parameters_toml)
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        return cls(manifest, figures, json.loads(read_text(folder / "curve_fit.json")),
+                   read_text(folder / "parameters.toml"))
+
+
+def run_curve_fit(settings: FitSettings, data, params: ParameterSet,
+                  provenance: dict[str, str]) -> CurveFitArtefact:
+    from .fit import fit_light_curve, fit_logan_curve
+
+    if data.variable == "temperature_c":
+        if settings.curve is None:
+            raise InputError("temperature response data need --curve energy|stage|egg",
+                             data.source)
+        result = fit_logan_curve(data, params.curve(settings.curve))
+        fitted = replace(params, **{f"logan_{settings.curve}": result.curve})
+    else:
+        result = fit_light_curve(data, params.light)
+        fitted = replace(params, light=result.curve)
+    return CurveFitArtefact(Manifest("curve-fit", to_dict(settings), provenance),
+                            {"curve_fit.png": png(plot_curve_fit, result)}, result.to_dict(),
+                            fitted.validate().to_toml())
+
+
+# -- Bayesian calibration -------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class PosteriorArtefact(Artefact):
+    """``posterior.nc`` (ArviZ InferenceData), its summary table and diagnostics."""
+
+    STAGE = "calibrate"
+    idata: object
+    summary: object  # pandas DataFrame of az.summary
+    diagnostics: dict
+
+    def write_files(self, out: Path) -> None:
+        self.idata.to_netcdf(str(out / "posterior.nc"), engine="h5netcdf")
+        self.summary.to_csv(out / "summary.csv")
+        (out / "diagnostics.json").write_text(json.dumps(self.diagnostics, indent=2,
+                                                         default=str))
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        import arviz as az
+        import pandas as pd
+
+        return cls(manifest, figures, az.from_netcdf(folder / "posterior.nc"),
+                   pd.read_csv(folder / "summary.csv", index_col=0),
+                   json.loads(read_text(folder / "diagnostics.json")))
+
+    def draws(self) -> ParameterDraws:
+        return ParameterDraws.from_idata(self.idata, "posterior")
+
+
+def run_calibrate(settings, census: CensusData, params: ParameterSet,
+                  provenance: dict[str, str], progressbar: bool = True,
+                  progress: Progress = None) -> PosteriorArtefact:
+    """NUTS on the census, then diagnostics and the figures a user checks a posterior with:
+    rank plots, pairs, prior against posterior, the model band without observation noise
+    and the posterior predictive with it (with the share of observations inside its 90 %
+    band)."""
+    from .calibrate import band_coverage, calibrate, census_predictive
+
+    _say(progress, f"{len(census)} experiments; building the model (compiles C once per "
+                   "machine) ...")
+    idata, diag, summary, cal = calibrate(census, settings, params, progressbar=progressbar)
+    names = settings.parameter_names()
+    draws = ParameterDraws.from_idata(idata, census.source or "census", names)
+    rng = np.random.default_rng([settings.seed, 2])
+    subset = ParameterDraws(draws.names, draws.values[np.sort(rng.choice(
+        len(draws), min(200, len(draws)), replace=False))], draws.source)
+    model_band = census_predictive(census, subset, params, None, settings.seed)
+    predictive = np.stack([idata.posterior_predictive[c].values.reshape(
+        -1, len(census), idata.posterior_predictive.sizes["day"])
+        for c in ("females_alive", "males_alive", "egg_mass_mg")], axis=-1)
+    observed = np.stack([idata.observed_data[c].values for c in
+                         ("females_alive", "males_alive", "egg_mass_mg")], axis=-1)
+    coverage = band_coverage(observed, predictive, 0.9)
+    coverage_model = band_coverage(observed, model_band, 0.9)
+    diagnostics = diag.to_dict() | {
+        "data": census.source, "provenance": list(census.provenance),
+        "experiments": [e.name for e in census],
+        "parameter_names": list(names),
+        "predictive_coverage_90": coverage, "model_band_coverage_90": coverage_model}
+    figures = {
+        "trace_rank.png": png(plot_rank, idata, names),
+        "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),
+        "model_band.png": png(plot_predictive_bands, census, model_band,
+                              title="model trajectories under posterior draws (no "
+                                    f"observation noise): median and 5-95 % band; "
+                                    f"{coverage_model:.0%} of observations inside"),
+        "posterior_predictive.png": png(plot_predictive_bands, census, predictive,
+                                        title="posterior predictive (model plus observation "
+                                              "noise): median and 5-95 % band; "
+                                              f"{coverage:.0%} of observations inside (90 % "
+                                              "expected)"),
+        "prior_posterior.png": png(plot_prior_posterior, draws.values, names,
+                                   [cal.nominal(n) for n in names], settings.prior_sigma_log),
+    }
+    return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
+                             figures, idata, summary, diagnostics)
+
+
+# -- global sensitivity ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SensitivitySettings:
+    """Global sensitivity of the outputs to a factor space (SALib)."""
+
+    method: str = option("sobol", "Sobol (first and total order) or Morris screening",
+                         choices=("sobol", "morris"))
+    n: int = option(1024, "base sample size (Sobol: a power of 2; Morris: trajectories)",
+                    minimum=2)
+    space: str = option("parameters", "parameters (the 12 dynamic ones, uniform on +-spread), "
+                        "posterior (between its 5 and 95 % quantiles; needs --posterior), "
+                        "climate (constant T, light, feed) or a factor-space TOML file",
+                        metavar="SPACE")
+    spread: float = option(0.3, "half-width of the 'parameters' space, relative to each "
+                           "value", above=0.0, below=1.0)
+    seed: int = option(0, "seed of the sample and of the bootstrap confidence intervals")
+    convergence: bool = option(True, "rerun Sobol at 2N and report how much the total-order "
+                               "indices moved")
+
+    def __post_init__(self):
+        check(self)
+
+
+@dataclass(frozen=True, eq=False)
+class SensitivityArtefact(Artefact):
+    """``sobol.csv`` or ``morris.csv`` (SPEC section 4) and ``sensitivity.json``."""
+
+    STAGE = "sensitivity"
+    table_csv: str
+    details: dict
+
+    @property
+    def method(self) -> str:
+        return self.details["method"]
+
+    def rows(self, output: str = "egg_mass_mg_final") -> list[dict]:
+        import csv
+        import io
+
+        rows = [r for r in csv.DictReader(io.StringIO(self.table_csv)) if r["output"] == output]
+        key = "ST" if self.method == "sobol" else "mu_star"
+        return sorted(rows, key=lambda r: -float(r[key]))
+
+    def write_files(self, out: Path) -> None:
+        (out / f"{self.method}.csv").write_text(self.table_csv)
+        (out / "sensitivity.json").write_text(json.dumps(self.details, indent=2))
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        details = json.loads(read_text(folder / "sensitivity.json"))
+        return cls(manifest, figures, read_text(folder / f"{details['method']}.csv"), details)
+
+
+def factor_space(settings: SensitivitySettings, params: ParameterSet,
+                 draws: ParameterDraws | None):
+    from .sensitivity import FactorSpace
+
+    if settings.space == "parameters":
+        return FactorSpace.parameters(params, settings.spread)
+    if settings.space == "climate":
+        return FactorSpace.climate()
+    if settings.space == "posterior":
+        if draws is None:
+            raise InputError("--space posterior needs --posterior PATH")
+        return FactorSpace.posterior(draws)
+    return FactorSpace.load(settings.space)
+
+
+def run_sensitivity_stage(settings: SensitivitySettings, params: ParameterSet,
+                          draws: ParameterDraws | None, provenance: dict[str, str],
+                          progress: Progress = None) -> SensitivityArtefact:
+    from .sensitivity import run_sensitivity
+
+    space = factor_space(settings, params, draws)
+    _say(progress, f"{settings.method} over {len(space.names)} factors ({space.label})")
+    result = run_sensitivity(space, params, settings.method, settings.n, settings.seed,
+                             check_convergence=settings.convergence)
+    details = {"method": settings.method, "n": settings.n, "space": space.label,
+               "factors": dict(zip(space.names, space.bounds, strict=True)),
+               "simulations": result.n_simulations, "seconds": result.seconds,
+               "constant_outputs": list(result.constant_outputs),
+               "convergence_max_abs_ST_change_N_to_2N": result.convergence,
+               "time_resolved": {k: v.tolist() for k, v in result.time_resolved.items()}}
+    figures = {f"{settings.method}_indices.png": png(plot_sensitivity_bars, result),
+               "time_resolved.png": png(plot_time_resolved, result)}
+    return SensitivityArtefact(Manifest("sensitivity", to_dict(settings), provenance), figures,
+                               result.to_csv_text(), details)
+
+
+# -- optimal control ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OptimizeSettings:
+    """One schedule: the paper's OCP (nominal) or a scenario OCP over posterior draws."""
+
+    ocp: OCPSettings = group(OCPSettings, "problem")
+    scenarios: int = option(100, "posterior draws (scenarios) optimised over", minimum=1,
+                            metavar="S")
+    seed: int = option(0, "seed for choosing the scenarios")
+    cage: CageOptions = group(CageOptions, "cage")
+
+    def __post_init__(self):
+        check(self)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanArtefact(Artefact):
+    """``schedule.csv`` and ``summary.json`` (SPEC section 4)."""
+
+    STAGE = "optimize"
+    schedule: Schedule
+    summary: dict
+
+    @property
+    def mode(self) -> str:
+        return self.summary["mode"]
+
+    @property
+    def label(self) -> str:
+        """The name evaluation gives this plan (cvar with its alpha)."""
+        if self.mode == "cvar":
+            return f"cvar{self.summary['alpha']:g}"
+        return self.mode
+
+    def write_files(self, out: Path) -> None:
+        (out / "schedule.csv").write_text(self.schedule.to_csv_text())
+        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        return cls(manifest, figures, Schedule.load(folder / "schedule.csv"),
+                   json.loads(read_text(folder / "summary.json")))
+
+    def named(self) -> NamedSchedule:
+        return NamedSchedule(self.label, self.schedule,
+                             tuple(self.summary.get("scenarios_used") or ()), self.mode)
+
+
+def run_optimize(settings: OptimizeSettings, params: ParameterSet,
+                 draws: ParameterDraws | None, provenance: dict[str, str],
+                 progress: Progress = None) -> PlanArtefact:
+    ocp, cage = settings.ocp, settings.cage.cage()
+    if ocp.mode == "nominal":
+        theta, used, source = params.theta(cage)[None, :], None, "parameter set"
+    else:
+        if draws is None:
+            raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
+        valid = np.flatnonzero(draws.valid(params))
+        if settings.scenarios > valid.size:
+            raise InputError(f"--scenarios {settings.scenarios} exceeds the {valid.size} usable "
+                             "draws")
+        used = np.sort(np.random.default_rng(settings.seed).choice(valid, settings.scenarios,
+                                                                   replace=False))
+        theta, source = draws.theta(params, cage, used), draws.source
+        used = used.tolist()
+    result = optimize(theta, ocp, progress=progress)
+    summary = result.summary(used, source) | {
+        "economics_report": Economics().report(result.schedule, float(np.mean(
+            result.egg_mass_mg))), "feed": settings.cage.feed, "n0": settings.cage.n0}
+    sim = Simulator()
+    figure = png(plot_trajectories, {
+        "benchmark": sim.simulate(Schedule.benchmark(ocp.n_days), params, cage),
+        ocp.mode: sim.simulate(result.schedule, params, cage)},
+        title=f"{ocp.mode} schedule vs benchmark (simulated with the parameter set)")
+    return PlanArtefact(Manifest("optimize", to_dict(settings), provenance),
+                        {"schedule.png": figure}, result.schedule, summary)
+
+
+# -- out-of-sample evaluation ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EvaluateSettings:
+    """Schedules compared on posterior draws that no optimisation used."""
+
+    draws: int | None = option(None, "use N held-out draws (default all)", minimum=2,
+                               metavar="N")
+    evpi_draws: int = option(20, "draws for the EVPI estimate, one OCP each (0 skips)",
+                             minimum=0, metavar="K")
+    seed: int = option(0, "seed of the held-out subset and of the EVPI draws")
+    cage: CageOptions = group(CageOptions, "cage")
+
+    def __post_init__(self):
+        check(self)
+
+
+@dataclass(frozen=True, eq=False)
+class EvaluationArtefact(Artefact):
+    """``evaluation.json`` (SPEC section 4) and ``value_of_information.json``."""
+
+    STAGE = "evaluate"
+    stats: dict
+    value_of_information: dict
+
+    def write_files(self, out: Path) -> None:
+        (out / "evaluation.json").write_text(json.dumps(self.stats, indent=2))
+        (out / "value_of_information.json").write_text(json.dumps(self.value_of_information,
+                                                                  indent=2))
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        return cls(manifest, figures, json.loads(read_text(folder / "evaluation.json")),
+                   json.loads(read_text(folder / "value_of_information.json")))
+
+
+def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
+                 draws: ParameterDraws, params: ParameterSet, provenance: dict[str, str],
+                 progress: Progress = None) -> EvaluationArtefact:
+    result = evaluate(schedules, draws, params, settings.cage.cage(), settings.draws,
+                      settings.seed, settings.evpi_draws, progress=progress)
+    figures = {"egg_mass_distributions.png": png(plot_egg_distributions, result),
+               "egg_mass_fan.png": png(plot_fan, result),
+               "schedules.png": png(plot_schedules, result.schedules)}
+    return EvaluationArtefact(Manifest("evaluate", to_dict(settings), provenance), figures,
+                              json.loads(result.to_json()),
+                              json.loads(result.value_of_information_json(draws.source)))
+
+
+# -- commands outside the pipeline: simulate and synth --------------------------------------
+
+
+@dataclass(frozen=True)
+class SimulateSettings:
+    """One cage under a daily schedule (default: the paper's benchmark)."""
+
+    temperature: float = option(25.0, "constant temperature (without --schedule)", unit="C",
+                                minimum=15.0, maximum=40.0, metavar="C")
+    light: float = option(16.0, "constant light per day (without --schedule)", unit="h",
+                          minimum=2.0, maximum=24.0, metavar="H")
+    days: int = option(14, "number of days (without --schedule)", minimum=1, maximum=10_000)
+    integrator: Integrator = group(Integrator, "integrator")
+    cage: CageOptions = group(CageOptions, "cage")
+
+    def __post_init__(self):
+        check(self)
+
+
+@dataclass(frozen=True)
+class SynthSettings:
+    """Synthetic census experiments from the model (SPEC section 3's observation model)."""
+
+    seed: int = option(0, "random seed")
+    noise: ObservationNoise = group(ObservationNoise, "observation model")
+    response: str | None = option(None, "instead of census data, write response-curve data "
+                                  "of this curve", choices=(*LOGAN_CURVES, "light"))
+
+    def __post_init__(self):
+        check(self)
+
