@@ -30,15 +30,14 @@ from bsf_robust.calibrate import (
     CalibrationSettings,
 )
 from bsf_robust.data import CensusData
-from bsf_robust.fit import observation_pairs
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, N_STATES, THETA_NAMES, derivatives
+from bsf_robust.observation import ObservationPairs, measure
 from bsf_robust.parameters import paper_parameters
-from bsf_robust.simulate import FEMALE_STATES, MALE_STATES, STATE_INDEX
 
 
 def pymc_ode_model(census: CensusData, sigma_log: float = 0.3) -> pm.Model:
     base = paper_parameters()
-    pairs = observation_pairs(census)
+    pairs = ObservationPairs.of(census)
     with pm.Model() as model:
         rvs = [pm.LogNormal(n, mu=math.log(base.dynamic()[n]), sigma=sigma_log)
                for n in DYNAMIC_PARAMETER_NAMES]
@@ -63,16 +62,8 @@ def pymc_ode_model(census: CensusData, sigma_log: float = 0.3) -> pm.Model:
             y0 = [n_f0, n_m0, 0, 0, 0, 0, 0, 0, n_f0, n_m0, 0]
             sol = ode(y0=y0, theta=pt.stack(rvs))
             states = pt.concatenate([pt.as_tensor_variable(np.array(y0, float))[None, :], sol])
-            female = sum(states[:, STATE_INDEX[s]] for s in FEMALE_STATES)
-            male = sum(states[:, STATE_INDEX[s]] for s in MALE_STATES)
-            levels.append(pt.stack([female, male, states[:, STATE_INDEX["egg_mass_mg"]]],
-                                   axis=1).ravel())
-        levels = pt.concatenate(levels)
-        survival = pt.clip(levels[pairs.count_now] / levels[pairs.count_prev], 1e-12, 1 - 1e-12)
-        pm.Binomial("survivors", n=pairs.count_n, p=survival, observed=pairs.count_obs)
-        model_inc = levels[pairs.egg_now] - levels[pairs.egg_prev]
-        pm.Normal("egg_log_increment", mu=pt.log(pt.maximum(model_inc, 0) + pairs.egg_offset),
-                  sigma=egg_sigma, observed=pairs.egg_obs)
+            levels.append(measure(states).ravel())
+        pairs.likelihood(pt.concatenate(levels), egg_sigma)
     return model
 
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import time
 
-from bsf_robust.data import ExperimentDesign, ObservationModel, default_designs, synthesize
+from bsf_robust.data import ExperimentDesign, default_designs, synthesize
 from bsf_robust.fit import fit_census
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.observation import ObservationNoise
 from bsf_robust.parameters import Cage, paper_parameters
 
 FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
@@ -28,7 +29,7 @@ def main() -> None:
                 for d in default_designs())
     settings = {
         "low noise (N0 1e7, egg sd 0.001)": synthesize(low, truth, seed=3,
-                                                       observation=ObservationModel(0.001, 0.0)),
+                                                       observation=ObservationNoise(0.001, 0.0)),
         "as shipped (N0 300-500, egg sd 0.1)": synthesize(seed=3, params=truth),
     }
     for label, census in settings.items():

@@ -41,12 +41,13 @@ def current_source() -> str:
 
 
 def input_hash(path: str | Path | None) -> str:
-    """What an input contributes to a key: the file's SHA-256 (or a manifest's key)."""
+    """What an input contributes to a key: the file's SHA-256, or for an artefact folder its
+    manifest's content hash."""
     if path is None:
         return "default"
     path = Path(path)
     if path.is_dir() and (path / MANIFEST).exists():
-        return Manifest.read(path).key
+        return Manifest.read(path).content
     if path.is_dir():
         raise InputError("folder has no manifest.json (not an artefact folder)", str(path))
     if not path.exists():
@@ -65,6 +66,13 @@ class Manifest:
     version: str = __version__
     files: dict[str, str] = field(default_factory=dict)
     seconds: float | None = None
+
+    @property
+    def content(self) -> str:
+        """What a downstream step depends on: this key and the bytes written under it (a
+        rerun that writes the same files changes nothing downstream)."""
+        return hashlib.sha256((self.key + json.dumps(self.files, sort_keys=True)).encode()
+                              ).hexdigest()
 
     @property
     def key(self) -> str:
@@ -116,21 +124,35 @@ def freshness(folder: str | Path, key: str) -> tuple[bool, str]:
 class Artefact:
     """Base of the stage artefacts: a manifest, PNG figures, and the stage's own files.
 
-    Subclasses set :attr:`STAGE`, write their files in :meth:`write_files` and read them back
-    in :meth:`read_files`; :meth:`save` and :meth:`load` do the rest for all of them.
+    Subclasses set :attr:`STAGE` and :attr:`FILES` ((field, file name) pairs: ``.json`` files hold
+    a dict, any other a text); a field that needs its own format overrides
+    :meth:`write_files` / :meth:`read_files`. :meth:`save` and :meth:`load` do the rest.
     """
 
     STAGE: ClassVar[str] = ""
+    FILES: ClassVar[tuple[tuple[str, str], ...]] = ()
 
     manifest: Manifest
     figures: dict[str, bytes]
 
     def write_files(self, out: Path) -> None:
-        raise NotImplementedError
+        for name, file in self.FILES:
+            value = getattr(self, name)
+            text = json.dumps(value, indent=2, default=str) if file.endswith(".json") else value
+            (out / file).write_text(text)
 
     @classmethod
     def read_files(cls, folder: Path, manifest: Manifest, figures: dict[str, bytes]):
-        raise NotImplementedError
+        return cls(manifest, figures, **cls.read_declared(folder))
+
+    @classmethod
+    def read_declared(cls, folder: Path) -> dict:
+        """The :attr:`FILES` fields as read from ``folder``."""
+        out = {}
+        for name, file in cls.FILES:
+            text = read_text(Path(folder) / file)
+            out[name] = json.loads(text) if file.endswith(".json") else text
+        return out
 
     def save(self, folder: str | Path, seconds: float | None = None) -> Manifest:
         """Write the files, figures and manifest into ``folder`` atomically."""

@@ -278,7 +278,7 @@ def _report(settings: ReportSettings, args, say) -> None:
     from .artefacts import Manifest
 
     run = Path(args.run)
-    provenance = {p.parent.name: Manifest.read(p.parent).key
+    provenance = {p.parent.name: Manifest.read(p.parent).content
                   for p in sorted(run.glob("*/manifest.json"))}
     artefact = render(RunArtefacts.load(run), provenance, settings)
     artefact.save(args.out)

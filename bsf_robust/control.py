@@ -32,7 +32,7 @@ from .model import (
     initial_state,
 )
 from .schedule import Schedule
-from .settings import check, group, option
+from .settings import Settings, group, option
 from .simulate import DEFAULT_INTEGRATOR, Integrator, day_step, horizon_function
 
 MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
@@ -44,7 +44,7 @@ EGG = STATE_INDEX["egg_mass_mg"]
 
 
 @dataclass(frozen=True)
-class ObjectiveWeights:
+class ObjectiveWeights(Settings):
     """Weights of the paper's objective (section III); egg mass enters in grams."""
 
     Q: float = option(1e4, "weight Q of the running egg mass, per g and day", minimum=0.0,
@@ -57,9 +57,6 @@ class ObjectiveWeights:
                         flag="--weight-r22")
     T_amb: float = option(20.0, "ambient temperature: holding it costs nothing", unit="C",
                           flag="--ambient-c")
-
-    def __post_init__(self):
-        check(self)
 
     def effort(self, temperature_c, light_h):
         """Input cost ``sum_k R11 (T_k - T_amb)^2 + R22 tau_k^2`` (numpy or CasADi rows)."""
@@ -125,7 +122,7 @@ class Economics:
 
 
 @dataclass(frozen=True)
-class OCPSettings:
+class OCPSettings(Settings):
     """The optimal control problem and its solver (paper section III, SPEC section 2)."""
 
     n_days: int = option(14, "horizon in days", minimum=1, maximum=366, flag="--days",
@@ -145,9 +142,6 @@ class OCPSettings:
     economics: Economics = field(default_factory=Economics)
     integrator: Integrator = DEFAULT_INTEGRATOR
     threads: int = 2
-
-    def __post_init__(self):
-        check(self)
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import InputError
 from .model import FEMALE_STATES, MALE_STATES, STATE_INDEX
-from .settings import check, option
+from .settings import Settings, option
 
 #: Observed columns of a census (SPEC section 3), in the order of every (.., 3) array here.
 OBSERVED_COLUMNS: tuple[str, ...] = ("females_alive", "males_alive", "egg_mass_mg")
@@ -38,13 +38,19 @@ EGG_OFFSET_FRACTION = 1e-3
 def measure(states):
     """``y = h(x)``: the observed columns from states.
 
-    numpy: states with STATE_NAMES on the last axis -> same leading shape, last axis 3.
-    CasADi: an (11, n) matrix of states over days -> (3, n).
+    numpy or PyTensor: states with STATE_NAMES on the last axis -> same leading shape, last
+    axis 3. CasADi: an (11, n) matrix of states over days -> (3, n).
     """
     if isinstance(states, (ca.SX, ca.MX, ca.DM)):
         return ca.vertcat(*[sum(states[i, :] for i in rows) for rows in _ROWS])
-    states = np.asarray(states)
-    return np.stack([states[..., rows].sum(axis=-1) for rows in _ROWS], axis=-1)
+    if not hasattr(states, "owner"):  # PyTensor variables have an owner; arrays do not
+        states = np.asarray(states)
+    columns = [states[..., rows].sum(axis=-1) for rows in _ROWS]
+    if isinstance(states, np.ndarray):
+        return np.stack(columns, axis=-1)
+    import pytensor.tensor as pt
+
+    return pt.stack(columns, axis=-1)
 
 
 def live_flies(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,7 +60,7 @@ def live_flies(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class ObservationNoise:
+class ObservationNoise(Settings):
     """Noise of census observations (SPEC section 3), as the generator draws it.
 
     egg_sigma_log: log-scale sd of daily egg increments. missing_fraction: share of the
@@ -65,9 +71,6 @@ class ObservationNoise:
                                   flag="--egg-sigma")
     missing_fraction: float = option(0.03, "fraction of observation cells left blank",
                                      minimum=0.0, below=1.0, flag="--missing")
-
-    def __post_init__(self):
-        check(self)
 
     def sample(self, levels: np.ndarray, rng: np.random.Generator,
                egg_sigma_log: np.ndarray | float | None = None,
@@ -91,14 +94,16 @@ class ObservationNoise:
             alive = np.round(model[..., 0])
             out[..., 0, q] = alive
             for day in range(1, levels.shape[-2]):
-                alive = rng.binomial(alive.astype(np.int64), survival[..., day - 1]).astype(float)
+                alive = np.asarray(rng.binomial(np.asarray(alive, dtype=np.int64),
+                                                survival[..., day - 1]), dtype=float)
                 out[..., day, q] = alive
         increments = np.diff(levels[..., 2], axis=-1).clip(min=0.0)
         noise = np.exp(sigma * rng.standard_normal(increments.shape))
         out[..., 0, 2] = 0.0
         out[..., 1:, 2] = np.cumsum(increments * noise, axis=-1).round(3)
-        if blanks and self.missing_fraction > 0:
-            # Drawn column-major (column, day), the order the shipped census was drawn in.
+        if blanks:
+            # Drawn even at fraction 0, so a seed gives the same counts and eggs whatever the
+            # fraction; column-major (column, day), the order the shipped census was drawn in.
             blank = rng.random(out[..., 1:, :].swapaxes(-1, -2).shape) < self.missing_fraction
             out[..., 1:, :][blank.swapaxes(-1, -2)] = np.nan
         return out

@@ -26,7 +26,7 @@ from .model import (
     logan10,
     logan_denominator,
 )
-from .settings import check, option
+from .settings import Settings, option
 
 FEEDS: tuple[str, ...] = ("none", "water", "agar", "milk")
 
@@ -121,15 +121,12 @@ class Cage:
 
 
 @dataclass(frozen=True)
-class CageOptions:
+class CageOptions(Settings):
     """The cage a command plans or simulates for (the shared ``--feed``/``--n0`` options)."""
 
     feed: str = option("water", "liquid offered in the cage (water as in the benchmark)",
                        choices=FEEDS)
     n0: float = option(500.0, "pupae per sex at set-up", above=0.0, metavar="N")
-
-    def __post_init__(self):
-        check(self)
 
     def cage(self) -> Cage:
         return Cage(feed=self.feed, n_female_0=self.n0, n_male_0=self.n0)

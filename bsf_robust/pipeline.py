@@ -23,12 +23,12 @@ from .control import OCPSettings
 from .errors import InputError, NumericalError
 from .priors import CalibrationSettings
 from .report import ReportSettings
-from .settings import check, option, to_dict
+from .settings import Settings, option, to_dict
 from .stages import EvaluateSettings, FitSettings, OptimizeSettings, SensitivitySettings
 
 
 @dataclass(frozen=True)
-class PipelineSettings:
+class PipelineSettings(Settings):
     """``bsf-robust all``: where things are and how big the run is."""
 
     quick: bool = option(False, "small sample sizes (minutes): 2 chains x 150 draws, Sobol "
@@ -39,9 +39,6 @@ class PipelineSettings:
     out: str = option("runs/all", "run folder", metavar="DIR")
     reports: str = option("reports", "report folder", metavar="DIR")
     seed: int = option(0, "seed of every random step")
-
-    def __post_init__(self):
-        check(self)
 
 
 @dataclass(frozen=True)
@@ -87,12 +84,13 @@ def step_folder(step: Step, settings: PipelineSettings) -> Path:
 
 
 def provenance(step: Step, settings: PipelineSettings) -> dict[str, str]:
-    """Input name -> hash: input files by content, upstream steps by their manifest key."""
+    """Input name -> hash: input files by content, upstream steps by their manifest's content
+    hash (key and written files)."""
     out = {name: input_hash(path) for name, path in step.files.items()}
     for name in step.after:
         folder = Path(settings.out) / name
-        out[name] = Manifest.read(folder).key if (folder / "manifest.json").exists() else \
-            "missing"
+        out[name] = Manifest.read(folder).content if (folder / "manifest.json").exists() \
+            else "missing"
     return out
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from .errors import InputError
 from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
-from .settings import check, option
+from .settings import Settings, option
 
 #: Extra parameters with ``curves=True``: Logan-10 alpha and p of each curve, light a1, a2.
 CURVE_PARAMETER_NAMES: tuple[str, ...] = (
@@ -16,7 +16,7 @@ EGG_SIGMA_NAME = "egg_sigma_log"
 
 
 @dataclass(frozen=True)
-class CalibrationSettings:
+class CalibrationSettings(Settings):
     """What to calibrate and how: the defaults of ``bsf-robust calibrate`` (SPEC section 6:
     4 chains x 1000 draws)."""
 
@@ -39,7 +39,7 @@ class CalibrationSettings:
                        choices=("jitter+adapt_full", "jitter+adapt_diag", "adapt_diag"))
 
     def __post_init__(self):
-        check(self)
+        super().__post_init__()
         unknown = [n for n in self.names if n not in DYNAMIC_PARAMETER_NAMES]
         if unknown or not self.names:
             raise InputError(f"--parameters: unknown dynamic parameter(s) "

@@ -18,12 +18,11 @@ from pathlib import Path
 from .artefacts import Artefact, Manifest
 from .control import Economics, OCPSettings
 from .errors import InputError
-from .io import read_text
 from .parameters import paper_parameters
 from .plots import plot_trajectories, png
 from .priors import CalibrationSettings
 from .schedule import Schedule
-from .settings import check, describe, from_dict, option, to_dict
+from .settings import Settings, describe, from_dict, option, to_dict
 from .simulate import Integrator, Simulator
 from .stages import (
     EvaluateSettings,
@@ -45,13 +44,10 @@ SETTINGS_OF = {"fit": FitSettings, "calibrate": CalibrationSettings,
 
 
 @dataclass(frozen=True)
-class ReportSettings:
+class ReportSettings(Settings):
     """What the report shows."""
 
     top_factors: int = option(8, "factors in the sensitivity table", minimum=1)
-
-    def __post_init__(self):
-        check(self)
 
 
 @dataclass(frozen=True)
@@ -92,17 +88,9 @@ class ReportArtefact(Artefact):
     """``report.html`` and ``report.md`` with its figures in ``figures/``."""
 
     STAGE = "report"
+    FILES = (("html_text", "report.html"), ("markdown", "report.md"))
     html_text: str = ""
     markdown: str = ""
-
-    def write_files(self, out: Path) -> None:
-        (out / "report.html").write_text(self.html_text)
-        (out / "report.md").write_text(self.markdown)
-
-    @classmethod
-    def read_files(cls, folder, manifest, figures):
-        return cls(manifest, figures, read_text(folder / "report.html"),
-                   read_text(folder / "report.md"))
 
 
 @dataclass

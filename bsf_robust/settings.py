@@ -38,6 +38,14 @@ def group(cls: type, title: str):
     return field(default_factory=cls, metadata={"group": title})
 
 
+class Settings:
+    """Base of the settings dataclasses: values are checked against their bounds on
+    construction (:func:`check`), whoever constructs them (CLI, manifest, code)."""
+
+    def __post_init__(self):
+        check(self)
+
+
 def flag_of(f: dataclasses.Field) -> str:
     return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
 

@@ -29,7 +29,7 @@ from .model import (
 from .observation import live_flies
 from .parameters import Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
-from .settings import check, option
+from .settings import Settings, option
 
 #: Explicit Runge-Kutta tableaus (A, b) for the fixed-step day integrator.
 TABLEAUS: dict[str, tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]] = {
@@ -43,7 +43,7 @@ TABLEAUS: dict[str, tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]] = {
 
 
 @dataclass(frozen=True)
-class Integrator:
+class Integrator(Settings):
     """Fixed-step explicit Runge-Kutta settings for one day of constant climate.
 
     Worst error relative to each state's range, over 14 days of 15/40 C and 2/24 h extremes
@@ -56,9 +56,6 @@ class Integrator:
                          "order)", choices=tuple(TABLEAUS))
     steps_per_day: int = option(12, "integrator steps per day (12 with dp5: error < 1e-5 of "
                                 "each state's range)", minimum=1, metavar="M")
-
-    def __post_init__(self):
-        check(self)
 
 
 DEFAULT_INTEGRATOR = Integrator()

@@ -45,7 +45,7 @@ from .plots import (
 )
 from .posterior import ParameterDraws
 from .schedule import Schedule
-from .settings import check, group, option, to_dict
+from .settings import Settings, group, option, to_dict
 from .simulate import Integrator, Simulator
 
 Progress = Callable[[str], None] | None
@@ -60,7 +60,7 @@ def _say(progress: Progress, message: str) -> None:
 
 
 @dataclass(frozen=True)
-class FitSettings:
+class FitSettings(Settings):
     """Least-squares identification (the paper's lsqcurvefit step)."""
 
     parameters: tuple[str, ...] = option(DYNAMIC_PARAMETER_NAMES, "comma-separated dynamic "
@@ -71,30 +71,22 @@ class FitSettings:
                                "describe (needed for temperature_c,response data)",
                                choices=LOGAN_CURVES)
 
-    def __post_init__(self):
-        check(self)
-
 
 @dataclass(frozen=True, eq=False)
 class FitArtefact(Artefact):
     """A census fit: estimates, goodness of fit and the fitted parameter set."""
 
     STAGE = "fit"
+    FILES = (("report", "fit_report.json"), ("parameters_toml", "parameters.toml"))
     report: dict
     parameters_toml: str
 
     def write_files(self, out: Path) -> None:
-        (out / "fit_report.json").write_text(json.dumps(self.report, indent=2))
+        super().write_files(out)
         rows = ["parameter,initial,estimate,standard_error,relative_se"]
         rows += [f"{n},{p['initial']:.6g},{p['estimate']:.6g},{p['standard_error']:.6g},"
                  f"{p['relative_se']:.4g}" for n, p in self.report["parameters"].items()]
         (out / "estimates.csv").write_text("\n".join(rows) + "\n")
-        (out / "parameters.toml").write_text(self.parameters_toml)
-
-    @classmethod
-    def read_files(cls, folder, manifest, figures):
-        return cls(manifest, figures, json.loads(read_text(folder / "fit_report.json")),
-                   read_text(folder / "parameters.toml"))
 
 
 def run_fit(settings: FitSettings, census: CensusData, params: ParameterSet,
@@ -118,17 +110,9 @@ class CurveFitArtefact(Artefact):
     """A Logan-10 or light-curve fit to response data."""
 
     STAGE = "curve-fit"
+    FILES = (("report", "curve_fit.json"), ("parameters_toml", "parameters.toml"))
     report: dict
     parameters_toml: str
-
-    def write_files(self, out: Path) -> None:
-        (out / "curve_fit.json").write_text(json.dumps(self.report, indent=2))
-        (out / "parameters.toml").write_text(self.parameters_toml)
-
-    @classmethod
-    def read_files(cls, folder, manifest, figures):
-        return cls(manifest, figures, json.loads(read_text(folder / "curve_fit.json")),
-                   read_text(folder / "parameters.toml"))
 
 
 def run_curve_fit(settings: FitSettings, data, params: ParameterSet,
@@ -157,24 +141,24 @@ class PosteriorArtefact(Artefact):
     """``posterior.nc`` (ArviZ InferenceData), its summary table and diagnostics."""
 
     STAGE = "calibrate"
+    FILES = (("diagnostics", "diagnostics.json"),)
+    diagnostics: dict
     idata: object
     summary: object  # pandas DataFrame of az.summary
-    diagnostics: dict
 
     def write_files(self, out: Path) -> None:
+        super().write_files(out)
         self.idata.to_netcdf(str(out / "posterior.nc"), engine="h5netcdf")
         self.summary.to_csv(out / "summary.csv")
-        (out / "diagnostics.json").write_text(json.dumps(self.diagnostics, indent=2,
-                                                         default=str))
 
     @classmethod
     def read_files(cls, folder, manifest, figures):
         import arviz as az
         import pandas as pd
 
-        return cls(manifest, figures, az.from_netcdf(folder / "posterior.nc"),
-                   pd.read_csv(folder / "summary.csv", index_col=0),
-                   json.loads(read_text(folder / "diagnostics.json")))
+        return cls(manifest, figures, **cls.read_declared(folder),
+                   idata=az.from_netcdf(folder / "posterior.nc"),
+                   summary=pd.read_csv(folder / "summary.csv", index_col=0))
 
     def draws(self) -> ParameterDraws:
         return ParameterDraws.from_idata(self.idata, "posterior")
@@ -226,14 +210,14 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
                                    [cal.nominal(n) for n in names], settings.prior_sigma_log),
     }
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
-                             figures, idata, summary, diagnostics)
+                             figures, diagnostics, idata, summary)
 
 
 # -- global sensitivity ---------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class SensitivitySettings:
+class SensitivitySettings(Settings):
     """Global sensitivity of the outputs to a factor space (SALib)."""
 
     method: str = option("sobol", "Sobol (first and total order) or Morris screening",
@@ -250,17 +234,15 @@ class SensitivitySettings:
     convergence: bool = option(True, "rerun Sobol at 2N and report how much the total-order "
                                "indices moved")
 
-    def __post_init__(self):
-        check(self)
-
 
 @dataclass(frozen=True, eq=False)
 class SensitivityArtefact(Artefact):
     """``sobol.csv`` or ``morris.csv`` (SPEC section 4) and ``sensitivity.json``."""
 
     STAGE = "sensitivity"
-    table_csv: str
+    FILES = (("details", "sensitivity.json"),)
     details: dict
+    table_csv: str
 
     @property
     def method(self) -> str:
@@ -275,13 +257,14 @@ class SensitivityArtefact(Artefact):
         return sorted(rows, key=lambda r: -float(r[key]))
 
     def write_files(self, out: Path) -> None:
-        (out / f"{self.method}.csv").write_text(self.table_csv)
-        (out / "sensitivity.json").write_text(json.dumps(self.details, indent=2))
+        super().write_files(out)
+        (out / f"{self.method}.csv").write_text(self.table_csv)  # SPEC section 4's name
 
     @classmethod
     def read_files(cls, folder, manifest, figures):
-        details = json.loads(read_text(folder / "sensitivity.json"))
-        return cls(manifest, figures, read_text(folder / f"{details['method']}.csv"), details)
+        declared = cls.read_declared(folder)
+        return cls(manifest, figures, **declared,
+                   table_csv=read_text(folder / f"{declared['details']['method']}.csv"))
 
 
 def factor_space(settings: SensitivitySettings, params: ParameterSet,
@@ -317,14 +300,14 @@ def run_sensitivity_stage(settings: SensitivitySettings, params: ParameterSet,
     figures = {f"{settings.method}_indices.png": png(plot_sensitivity_bars, result),
                "time_resolved.png": png(plot_time_resolved, result)}
     return SensitivityArtefact(Manifest("sensitivity", to_dict(settings), provenance), figures,
-                               result.to_csv_text(), details)
+                               details, result.to_csv_text())
 
 
 # -- optimal control ------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class OptimizeSettings:
+class OptimizeSettings(Settings):
     """One schedule: the paper's OCP (nominal) or a scenario OCP over posterior draws."""
 
     ocp: OCPSettings = group(OCPSettings, "problem")
@@ -333,17 +316,15 @@ class OptimizeSettings:
     seed: int = option(0, "seed for choosing the scenarios")
     cage: CageOptions = group(CageOptions, "cage")
 
-    def __post_init__(self):
-        check(self)
-
 
 @dataclass(frozen=True, eq=False)
 class PlanArtefact(Artefact):
     """``schedule.csv`` and ``summary.json`` (SPEC section 4)."""
 
     STAGE = "optimize"
-    schedule: Schedule
+    FILES = (("summary", "summary.json"),)
     summary: dict
+    schedule: Schedule
 
     @property
     def mode(self) -> str:
@@ -357,13 +338,13 @@ class PlanArtefact(Artefact):
         return self.mode
 
     def write_files(self, out: Path) -> None:
+        super().write_files(out)
         (out / "schedule.csv").write_text(self.schedule.to_csv_text())
-        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
 
     @classmethod
     def read_files(cls, folder, manifest, figures):
-        return cls(manifest, figures, Schedule.load(folder / "schedule.csv"),
-                   json.loads(read_text(folder / "summary.json")))
+        return cls(manifest, figures, **cls.read_declared(folder),
+                   schedule=Schedule.load(folder / "schedule.csv"))
 
     def named(self) -> NamedSchedule:
         return NamedSchedule(self.label, self.schedule,
@@ -397,14 +378,14 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
         ocp.mode: sim.simulate(result.schedule, params, cage)},
         title=f"{ocp.mode} schedule vs benchmark (simulated with the parameter set)")
     return PlanArtefact(Manifest("optimize", to_dict(settings), provenance),
-                        {"schedule.png": figure}, result.schedule, summary)
+                        {"schedule.png": figure}, summary, result.schedule)
 
 
 # -- out-of-sample evaluation ---------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class EvaluateSettings:
+class EvaluateSettings(Settings):
     """Schedules compared on posterior draws that no optimisation used."""
 
     draws: int | None = option(None, "use N held-out draws (default all)", minimum=2,
@@ -414,27 +395,15 @@ class EvaluateSettings:
     seed: int = option(0, "seed of the held-out subset and of the EVPI draws")
     cage: CageOptions = group(CageOptions, "cage")
 
-    def __post_init__(self):
-        check(self)
-
 
 @dataclass(frozen=True, eq=False)
 class EvaluationArtefact(Artefact):
     """``evaluation.json`` (SPEC section 4) and ``value_of_information.json``."""
 
     STAGE = "evaluate"
+    FILES = (("stats", "evaluation.json"), ("value_of_information", "value_of_information.json"))
     stats: dict
     value_of_information: dict
-
-    def write_files(self, out: Path) -> None:
-        (out / "evaluation.json").write_text(json.dumps(self.stats, indent=2))
-        (out / "value_of_information.json").write_text(json.dumps(self.value_of_information,
-                                                                  indent=2))
-
-    @classmethod
-    def read_files(cls, folder, manifest, figures):
-        return cls(manifest, figures, json.loads(read_text(folder / "evaluation.json")),
-                   json.loads(read_text(folder / "value_of_information.json")))
 
 
 def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
@@ -454,7 +423,7 @@ def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
 
 
 @dataclass(frozen=True)
-class SimulateSettings:
+class SimulateSettings(Settings):
     """One cage under a daily schedule (default: the paper's benchmark)."""
 
     temperature: float = option(25.0, "constant temperature (without --schedule)", unit="C",
@@ -465,19 +434,13 @@ class SimulateSettings:
     integrator: Integrator = group(Integrator, "integrator")
     cage: CageOptions = group(CageOptions, "cage")
 
-    def __post_init__(self):
-        check(self)
-
 
 @dataclass(frozen=True)
-class SynthSettings:
+class SynthSettings(Settings):
     """Synthetic census experiments from the model (SPEC section 3's observation model)."""
 
     seed: int = option(0, "random seed")
     noise: ObservationNoise = group(ObservationNoise, "observation model")
     response: str | None = option(None, "instead of census data, write response-curve data "
                                   "of this curve", choices=(*LOGAN_CURVES, "light"))
-
-    def __post_init__(self):
-        check(self)
 

@@ -49,6 +49,6 @@ opt = sim.simulate(result.schedule, paper)
 print(result.status, opt.summary())
 
 # %%
-from bsf_robust.report import plot_trajectories  # noqa: E402
+from bsf_robust.plots import plot_trajectories  # noqa: E402
 
 plot_trajectories({"benchmark": bench, "optimum": opt}, "01_benchmark_vs_optimum.png")

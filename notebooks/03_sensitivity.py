@@ -21,7 +21,7 @@
 import numpy as np
 
 from bsf_robust.parameters import paper_parameters
-from bsf_robust.report import plot_sensitivity_bars
+from bsf_robust.plots import plot_sensitivity_bars
 from bsf_robust.sensitivity import FactorSpace, run_sensitivity
 
 paper = paper_parameters()

@@ -48,6 +48,6 @@ for name, s in result.stats.items():
 print(result.vss, result.evpi)
 
 # %%
-from bsf_robust.report import plot_egg_distributions  # noqa: E402
+from bsf_robust.plots import plot_egg_distributions  # noqa: E402
 
 plot_egg_distributions(result, "04_distributions.png")

@@ -14,8 +14,9 @@ from bsf_robust.calibrate import (
     calibrate,
 )
 from bsf_robust.cli import main
-from bsf_robust.data import ExperimentDesign, ObservationModel, default_designs, synthesize
+from bsf_robust.data import ExperimentDesign, default_designs, synthesize
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.observation import ObservationNoise
 from bsf_robust.parameters import Cage
 from bsf_robust.posterior import ParameterDraws
 
@@ -69,7 +70,19 @@ def test_model_logp_gradient_matches_finite_differences(small_calibration):
 def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, tmp_path):
     idata, diag, summary, _ = calibrate(small_census, TINY, paper, progressbar=False)
     assert set(idata.groups()) >= {"posterior", "posterior_predictive", "observed_data",
-                                   "sample_stats"}
+                                   "constant_data", "sample_stats"}
+    # Census groups by name: experiment and day dims with the census's coords.
+    names = [e.name for e in small_census]
+    for group in (idata.observed_data, idata.posterior_predictive):
+        assert group["egg_mass_mg"].dims[-2:] == ("experiment", "day")
+        assert list(group["experiment"].values) == names
+    assert idata.posterior_predictive["females_alive"].shape == (2, 20, 2, 15)
+    first = small_census.experiments[0]
+    np.testing.assert_array_equal(idata.observed_data["males_alive"].sel(
+        experiment=first.name).values, first.males_alive)
+    np.testing.assert_array_equal(idata.constant_data["temperature_c"].sel(
+        experiment=first.name).values[:-1], first.schedule.temperature_c)
+    assert idata.observed_data["survivors"].dims == ("count_pair",)
     for name in (*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME):
         assert idata.posterior[name].shape == (2, 20)
     assert set(summary.index) == {*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME}
@@ -89,7 +102,7 @@ def test_recovers_a_truth_other_than_the_paper(paper):
                                   zip(DYNAMIC_PARAMETER_NAMES, factors, strict=True)})
     designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, 1000, 1000), d.schedule)
                     for d in default_designs()[:6])
-    census = synthesize(designs, truth, seed=21, observation=ObservationModel(0.05, 0.03))
+    census = synthesize(designs, truth, seed=21, observation=ObservationNoise(0.05, 0.03))
     settings = CalibrationSettings(draws=250, tune=250, chains=2, cores=2, seed=3)
     idata, diag, _, _ = calibrate(census, settings, paper, progressbar=False)
     post = ParameterDraws.from_idata(idata)
@@ -113,26 +126,8 @@ def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_interrupted_run_leaves_no_posterior(tmp_path, monkeypatch, small_census):
-    import bsf_robust.report as report
-
-    census = tmp_path / "c.csv"
-    small_census.save(census)
-    out = tmp_path / "post"
-
-    def broken(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(report, "plot_prior_posterior", broken)
-    with pytest.raises(KeyboardInterrupt):
-        main(["calibrate", "--data", str(census), "--out", str(out), "--draws", "10",
-              "--tune", "10", "--chains", "1", "--cores", "1", "--no-progress"])
-    assert not (out / "posterior.nc").exists()
-    assert [p.name for p in tmp_path.iterdir()] == ["c.csv"]
-
-
 def test_curve_parameters_and_positivity_guard(small_census, paper):
-    from bsf_robust.calibrate import CURVE_PARAMETER_NAMES
+    from bsf_robust.priors import CURVE_PARAMETER_NAMES
 
     cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
     names = [v.name for v in cal.model.free_RVs]
@@ -150,3 +145,41 @@ def test_curve_parameters_and_positivity_guard(small_census, paper):
     nearby = dict(point)
     nearby["p_energy"] = point["p_energy"] * 1.05
     assert np.isfinite(logp(nearby))
+
+
+def test_predictive_with_noise_covers_new_data_at_its_rate(paper):
+    """A world with known truth: the 90 % band of the predictive with observation noise holds
+    about 90 % of a fresh census of that world; the noise-free model band holds far fewer."""
+    from bsf_robust.calibrate import band_coverage, census_predictive
+
+    census = synthesize(default_designs(), paper, seed=31)
+    truth = ParameterDraws(DYNAMIC_PARAMETER_NAMES, np.tile(
+        [paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES], (400, 1)), "truth")
+    observed = np.stack([np.pad(e.observations().T, ((0, 0), (0, 0))) for e in census])
+    noisy = census_predictive(census, truth, paper, np.full(400, 0.1), seed=2)
+    plain = census_predictive(census, truth, paper, None, seed=2)
+    assert band_coverage(observed, noisy) == pytest.approx(0.9, abs=0.05)
+    assert band_coverage(observed, plain) < 0.5
+
+
+def test_pymc_guard_and_draw_filter_agree(small_census, paper):
+    """One positivity guard: the prior's Potential rejects exactly the draws that
+    ParameterDraws.valid (positive_logan_mask) rejects, on the same grid."""
+    from bsf_robust.model import LOGAN_CURVES, THETA_INDEX
+    from bsf_robust.parameters import positive_logan_mask
+
+    cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
+    logp = cal.model.compile_logp()
+    point = cal.model.initial_point()
+    rng = np.random.default_rng(4)
+    accepted = []
+    for _ in range(60):
+        trial, theta = dict(point), paper.theta()
+        for c in LOGAN_CURVES:
+            value = paper.curve(c).p * np.exp(0.8 * rng.standard_normal())
+            trial[f"p_{c}"] = value
+            theta[THETA_INDEX[f"p_{c}"]] = value
+        ok = bool(positive_logan_mask(theta[None, :])[0])
+        assert np.isfinite(logp(trial)) == ok
+        accepted.append(ok)
+    assert 0 < sum(accepted) < len(accepted)  # both outcomes occur

@@ -10,6 +10,7 @@ import pytest
 
 from bsf_robust.cli import main
 from bsf_robust.model import STATE_NAMES
+from tests.conftest import REPO
 
 GOOD = "day,temperature_c,light_h\n0,25,16\n1,30,12\n2,35,8\n"
 
@@ -82,11 +83,12 @@ def test_bad_schedule_exit_2_one_line_nothing_written(tmp_path, capsys, case):
 
 
 @pytest.mark.parametrize("args, problem", [
-    (["--n0", "-5"], "--n0 must be positive"),
+    (["--n0", "-5"], "--n0 must be > 0, got -5"),
     (["--feed", "soup"], "invalid choice: 'soup'"),
-    (["--temperature", "45"], "--temperature 45 is outside"),
-    (["--light", "0"], "--light 0 is outside"),
-    (["--days", "0"], "--days 0 is outside"),
+    (["--temperature", "45"], "--temperature must be <= 40, got 45"),
+    (["--light", "0"], "--light must be >= 2, got 0"),
+    (["--days", "0"], "--days must be >= 1, got 0"),
+    (["--steps-per-day", "0"], "--steps-per-day must be >= 1, got 0"),
     (["--schedule", "nope.csv"], "nope.csv"),
     (["--params", "nope.toml"], "nope.toml: file not found"),
     (["--schedule", "x.csv", "--days", "3"], "not both"),
@@ -110,3 +112,40 @@ def test_installed_entry_point_has_no_traceback(tmp_path):
     help_text = subprocess.run([sys.executable, "-m", "bsf_robust", "simulate", "--help"],
                                capture_output=True, text=True, check=True).stdout
     assert "--schedule" in help_text and "benchmark" in help_text
+
+
+@pytest.mark.parametrize("command", ["simulate", "optimize", "fit", "calibrate", "sensitivity",
+                                     "evaluate"])
+def test_non_utf8_parameter_file_is_one_line_exit_2(tmp_path, capsys, command):
+    params = tmp_path / "latin1.toml"
+    params.write_bytes("# Température de référence\n".encode("latin-1"))
+    census = REPO / "data" / "synthetic" / "census.csv"
+    extra = {"fit": ["--data", str(census)], "calibrate": ["--data", str(census)],
+             "evaluate": ["--schedule", str(census)]}.get(command, [])
+    out = tmp_path / "out"
+    code = main([command, "--params", str(params), "--out", str(out), *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, err
+    assert err.splitlines() == [f"bsf-robust: error: {params}: not UTF-8 text (byte 6: invalid "
+                                "continuation byte)"]
+    assert not out.exists()
+
+
+def test_every_reader_turns_unreadable_files_into_input_errors(tmp_path):
+    from bsf_robust.data import CensusData
+    from bsf_robust.errors import InputError
+    from bsf_robust.fit import ResponseData
+    from bsf_robust.parameters import ParameterSet
+    from bsf_robust.schedule import Schedule
+    from bsf_robust.sensitivity import FactorSpace
+
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"\xff\xfe\x00")
+    for reader in (CensusData.load, ResponseData.load, ParameterSet.load, Schedule.load,
+                   FactorSpace.load):
+        with pytest.raises(InputError, match="not UTF-8"):
+            reader(bad)
+        with pytest.raises(InputError, match="is a folder"):
+            reader(tmp_path)
+        with pytest.raises(InputError, match="file not found"):
+            reader(tmp_path / "missing")

@@ -50,8 +50,13 @@ def test_nominal_beats_benchmark_like_the_paper(nominal, paper):
 
 def test_optimum_respects_bounds_and_kkt(nominal, paper):
     sch = nominal.schedule
-    assert np.all((sch.temperature_c >= 15) & (sch.temperature_c <= 40))
-    assert np.all((sch.light_h >= 2) & (sch.light_h <= 24))
+    # IPOPT's own control variables (scaled to [0, 1], before any clipping) respect the box
+    # up to its bound relaxation (1e-8 relative); some sit on it (light at 2 h).
+    v = nominal.scaled_controls
+    assert v.min() >= -1e-7 and v.max() <= 1 + 1e-7
+    assert np.isclose(v[1], 0.0, atol=1e-6).any()
+    np.testing.assert_allclose(sch.controls(), np.vstack([15 + 25 * v[0], 2 + 22 * v[1]]),
+                               atol=1e-5)
     assert nominal.kkt["dual_infeasibility"] < 1e-5
     # Independent check by finite differences of the simulated objective: interior controls
     # have ~zero gradient, controls at a bound are pushed against it.
@@ -141,7 +146,16 @@ def test_robust_schedule_beats_benchmark_out_of_sample(paper, draws):
     assert result.held_out.size == 200
     assert result.stats["mean"].mean > result.stats["benchmark"].mean
     assert result.stats["mean"].prob_beats_benchmark > 0.9
-    assert result.stats["benchmark"].prob_beats_benchmark == 0.0
+    # The batched held-out statistics equal one-by-one simulations of the same draws.
+    sim = Simulator()
+    some = result.held_out[:5]
+    for name, schedule in (("benchmark", Schedule.benchmark()), ("mean", robust.schedule)):
+        finals = [sim.run(schedule, th).egg_mass_mg_final for th in draws.theta(paper,
+                                                                                index=some)]
+        np.testing.assert_allclose(result.egg_trajectories[name][:5, -1], finals, rtol=1e-9)
+    # EVPI draws are a seeded random subset of the held-out draws, not the first ones.
+    assert set(result.evpi_draws) <= set(result.held_out)
+    assert list(result.evpi_draws) != list(result.held_out[:3])
     evpi = result.evpi["mean"]
     assert evpi.mean >= -1e-3 * abs(result.stats["mean"].paper_objective_mean)
 
@@ -164,12 +178,28 @@ def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
                 "sum_temperature_cd", "sum_light_h"):
         assert key in evaluation["mean"]
     # IPOPT failure -> exit code 1 with the status.
-    import bsf_robust.control as control
+    import bsf_robust.stages as stages
 
     def failing(*args, **kwargs):
         raise NumericalError("IPOPT failed: Infeasible_Problem_Detected")
 
-    monkeypatch.setattr(control, "optimize", failing)
+    monkeypatch.setattr(stages, "optimize", failing)
     assert main(["optimize", "--mode", "nominal", "--out", str(tmp_path / "x")]) == 1
     assert "Infeasible_Problem_Detected" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_one_scenario_cvar_warm_start_gives_each_variable_its_role(paper):
+    """z (the excess over VaR) starts at max(L - eta, 0) = 0 and eta at the loss, also when
+    there is one scenario and z has the size of eta."""
+    optimizer = ScheduleOptimizer(OCPSettings(mode="cvar", alpha=0.5), 1)
+    warm = optimizer.warm_start(paper.theta()[None, :], Schedule.benchmark())
+    roles = warm["roles"]
+    eta, z = warm["x0"][roles == "eta"], warm["x0"][roles == "z"]
+    assert eta.size == z.size == 1
+    assert eta[0] == pytest.approx(-1.0)  # the loss in units of the warm start's loss
+    assert z[0] == 0.0
+    assert np.all(warm["lbx"] <= warm["x0"]) and np.all(warm["x0"] <= warm["ubx"])
+    worst = ScheduleOptimizer(OCPSettings(mode="worst"), 3).warm_start(
+        np.tile(paper.theta(), (3, 1)), Schedule.benchmark())
+    assert worst["x0"][worst["roles"] == "t"] == pytest.approx(-1.0)

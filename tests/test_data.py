@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from bsf_robust.cli import main
-from bsf_robust.data import CENSUS_COLUMNS, CensusData, ObservationModel, synthesize
+from bsf_robust.data import CENSUS_COLUMNS, CensusData, synthesize
 from bsf_robust.errors import InputError
+from bsf_robust.observation import ObservationNoise
 from bsf_robust.parameters import FEEDS
 from bsf_robust.simulate import simulate
 from tests.conftest import REPO
@@ -39,7 +40,7 @@ def test_generator_is_seeded_and_follows_the_model(tmp_path):
     path.write_text(a)
     assert CensusData.load(path).to_csv_text() == a  # round trip
     # Without noise and blanks the observations are the model's trajectory (counts rounded).
-    exact = synthesize(seed=0, observation=ObservationModel(0.0, 0.0))
+    exact = synthesize(seed=0, observation=ObservationNoise(0.0, 0.0))
     bench = next(e for e in exact if e.name.startswith("nakamura"))
     traj = simulate()
     np.testing.assert_allclose(bench.egg_mass_mg, traj.egg_mass_mg, atol=1e-3)

@@ -13,7 +13,6 @@ from bsf_robust.cli import main
 from bsf_robust.data import (
     CensusData,
     ExperimentDesign,
-    ObservationModel,
     default_designs,
     synthesize,
     synthesize_response,
@@ -27,6 +26,7 @@ from bsf_robust.fit import (
     fit_logan_curve,
 )
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.observation import ObservationNoise
 from bsf_robust.parameters import Cage, LoganCurve, ParameterSet
 
 FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
@@ -40,7 +40,7 @@ def truth_set(paper: ParameterSet) -> ParameterSet:
 def low_noise_census(truth: ParameterSet, n0: float = 1e7) -> CensusData:
     designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, n0, n0), d.schedule)
                     for d in default_designs())
-    return synthesize(designs, truth, seed=3, observation=ObservationModel(0.001, 0.0))
+    return synthesize(designs, truth, seed=3, observation=ObservationNoise(0.001, 0.0))
 
 
 def test_recovers_all_12_parameters_with_low_noise(paper):
@@ -59,7 +59,7 @@ def test_recovers_all_12_parameters_with_low_noise(paper):
 def test_noise_free_subset_fit_is_exact(paper):
     truth = paper.with_dynamic(k_ovi=0.79 * 1.3, gamma_f=0.3513 * 0.8)
     census = synthesize(default_designs()[:3], truth, seed=0,
-                        observation=ObservationModel(0.0, 0.0))
+                        observation=ObservationNoise(0.0, 0.0))
     # Counts are rounded to whole flies, so "exact" is up to that rounding.
     fit = fit_census(census, ["k_ovi", "gamma_f"], paper, starts=1)
     assert fit.estimate("k_ovi") == pytest.approx(0.79 * 1.3, rel=2e-3)
@@ -156,7 +156,7 @@ def test_fit_cli_on_shipped_data(tmp_path, capsys):
                  "--parameters", "k_ovi,gamma_f,gamma_m", "--starts", "2"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
         "estimates.csv", "fit_report.json", "fit_residuals.png", "fit_trajectories.png",
-        "parameters.toml"]
+        "manifest.json", "parameters.toml"]
     report = json.loads((out / "fit_report.json").read_text())
     # The shipped census comes from the paper set, so the estimates land near it.
     assert report["parameters"]["gamma_f"]["estimate"] == pytest.approx(0.3513, rel=0.1)

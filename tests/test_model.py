@@ -8,6 +8,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from bsf_robust.model import (
+    FEMALE_STATES,
+    MALE_STATES,
     N_STATES,
     STATE_INDEX,
     ModelOptions,
@@ -17,7 +19,7 @@ from bsf_robust.model import (
 )
 from bsf_robust.parameters import FEEDS, Cage, paper_parameters, positive_logan_mask
 from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import FEMALE_STATES, MALE_STATES, Simulator, simulate
+from bsf_robust.simulate import Simulator, simulate
 from tests.strategies import dynamic_parameter_sets, schedules
 
 SIM = Simulator()

@@ -1,70 +1,248 @@
-"""`bsf-robust all --quick`: artefact reuse, corrupt artefacts, failures, the report in a real
-headless browser, and the notebooks."""
+"""The pipeline's logic with a fake stage runner (fast), artefact manifests and source hashes,
+then one end-to-end `bsf-robust all --quick`: reuse, the report in a real headless browser,
+and the notebooks."""
 
 from __future__ import annotations
 
 import json
 import shutil
 import subprocess
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-from bsf_robust.errors import NumericalError
-from bsf_robust.pipeline import freshness, pipeline_steps, run_pipeline
+import bsf_robust.artefacts as artefacts
+from bsf_robust.artefacts import Artefact, Manifest, source_hash
+from bsf_robust.cli import main
+from bsf_robust.errors import InputError, NumericalError
+from bsf_robust.pipeline import PipelineSettings, pipeline_steps, run_pipeline
+from bsf_robust.settings import to_dict
 from tests.conftest import REPO
 
 DATA = REPO / "data" / "synthetic" / "census.csv"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+@dataclass(frozen=True, eq=False)
+class FakeArtefact(Artefact):
+    """Writes one text file naming its step and the keys of what it read."""
+
+    STAGE = "fake"
+    text: str = ""
+
+    def write_files(self, out: Path) -> None:
+        (out / "out.txt").write_text(self.text)
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        return cls(manifest, figures, (folder / "out.txt").read_text())
+
+
+class FakeRunner:
+    """Records which steps ran; fails at a chosen step. ``stamp`` makes every output differ
+    from the last (as a solve time in a summary does); without it, reruns repeat bytes."""
+
+    def __init__(self, fail_at: str | None = None, error: Exception | None = None,
+                 stamp: bool = False):
+        self.ran: list[str] = []
+        self.fail_at, self.error, self.stamp = fail_at, error, stamp
+
+    def __call__(self, step, settings, inputs, log):
+        self.ran.append(step.name)
+        if step.name == self.fail_at:
+            raise self.error
+        stamp = f" {id(self)}" if self.stamp else ""
+        return FakeArtefact(Manifest(step.stage, to_dict(step.settings), inputs), {},
+                            f"{step.name} {sorted(inputs.items())}{stamp}\n")
+
+
+@pytest.fixture()
+def fake_run(tmp_path):
+    data = tmp_path / "census.csv"
+    shutil.copy(DATA, data)
+    settings = PipelineSettings(quick=True, data=str(data), out=str(tmp_path / "run"),
+                                reports=str(tmp_path / "reports"))
+    runner = FakeRunner()
+    assert set(run_pipeline(settings, runner).values()) == {"ran"}
+    return settings, runner
+
+
+ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "evaluate", "report"]
+
+
+def test_every_step_runs_once_then_is_reused(fake_run):
+    settings, runner = fake_run
+    assert runner.ran == ALL
+    again = FakeRunner()
+    assert set(run_pipeline(settings, again).values()) == {"reused"}
+    assert again.ran == []
+
+
+def test_corrupt_artefact_reruns_its_step_and_the_steps_that_read_it(fake_run):
+    settings, _ = fake_run
+    target = Path(settings.out) / "mean" / "out.txt"
+    target.write_text("tampered\n")
+    runner = FakeRunner(stamp=True)
+    run_pipeline(settings, runner)
+    assert runner.ran == ["mean", "evaluate", "report"]
+    assert target.read_text().startswith("mean ")
+
+
+def test_rerun_that_repeats_its_bytes_changes_nothing_downstream(fake_run):
+    settings, _ = fake_run
+    target = Path(settings.out) / "mean" / "out.txt"
+    original = target.read_text()
+    target.write_text("tampered\n")
+    runner = FakeRunner()
+    run_pipeline(settings, runner)
+    assert runner.ran == ["mean"]
+    assert target.read_text() == original
+
+
+def test_changed_input_file_reruns_what_reads_it(fake_run):
+    settings, _ = fake_run
+    with open(settings.data, "a") as fh:
+        fh.write("\n")
+    runner = FakeRunner()
+    run_pipeline(settings, runner)
+    # data and calibrate read the census; everything downstream of calibrate follows.
+    assert runner.ran == ["data", "calibrate", "mean", "cvar", "evaluate", "report"]
+
+
+def test_changed_setting_reruns_only_the_steps_it_enters(fake_run):
+    settings, _ = fake_run
+    runner = FakeRunner()
+    run_pipeline(PipelineSettings(**{**settings.__dict__, "seed": 5}), runner)
+    # The seed enters calibration, sensitivity, the robust plans and evaluation, not the data
+    # check or the nominal plan.
+    assert runner.ran == ["calibrate", "sensitivity", "mean", "cvar", "evaluate", "report"]
+
+
+def test_changed_source_code_reruns_everything(fake_run, monkeypatch):
+    settings, _ = fake_run
+    monkeypatch.setattr(artefacts, "current_source", lambda: "another version of the code")
+    runner = FakeRunner()
+    run_pipeline(settings, runner)
+    assert runner.ran == ALL
+
+
+def test_source_hash_follows_every_source_file(tmp_path):
+    package = tmp_path / "bsf_robust"
+    shutil.copytree(artefacts.PACKAGE, package, ignore=shutil.ignore_patterns("__pycache__"))
+    before = source_hash(package)
+    assert before == source_hash(package)  # deterministic
+    (package / "model.py").write_text((package / "model.py").read_text() + "\n# changed\n")
+    assert source_hash(package) != before
+    assert source_hash(artefacts.PACKAGE) == before  # the copy was the installed code
+
+
+@pytest.mark.parametrize("error", [NumericalError("IPOPT failed: Infeasible_Problem_Detected"),
+                                   InputError("bad factor", "space.toml", 3)])
+def test_failed_step_names_step_and_cause_and_keeps_earlier_artefacts(fake_run, error):
+    settings, _ = fake_run
+    run = Path(settings.out)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    (run / "sensitivity" / "manifest.json").unlink()  # force the step to run
+    runner = FakeRunner(fail_at="sensitivity", error=error)
+    with pytest.raises(type(error)) as caught:
+        run_pipeline(settings, runner)
+    message = str(caught.value)
+    assert "step 'sensitivity'" in message and str(error).split(": ")[-1] in message
+    assert runner.ran == ["sensitivity"]  # data and calibrate reused, nothing after ran
+    for path, content in before.items():
+        if path.name != "manifest.json" or path.parent.name != "sensitivity":
+            assert path.read_bytes() == content
+
+
+def test_interrupted_save_leaves_the_folder_as_it_was(tmp_path):
+    folder = tmp_path / "artefact"
+    FakeArtefact(Manifest("fake", {}, {}), {"figure.png": b"png"}, "first\n").save(folder)
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    loaded = FakeArtefact.load(folder)
+    assert loaded.figures == {"figure.png": b"png"} and loaded.manifest.files
+
+    @dataclass(frozen=True, eq=False)
+    class Broken(FakeArtefact):
+        def write_files(self, out: Path) -> None:
+            super().write_files(out)  # out.txt is written (into the staging folder) ...
+            raise KeyboardInterrupt  # ... and then the user presses Ctrl-C
+
+    with pytest.raises(KeyboardInterrupt):
+        Broken(Manifest("fake", {}, {}), {}, "second\n").save(folder)
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["artefact"]  # no staging folder left
+    with pytest.raises(InputError, match="a fake artefact, expected optimize"):
+        from bsf_robust.stages import PlanArtefact
+
+        PlanArtefact.load(folder)
+
+
+def test_pipeline_imports_no_cli():
+    code = ("import sys, bsf_robust.pipeline; "
+            "sys.exit(1 if 'bsf_robust.cli' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_quick_and_full_steps_share_names_and_differ_in_size():
+    quick = {s.name: s for s in pipeline_steps(PipelineSettings(quick=True))}
+    full = {s.name: s for s in pipeline_steps(PipelineSettings())}
+    assert list(quick) == list(full) == ALL
+    assert quick["calibrate"].settings.draws < full["calibrate"].settings.draws
+    assert full["calibrate"].settings.draws == 1000  # the CalibrationSettings default
+
+
+# -- one end-to-end run ---------------------------------------------------------------------
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("all")
     run, reports = root / "run", root / "reports"
-    outcome = run_pipeline(run, DATA, reports, quick=True, log=lambda msg: None)
-    return run, reports, outcome
+    args = ["all", "--quick", "--quiet", "--data", str(DATA), "--out", str(run), "--reports",
+            str(reports)]
+    assert main(args) == 0
+    return run, reports, args
 
 
-def test_quick_pipeline_runs_every_step_then_reuses(quick_run):
-    run, reports, outcome = quick_run
-    assert set(outcome.values()) == {"ran"} and len(outcome) == 8
-    for name in ("posterior.nc", "summary.csv"):
-        assert (run / "calibrate" / name).exists()
+def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
+    run, reports, args = quick_run
+    for stage, files in (("calibrate", ("posterior.nc", "summary.csv", "diagnostics.json")),
+                         ("nominal", ("schedule.csv", "summary.json")),
+                         ("evaluate", ("evaluation.json", "value_of_information.json"))):
+        manifest = json.loads((run / stage / "manifest.json").read_text())
+        assert set(files) <= set(manifest["files"])
     assert (reports / "report.html").exists() and (reports / "report.md").exists()
-    again = run_pipeline(run, DATA, reports, quick=True, log=lambda msg: None)
-    assert set(again.values()) == {"reused"}
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "ran: none" in capsys.readouterr().out
 
 
-def test_corrupt_artefact_is_rebuilt_with_its_dependants(quick_run):
-    run, reports, _ = quick_run
-    target = run / "nominal" / "schedule.csv"
-    original = target.read_text()
-    target.write_text(original.replace("0,", "0,1", 1))
-    steps = {s.name: s for s in pipeline_steps(run, DATA, reports, True, 0)}
-    fresh, why = freshness(steps["nominal"], run, reports)
-    assert not fresh and "corrupt artefact schedule.csv" in why
-    outcome = run_pipeline(run, DATA, reports, quick=True, log=lambda msg: None)
-    assert outcome["nominal"] == "ran" and outcome["calibrate"] == "reused"
-    assert outcome["evaluate"] == "ran" and outcome["report"] == "ran"
-    assert target.read_text() == original  # the same deterministic schedule again
+def test_report_takes_its_numbers_and_settings_from_the_artefacts(quick_run, tmp_path):
+    """Edit the recorded settings of a copy of the run: the report follows them."""
+    from bsf_robust.report import RunArtefacts, render
 
-
-def test_failed_step_is_named_and_earlier_artefacts_stay(quick_run, tmp_path):
-    run, reports, _ = quick_run
-    before = (run / "calibrate" / "posterior.nc").read_bytes()
-    calls = []
-
-    def runner(args):
-        calls.append(args[0])
-        return 1 if args[0] == "sensitivity" else 0
-
-    shutil.rmtree(run / "sensitivity")
-    with pytest.raises(NumericalError, match="step 'sensitivity'"):
-        run_pipeline(run, DATA, reports, quick=True, runner=runner, log=lambda msg: None)
-    assert calls == ["sensitivity"]  # data and calibrate were reused, nothing after ran
-    assert (run / "calibrate" / "posterior.nc").read_bytes() == before
-    run_pipeline(run, DATA, reports, quick=True, log=lambda msg: None)  # repair for others
+    run, _, _ = quick_run
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    for stage, key, value in (("calibrate", "prior_sigma_log", 0.47),
+                              ("sensitivity", "spread", 0.25)):
+        path = copy / stage / "manifest.json"
+        doc = json.loads(path.read_text())
+        doc["settings"][key] = value
+        path.write_text(json.dumps(doc))
+    diag_path = copy / "calibrate" / "diagnostics.json"
+    diag = json.loads(diag_path.read_text())
+    diag["max_r_hat"] = 1.2345
+    diag_path.write_text(json.dumps(diag))
+    text = render(RunArtefacts.load(copy)).markdown
+    assert "sigma_log 0.47" in text and "sigma_log 0.3" not in text
+    assert "±25%" in text and "30%" not in text
+    assert "worst R-hat 1.234" in text
+    evaluation = json.loads((run / "evaluate" / "evaluation.json").read_text())
+    assert f"{evaluation['benchmark']['mean']:.1f}" in text
+    assert "| calibrate | draws | 150 |" in text  # the settings table, readable
 
 
 HARNESS = """<!DOCTYPE html><html><body><iframe id="r" src="report.html" width="1200"
@@ -104,8 +282,8 @@ def test_report_renders_in_headless_chromium(quick_run, tmp_path):
     raw = proc.stdout.split(marker, 1)[1].split('"', 1)[0]
     result = json.loads(raw.replace("&quot;", '"'))
     assert result["title"] == "bsf-robust report"
-    assert result["sections"] == 8 and result["tables"] >= 6
-    assert result["images"] >= 9 and result["unloaded"] == 0
+    assert result["sections"] == 8 and result["tables"] >= 8
+    assert result["images"] >= 11 and result["unloaded"] == 0
     assert result["links"] >= 8 and result["broken"] == 0
 
 
@@ -113,7 +291,7 @@ def test_markdown_report_links_exist(quick_run):
     _, reports, _ = quick_run
     text = (reports / "report.md").read_text()
     links = [part.split(")", 1)[0] for part in text.split("](")[1:]]
-    assert len(links) >= 9
+    assert len(links) >= 11
     assert all((reports / link).exists() for link in links)
 
 

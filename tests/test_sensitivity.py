@@ -42,9 +42,9 @@ def test_model_index_identities(model_sobol):
         assert np.all(res["ST"] >= res["S1"] - slack), output
         assert res["S1"].sum() <= 1 + np.sqrt((res["S1_conf"] ** 2).sum()) + 0.02, output
         assert np.all(res["ST"] >= -0.01) and np.all(res["ST"] <= 1.1)
-    # Sum T and Sum tau do not depend on parameters at all.
-    for output in ("sum_temperature_cd", "sum_light_h"):
-        assert np.all(model_sobol.indices[output]["ST"] == 0)
+    # Sum T and Sum tau do not depend on parameters at all: detected as constant outputs
+    # (their indices are not estimated), and only those.
+    assert model_sobol.constant_outputs == ("sum_light_h", "sum_temperature_cd")
     assert model_sobol.convergence["egg_mass_mg_final"] < 0.05
     assert model_sobol.time_resolved["ST"].shape == (14, 12)
 
@@ -99,3 +99,32 @@ def test_sensitivity_cli(tmp_path, capsys):
     assert main(["sensitivity", "--n", "100", "--out", str(tmp_path / "bad")]) == 2
     assert "power of 2" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_nearly_constant_output_is_still_analysed(paper):
+    """The constant-output shortcut takes only exactly constant outputs: Ishigami scaled
+    down by 1e-9 still gives its analytic indices."""
+    def factory():
+        return ProblemSpec({"names": ["x1", "x2", "x3"], "bounds": [[-np.pi, np.pi]] * 3})
+
+    def evaluate(x):
+        y = 1e-9 * Ishigami.evaluate(x)
+        return np.column_stack([y] * len(SCALAR_OUTPUTS)), np.column_stack([y, y])
+
+    result = run_sensitivity(FactorSpace.climate(), paper, n=1024, seed=1,
+                             problem_factory=factory, evaluate=evaluate,
+                             check_convergence=False)
+    assert result.constant_outputs == ()
+    np.testing.assert_allclose(result.indices["sum_light_h"]["ST"], [0.5576, 0.4424, 0.2437],
+                               atol=0.06)
+
+
+def test_same_seed_gives_byte_identical_indices(tmp_path):
+    """SALib seeds the Sobol bootstrap only for a truthy seed: seed 0 must still repeat."""
+    outs = [tmp_path / name for name in ("a", "b", "c")]
+    for out, seed in zip(outs, ("0", "0", "1"), strict=True):
+        assert main(["sensitivity", "--n", "64", "--seed", seed, "--no-convergence", "--quiet",
+                     "--out", str(out)]) == 0
+    first, second, other = ((out / "sobol.csv").read_bytes() for out in outs)
+    assert first == second
+    assert first != other
