@@ -15,7 +15,7 @@
 #
 # Census data (daily live counts and cumulative egg mass) calibrate the 12 dynamic parameters
 # with PyMC's NUTS. The likelihood runs the model for each experiment; its gradient is
-# CasADi's exact adjoint. Quick settings here (2 chains x 100 draws); the command
+# CasADi's exact adjoint. Quick settings here (2 chains x 60 draws); the command
 # `bsf-robust calibrate` uses 4 x 1000.
 
 # %%
@@ -30,7 +30,7 @@ small = CensusData(census.experiments[:3], census.provenance, census.source)
 print([e.name for e in small])
 
 # %%
-settings = CalibrationSettings(draws=100, tune=100, chains=2, cores=1, seed=1)
+settings = CalibrationSettings(draws=60, tune=60, chains=2, cores=1, seed=1)
 idata, diagnostics, summary, model = calibrate(small, settings, paper_parameters(),
                                                progressbar=False)
 print(diagnostics)

@@ -14,10 +14,8 @@ from bsf_robust.calibrate import (
     calibrate,
 )
 from bsf_robust.cli import main
-from bsf_robust.data import ExperimentDesign, default_designs, synthesize
+from bsf_robust.data import default_designs, synthesize
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parameters import Cage
 from bsf_robust.posterior import ParameterDraws
 
 TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=1, seed=7)
@@ -93,27 +91,6 @@ def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, 
     assert draws.names == DYNAMIC_PARAMETER_NAMES and len(draws) == 40
     again, *_ = calibrate(small_census, TINY, paper, progressbar=False)
     np.testing.assert_array_equal(again.posterior["k1"].values, idata.posterior["k1"].values)
-
-
-@pytest.mark.slow
-def test_recovers_a_truth_other_than_the_paper(paper):
-    factors = (1.25, 0.8, 1.2, 0.85, 1.2, 0.85, 1.15, 0.9, 1.2, 0.85, 1.1, 0.9)
-    truth = paper.with_dynamic(**{n: paper.dynamic()[n] * f for n, f in
-                                  zip(DYNAMIC_PARAMETER_NAMES, factors, strict=True)})
-    designs = tuple(ExperimentDesign(d.name, Cage(d.cage.feed, 1000, 1000), d.schedule)
-                    for d in default_designs()[:6])
-    census = synthesize(designs, truth, seed=21, observation=ObservationNoise(0.05, 0.03))
-    settings = CalibrationSettings(draws=250, tune=250, chains=2, cores=2, seed=3)
-    idata, diag, _, _ = calibrate(census, settings, paper, progressbar=False)
-    post = ParameterDraws.from_idata(idata)
-    lo, hi = np.quantile(post.values, [0.05, 0.95], axis=0)
-    true = np.array([truth.dynamic()[n] for n in post.names])
-    covered = (lo <= true) & (true <= hi)
-    assert covered.sum() >= 10, dict(zip(post.names, covered, strict=True))
-    sd_log = np.log(post.values).std(axis=0)
-    shrunk = {n for n, s in zip(post.names, sd_log, strict=True) if s < 0.3 / 2}
-    assert {"gamma_f", "gamma_m", "eps_f", "k_ovi"} <= shrunk, sd_log.round(3)
-    assert diag.divergences < 0.05 * 500
 
 
 def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):

@@ -219,6 +219,30 @@ def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
     assert "ran: none" in capsys.readouterr().out
 
 
+def test_quick_posterior_recovers_the_world_the_shipped_census_came_from(quick_run):
+    """The shipped census was generated from the paper's parameter set (its provenance says
+    so): the quick posterior's 90 % intervals hold those values and the data shrink the
+    well-identified parameters far below the prior's sigma_log 0.3. Truths other than the
+    paper's: benchmarks/calibration_coverage.py."""
+    import numpy as np
+
+    from bsf_robust.parameters import paper_parameters
+    from bsf_robust.stages import PosteriorArtefact
+
+    run, _, _ = quick_run
+    posterior = PosteriorArtefact.load(run / "calibrate")
+    assert "parameter set: paper" in posterior.diagnostics["provenance"][0]
+    draws = posterior.draws()
+    truth = np.array([paper_parameters().dynamic()[n] for n in draws.names])
+    lo, hi = np.quantile(draws.values, [0.05, 0.95], axis=0)
+    covered = (lo <= truth) & (truth <= hi)
+    assert covered.sum() >= 10, dict(zip(draws.names, covered, strict=True))
+    sd_log = dict(zip(draws.names, np.log(draws.values).std(axis=0), strict=True))
+    assert all(sd_log[n] < 0.15 for n in ("gamma_f", "gamma_m", "eps_f", "eps_m", "k_ovi")), \
+        sd_log
+    assert posterior.diagnostics["divergences"] < 0.05 * len(draws)
+
+
 def test_report_takes_its_numbers_and_settings_from_the_artefacts(quick_run, tmp_path):
     """Edit the recorded settings of a copy of the run: the report follows them."""
     from bsf_robust.report import RunArtefacts, render
