@@ -43,7 +43,7 @@ INPUTS: dict[str, tuple[str, str, str]] = {
     "data": ("--data", "CSV", "census CSV (SPEC section 3)"),
     "params": ("--params", "TOML", "parameter set (default: the paper's Tables I-III)"),
     "posterior": ("--posterior", "PATH", "posterior.nc or its folder (without it, draws from "
-                  "the prior: lognormal, sigma_log 0.3)"),
+                  f"the prior: lognormal, sigma_log {CalibrationSettings().prior_sigma_log:g})"),
     "schedule": ("--schedule", "CSV", "schedule CSV: day,temperature_c,light_h"),
     "out": ("--out", "DIR", "output folder (written atomically)"),
 }
@@ -94,8 +94,9 @@ def _draws(args, params: ParameterSet, say):
 
     if args.posterior:
         return ParameterDraws.load(args.posterior)
-    say("no --posterior given; using draws from the prior (lognormal, sigma_log 0.3)")
-    return ParameterDraws.from_prior(params, 4000, seed=1)
+    draws = ParameterDraws.from_prior(params, 4000, seed=1)
+    say(f"no --posterior given; using {draws.source}")
+    return draws
 
 
 # -- handlers -------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import numpy as np
 from .errors import InputError
 from .model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from .parameters import Cage, ParameterSet, positive_logan_mask
+from .priors import CalibrationSettings
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,9 +52,13 @@ class ParameterDraws:
         return ok & positive_logan_mask(self.theta(base))
 
     @classmethod
-    def from_prior(cls, base: ParameterSet, n: int, sigma_log: float = 0.3, seed: int = 0,
-                   names: tuple[str, ...] = DYNAMIC_PARAMETER_NAMES) -> ParameterDraws:
-        """Lognormal draws centred on ``base`` (the calibration prior), seeded."""
+    def from_prior(cls, base: ParameterSet, n: int, sigma_log: float | None = None,
+                   seed: int = 0, names: tuple[str, ...] = DYNAMIC_PARAMETER_NAMES
+                   ) -> ParameterDraws:
+        """Lognormal draws centred on ``base`` (the calibration prior: sigma_log defaults to
+        :class:`CalibrationSettings`'), seeded."""
+        if sigma_log is None:
+            sigma_log = CalibrationSettings().prior_sigma_log
         rng = np.random.default_rng(seed)
         centre = np.array([base.theta()[THETA_INDEX[n]] for n in names])
         values = centre * np.exp(sigma_log * rng.standard_normal((n, len(names))))

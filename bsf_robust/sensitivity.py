@@ -28,6 +28,8 @@ from .posterior import ParameterDraws
 from .simulate import BatchSimulator, live_flies
 
 CLIMATE_FACTORS = ("temperature_c", "light_h", "feed")
+#: Half-width of the default parameter space, relative to each value (+-30 %).
+PARAMETER_SPREAD = 0.3
 SCALAR_OUTPUTS = ("egg_mass_mg_final", "day_egg_mass_90pct", "sum_temperature_cd",
                   "sum_light_h", "females_alive_final")
 
@@ -56,7 +58,7 @@ class FactorSpace:
         return ProblemSpec({"names": list(self.names), "bounds": [list(b) for b in self.bounds]})
 
     @classmethod
-    def parameters(cls, base: ParameterSet, spread: float = 0.3) -> FactorSpace:
+    def parameters(cls, base: ParameterSet, spread: float = PARAMETER_SPREAD) -> FactorSpace:
         """(a) default: the 12 dynamic parameters, uniform on +-spread of the paper value."""
         values = base.dynamic()
         return cls(DYNAMIC_PARAMETER_NAMES,

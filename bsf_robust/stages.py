@@ -45,6 +45,7 @@ from .plots import (
 )
 from .posterior import ParameterDraws
 from .schedule import Schedule
+from .sensitivity import PARAMETER_SPREAD
 from .settings import Settings, group, option, to_dict
 from .simulate import Integrator, Simulator
 
@@ -228,8 +229,8 @@ class SensitivitySettings(Settings):
                         "posterior (between its 5 and 95 % quantiles; needs --posterior), "
                         "climate (constant T, light, feed) or a factor-space TOML file",
                         metavar="SPACE")
-    spread: float = option(0.3, "half-width of the 'parameters' space, relative to each "
-                           "value", above=0.0, below=1.0)
+    spread: float = option(PARAMETER_SPREAD, "half-width of the 'parameters' space, "
+                           "relative to each value", above=0.0, below=1.0)
     seed: int = option(0, "seed of the sample and of the bootstrap confidence intervals")
     convergence: bool = option(True, "rerun Sobol at 2N and report how much the total-order "
                                "indices moved")

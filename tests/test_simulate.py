@@ -127,6 +127,13 @@ def test_feed_ranks_as_bertinetti(paper):
     assert alive == sorted(alive, reverse=True)
 
 
-def test_raw_option_builds_a_distinct_function(paper):
-    raw = Simulator(ModelOptions(normalise_stage_rates=False))
-    assert raw.step is not Simulator().step
+def test_batched_compiled_simulation_honours_the_model_options(paper):
+    """The cached, compiled day step is keyed by the options: the raw stage rates reach the
+    batched simulator as they reach the single one (and differ from the normalised ones)."""
+    raw_options = ModelOptions(normalise_stage_rates=False)
+    schedule, theta = Schedule.benchmark(), paper.theta()[None, :]
+    normal_batch = BatchSimulator(14).run(theta, schedule)[0, :, -1]
+    raw_batch = BatchSimulator(14, raw_options).run(theta, schedule)[0, :, -1]
+    raw_single = Simulator(raw_options).simulate(schedule, paper).egg_mass_mg
+    np.testing.assert_allclose(raw_batch, raw_single, rtol=1e-10)
+    assert raw_batch[4] > 0.95 * raw_batch[-1] and normal_batch[4] < 0.25 * normal_batch[-1]
