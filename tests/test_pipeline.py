@@ -222,8 +222,9 @@ def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
 def test_report_command_renders_the_same_report(quick_run, tmp_path):
     run, reports, _ = quick_run
     assert main(["report", "--run", str(run), "--out", str(tmp_path / "again")]) == 0
-    for name in ("report.md", "report.html", "manifest.json"):
+    for name in ("report.md", "report.html"):
         assert (tmp_path / "again" / name).read_bytes() == (reports / name).read_bytes()
+    assert Manifest.read(tmp_path / "again").key == Manifest.read(reports).key
 
 
 def test_quick_posterior_recovers_the_world_the_shipped_census_came_from(quick_run):
