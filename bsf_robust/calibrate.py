@@ -1,11 +1,12 @@
 """Bayesian calibration with PyMC: posterior draws of model parameters from census data.
 
-The likelihood runs the model for every experiment through one PyTensor Op wrapping the CasADi
-census predictor (:class:`bsf_robust.fit.CensusPredictor`); its gradient is CasADi's exact
-vector-Jacobian product, compiled to C. The observation model matches SPEC section 3: flies
-alive on day d are Binomial survivors of those counted on the previous observed day, with the
-model's survival ratio; daily egg-mass increments carry multiplicative (lognormal) noise with
-an estimated scale. Missing cells are skipped.
+The likelihood runs the model for every experiment through one PyTensor Op over
+:class:`CensusModel`; its gradient is CasADi's exact vector-Jacobian product. Both are
+compiled to C once per machine, with each experiment's climate and start counts as inputs.
+The likelihood is the observation model of :mod:`bsf_robust.observation` (SPEC section 3):
+flies alive on day d are Binomial survivors of those counted on the previous observed day,
+with the model's survival ratio; daily egg-mass increments carry multiplicative (lognormal)
+noise with an estimated scale. Missing cells are skipped.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import arviz as az
 import casadi as ca
@@ -27,10 +29,10 @@ from pytensor.graph.op import Op
 from .compiled import PortableFunction
 from .data import CensusData
 from .errors import NumericalError
-from .fit import CensusPredictor
 from .model import (
     GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
+    N_THETA,
     THETA_INDEX,
     logan_denominator,
 )
@@ -38,62 +40,121 @@ from .observation import OBSERVED_COLUMNS, ObservationNoise, ObservationPairs, m
 from .parameters import ParameterSet, paper_parameters
 from .posterior import ParameterDraws
 from .priors import EGG_SIGMA_NAME, CalibrationSettings
-from .simulate import BatchSimulator
+from .simulate import BatchSimulator, day_step, horizon_function
 
 
-class CasadiPredictOp(Op):
-    """PyTensor Op: parameter vector -> stacked census predictions, gradient by CasADi VJP.
+@lru_cache(maxsize=16)
+def experiment_functions(n_days: int, names: tuple[str, ...]) -> tuple[PortableFunction, ...]:
+    """What one experiment's census records as a function of the calibrated values, and its
+    vector-Jacobian product, compiled to C once per machine.
 
-    Pickles as two :class:`PortableFunction` (compiled shared objects), so sampler worker
-    processes reload them rather than rebuild or recompile.
+    ``levels(values, theta, U)``: the 3 observed columns for days 0..n_days, stacked day-major,
+    with ``values`` (the parameters ``names``) written into the experiment's parameter vector
+    ``theta`` (its feed and start counts) and its climate ``U`` (2 x n_days) as inputs, so a
+    new census file compiles nothing. ``vjp(values, theta, U, cotangent)``: the gradient by
+    CasADi's reverse mode.
+    """
+    values = ca.MX.sym("values", len(names))
+    theta = ca.MX.sym("theta", N_THETA)
+    controls = ca.MX.sym("U", 2, n_days)
+    index = {THETA_INDEX[n]: j for j, n in enumerate(names)}
+    full = ca.vertcat(*[values[index[i]] if i in index else theta[i] for i in range(N_THETA)])
+    levels = ca.vec(measure(horizon_function(day_step(), n_days)(controls, full)))
+    cotangent = ca.MX.sym("cotangent", levels.size1())
+    inputs, labels = [values, theta, controls], ["values", "theta", "U"]
+    predict = ca.Function(f"census_levels_{n_days}d", inputs, [levels], labels, ["levels"])
+    vjp = ca.Function(f"census_vjp_{n_days}d", [*inputs, cotangent],
+                      [ca.jtimes(levels, values, cotangent, True)], [*labels, "cotangent"],
+                      ["grad"])
+    return PortableFunction.of(predict), PortableFunction.of(vjp)
+
+
+class CensusModel:
+    """The stacked census measurements of every experiment (experiment-major, then day, then
+    :data:`OBSERVED_COLUMNS`, as :class:`ObservationPairs` indexes them) from per-experiment
+    values, through :func:`experiment_functions` mapped over the experiments of equal length.
+
+    Pickles as the paths of the compiled functions plus the census's numbers, so sampler
+    worker processes reload rather than rebuild or recompile.
     """
 
-    __props__ = ("predict", "vjp")
+    def __init__(self, census: CensusData, names: Sequence[str], base: ParameterSet):
+        self.names = tuple(names)
+        self.theta = np.stack([base.theta(exp.cage) for exp in census])
+        self.controls = [exp.schedule.controls() for exp in census]
+        self.n_days = [exp.n_days for exp in census]
+        self.offsets = np.cumsum([0] + [3 * (n + 1) for n in self.n_days])
+        self._load()
 
-    def __init__(self, predict: PortableFunction, vjp: PortableFunction):
-        self.predict = predict
-        self.vjp = vjp
-        self._predict_fn = predict.load()
-        self._vjp_op = _CasadiVJPOp(vjp)
-
-    def make_node(self, values):
-        values = pt.as_tensor_variable(values, dtype="float64")
-        return Apply(self, [values], [pt.dvector()])
-
-    def perform(self, node, inputs, outputs):
-        outputs[0][0] = np.asarray(self._predict_fn(inputs[0]), dtype=float).ravel()
-
-    def grad(self, inputs, output_grads):
-        return [self._vjp_op(inputs[0], output_grads[0])]
+    def _load(self) -> None:
+        self._groups = []
+        for n in sorted(set(self.n_days)):
+            rows = [e for e, m in enumerate(self.n_days) if m == n]
+            predict, vjp = (f.load().map(len(rows)) for f in
+                            experiment_functions(n, self.names))
+            controls = np.hstack([self.controls[e] for e in rows])
+            self._groups.append((rows, predict, vjp, controls))
 
     def __getstate__(self):
-        return {"predict": self.predict, "vjp": self.vjp}
+        return {k: v for k, v in self.__dict__.items() if k != "_groups"}
 
     def __setstate__(self, state):
-        self.__init__(state["predict"], state["vjp"])
+        self.__dict__.update(state)
+        self._load()
+
+    @property
+    def size(self) -> int:
+        return int(self.offsets[-1])
+
+    def predict(self, values: np.ndarray) -> np.ndarray:
+        """values: (experiments, len(names)) -> the stacked census measurements."""
+        out = np.empty(self.size)
+        for rows, predict, _, controls in self._groups:
+            levels = np.asarray(predict(values[rows].T, self.theta[rows].T, controls))
+            for k, e in enumerate(rows):
+                out[self.offsets[e]:self.offsets[e + 1]] = levels[:, k]
+        return out
+
+    def vjp(self, values: np.ndarray, cotangent: np.ndarray) -> np.ndarray:
+        """Gradient of ``cotangent . predict(values)`` with respect to ``values``."""
+        out = np.empty_like(values)
+        for rows, _, vjp, controls in self._groups:
+            cot = np.stack([cotangent[self.offsets[e]:self.offsets[e + 1]] for e in rows], 1)
+            out[rows] = np.asarray(vjp(values[rows].T, self.theta[rows].T, controls, cot)).T
+        return out
 
 
-class _CasadiVJPOp(Op):
-    """``(values, cotangent) -> J(values)^T cotangent`` by CasADi reverse mode."""
+class CensusOp(Op):
+    """PyTensor Op: per-experiment values (experiments x parameters) -> stacked census
+    measurements of :class:`CensusModel`; gradient by its compiled VJP."""
 
-    __props__ = ("vjp",)
+    __props__ = ("model",)
 
-    def __init__(self, vjp: PortableFunction):
-        self.vjp = vjp
-        self._fn = vjp.load()
+    def __init__(self, model: CensusModel):
+        self.model = model
+
+    def make_node(self, values):
+        return Apply(self, [pt.as_tensor_variable(values, dtype="float64")], [pt.dvector()])
+
+    def perform(self, node, inputs, outputs):
+        outputs[0][0] = self.model.predict(inputs[0])
+
+    def grad(self, inputs, output_grads):
+        return [_CensusVJPOp(self.model)(inputs[0], output_grads[0])]
+
+
+class _CensusVJPOp(Op):
+    __props__ = ("model",)
+
+    def __init__(self, model: CensusModel):
+        self.model = model
 
     def make_node(self, values, cotangent):
         return Apply(self, [pt.as_tensor_variable(values), pt.as_tensor_variable(cotangent)],
-                     [pt.dvector()])
+                     [pt.dmatrix()])
 
     def perform(self, node, inputs, outputs):
-        outputs[0][0] = np.asarray(self._fn(inputs[0], inputs[1]), dtype=float).ravel()
-
-    def __getstate__(self):
-        return {"vjp": self.vjp}
-
-    def __setstate__(self, state):
-        self.__init__(state["vjp"])
+        outputs[0][0] = self.model.vjp(inputs[0], inputs[1])
 
 
 @dataclass
@@ -104,19 +165,11 @@ class Calibration:
     settings: CalibrationSettings
     base: ParameterSet
     model: pm.Model = field(init=False)
-    op: CasadiPredictOp = field(init=False)
-    predictor: CensusPredictor = field(init=False)
+    census_model: CensusModel = field(init=False)
 
     def __post_init__(self):
         names = self.settings.parameter_names()
-        self.predictor = CensusPredictor(self.census, names, self.base)
-        values = self.predictor.values
-        prediction = self.predictor.predict(values)
-        cotangent = ca.MX.sym("cotangent", prediction.size1())
-        predict = ca.Function("census_predict", [values], [prediction])
-        vjp = ca.Function("census_vjp", [values, cotangent],
-                          [ca.jtimes(prediction, values, cotangent, True)])
-        self.op = CasadiPredictOp(PortableFunction.of(predict), PortableFunction.of(vjp))
+        self.census_model = CensusModel(self.census, names, self.base)
         self.model = self._build(names)
 
     def nominal(self, name: str) -> float:
@@ -136,7 +189,8 @@ class Calibration:
                     rvs.append(pm.Normal(name, mu=centre, sigma=sigma * abs(centre)))
             egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=0.5)
             values = pt.stack(rvs)
-            levels = self.op(values)
+            levels = CensusOp(self.census_model)(pt.tile(values[None, :],
+                                                         (len(self.census), 1)))
             if self.settings.curves:
                 pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
             pairs.likelihood(levels, egg_sigma)
@@ -164,8 +218,8 @@ class Calibration:
         if not bad:
             return
         pairs = ObservationPairs.of(self.census)
-        levels = np.asarray(self.predictor.predict([self.nominal(n) for n in
-                                                    self.settings.parameter_names()])).ravel()
+        nominal = [self.nominal(n) for n in self.settings.parameter_names()]
+        levels = self.census_model.predict(np.tile(nominal, (len(self.census), 1)))
         culprit = pairs.first_impossible(levels)
         raise NumericalError(f"the likelihood is not finite at the prior centre ({', '.join(bad)})"
                              + (f"; first impossible observation: {culprit}" if culprit else ""))

@@ -11,6 +11,7 @@ from bsf_robust.calibrate import (
     EGG_SIGMA_NAME,
     Calibration,
     CalibrationSettings,
+    CensusOp,
     calibrate,
 )
 from bsf_robust.cli import main
@@ -32,21 +33,44 @@ def small_calibration(small_census, paper):
 
 
 def test_op_gradient_matches_finite_differences(small_calibration, paper):
-    cal = small_calibration
-    values = pt.dvector("values")
-    weights = np.random.default_rng(0).standard_normal(cal.predictor.predict.size1_out(0))
-    objective = pt.sum(weights * cal.op(values))
+    """Per-experiment values (as cage effects make them): the compiled VJP against central
+    differences of the compiled census measurements."""
+    census_model = small_calibration.census_model
+    values = pt.dmatrix("values")
+    weights = np.random.default_rng(0).standard_normal(census_model.size)
+    objective = pt.sum(weights * CensusOp(census_model)(values))
     f = pytensor.function([values], objective)
     g = pytensor.function([values], pytensor.grad(objective, values))
-    x = np.array([paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES]) * 1.1
+    base = np.array([paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES])
+    x = np.stack([base * 1.1, base * 0.9])  # two experiments, different values
     fd = np.empty_like(x)
-    for j in range(x.size):
-        h = 1e-6 * x[j]
+    for i, j in np.ndindex(x.shape):
+        h = 1e-6 * x[i, j]
         up, down = x.copy(), x.copy()
-        up[j] += h
-        down[j] -= h
-        fd[j] = (f(up) - f(down)) / (2 * h)
+        up[i, j] += h
+        down[i, j] -= h
+        fd[i, j] = (f(up) - f(down)) / (2 * h)
     np.testing.assert_allclose(g(x), fd, rtol=1e-5)
+
+
+def test_compiled_census_model_equals_the_simulator_and_compiles_once(small_census, paper):
+    """Climates and start counts are inputs of the compiled functions: another census of the
+    same length reuses them (no new C code), and the numbers are the simulator's."""
+    from bsf_robust.calibrate import CensusModel, experiment_functions
+    from bsf_robust.observation import measure
+    from bsf_robust.simulate import Simulator
+
+    other = synthesize(default_designs()[3:6], paper, seed=2)
+    before = experiment_functions.cache_info().misses
+    model = CensusModel(other, DYNAMIC_PARAMETER_NAMES, paper)
+    CensusModel(small_census, DYNAMIC_PARAMETER_NAMES, paper)
+    assert experiment_functions.cache_info().misses - before <= 1
+    nominal = np.tile([paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES], (len(other), 1))
+    stacked = model.predict(nominal)
+    for e, exp in enumerate(other):
+        expected = measure(Simulator().simulate(exp.schedule, paper, exp.cage).states)
+        got = stacked[model.offsets[e]:model.offsets[e + 1]].reshape(-1, 3)
+        np.testing.assert_allclose(got, expected, rtol=1e-12)
 
 
 def test_model_logp_gradient_matches_finite_differences(small_calibration):
