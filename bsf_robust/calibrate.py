@@ -15,7 +15,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import arviz as az
@@ -32,14 +32,26 @@ from .errors import NumericalError
 from .model import (
     GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
+    LOGAN_FIELDS,
     N_THETA,
+    TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
+    logan10,
     logan_denominator,
+    logan_t_let_max,
 )
 from .observation import OBSERVED_COLUMNS, ObservationNoise, ObservationPairs, measure
 from .parameters import ParameterSet, paper_parameters
 from .posterior import ParameterDraws
-from .priors import EGG_SIGMA_NAME, CalibrationSettings
+from .priors import (
+    CAGE_EFFECT_NAME,
+    CAGE_EFFECT_ON,
+    CAGE_SD_NAME,
+    EGG_SIGMA_NAME,
+    LIMB_NAMES,
+    LIMB_PRIORS,
+    CalibrationSettings,
+)
 from .simulate import BatchSimulator, day_step, horizon_function
 
 
@@ -176,25 +188,63 @@ class Calibration:
         """Prior centre of a parameter: its value in the base set."""
         return float(self.base.theta()[THETA_INDEX[name]])
 
-    def _build(self, names: Sequence[str]) -> pm.Model:
+    def prior(self, name: str) -> tuple[str, float, float]:
+        """(family, mu, sigma) of a parameter's prior: lognormal around the base set for rate
+        constants, :data:`LIMB_PRIORS` for the curve limbs, normal for negative values."""
+        centre = self.nominal(name)
+        limb = next((p for p in LIMB_PRIORS if p.name == name), None)
+        if limb is not None:
+            return (limb.family, *limb.mu_sigma(centre))
         sigma = self.settings.prior_sigma_log
+        if centre > 0:
+            return "lognormal", math.log(centre), sigma
+        return "normal", centre, sigma * abs(centre)  # Logan p: the same relative spread
+
+    def _build(self, names: Sequence[str]) -> pm.Model:
+        s = self.settings
         pairs = ObservationPairs.of(self.census)
-        with pm.Model() as model:
-            rvs = []
-            for name in names:
-                centre = self.nominal(name)
-                if centre > 0:
-                    rvs.append(pm.LogNormal(name, mu=math.log(centre), sigma=sigma))
-                else:  # Logan p is negative: normal with the same relative spread
-                    rvs.append(pm.Normal(name, mu=centre, sigma=sigma * abs(centre)))
+        experiments = [exp.name for exp in self.census]
+        with pm.Model(coords={"experiment": experiments}) as model:
+            made = {}
+            for name in sorted(names, key=lambda n: n.startswith("T_let_")):  # T_let last
+                family, mu, sigma = self.prior(name)
+                if name.startswith("T_let_"):
+                    made[name] = self._t_let(name, mu, sigma, made)
+                else:
+                    dist = pm.LogNormal if family == "lognormal" else pm.Normal
+                    made[name] = dist(name, mu=mu, sigma=sigma)
+            rvs = [made[name] for name in names]
             egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=0.5)
-            values = pt.stack(rvs)
-            levels = CensusOp(self.census_model)(pt.tile(values[None, :],
-                                                         (len(self.census), 1)))
-            if self.settings.curves:
+            values = pt.tile(pt.stack(rvs)[None, :], (len(self.census), 1))
+            if s.cage_effects:
+                # Non-centred: the cage effects' scale and their shape are sampled apart, so
+                # NUTS meets no funnel when cage_sd is small.
+                cage_sd = pm.HalfNormal(CAGE_SD_NAME, sigma=s.cage_sd_prior)
+                z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
+                effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(cage_sd * z),
+                                          dims="experiment")
+                j = list(names).index(CAGE_EFFECT_ON)
+                values = pt.set_subtensor(values[:, j], values[:, j] * effect)
+            if not s.fixed_curves or s.curves:
                 pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
-            pairs.likelihood(levels, egg_sigma)
+            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma)
         return model
+
+    def _t_let(self, name: str, mu: float, sigma: float, made: dict):
+        """A curve's lethal temperature: its normal prior truncated where the curve would stop
+        being positive on 15-40 C (:func:`logan_t_let_max`, given the curve's other fields,
+        sampled or fixed). A hard guard inside the prior's support is a wall NUTS diverges at:
+        with the paper's egg curve it stands at 40 + 1.5 dT, within the prior."""
+        curve = name.removeprefix("T_let_")
+        fixed = self.base.curve(curve)
+        field = {f: made.get(f"{f}_{curve}", getattr(fixed, f)) for f in ("k_L", "p", "T_R", "dT")}
+        upper = logan_t_let_max(field["k_L"], field["p"], field["T_R"], field["dT"], exp=pt.exp,
+                                log=pt.log, minimum=pt.min)
+        return pm.Truncated(name, pm.Normal.dist(mu=mu, sigma=sigma), upper=upper)
+
+    def hyper_names(self) -> tuple[str, ...]:
+        """The scalar variables besides the model parameters: noise scale and cage_sd."""
+        return (EGG_SIGMA_NAME, *((CAGE_SD_NAME,) if self.settings.cage_effects else ()))
 
     def sample(self, progressbar: bool = True) -> az.InferenceData:
         """NUTS draws plus the census groups with named dims (SPEC section 4); same seed,
@@ -256,7 +306,8 @@ class Diagnostics:
 def diagnose(idata: az.InferenceData, names: Sequence[str], seconds: float,
              r_hat_max: float = 1.01, ess_min: float = 400) -> tuple[Diagnostics, object]:
     """ArviZ summary plus the warnings a user must see."""
-    summary = az.summary(idata, var_names=[*names, EGG_SIGMA_NAME], round_to="none")
+    extra = [v for v in (EGG_SIGMA_NAME, CAGE_SD_NAME, CAGE_EFFECT_NAME) if v in idata.posterior]
+    summary = az.summary(idata, var_names=[*names, *extra], round_to="none")
     divergences = int(idata.sample_stats["diverging"].sum())
     notes = []
     high = summary.index[summary["r_hat"] > r_hat_max].tolist()
@@ -272,11 +323,25 @@ def diagnose(idata: az.InferenceData, names: Sequence[str], seconds: float,
                        divergences, seconds, tuple(notes)), summary
 
 
+def data_warnings(census: CensusData, settings: CalibrationSettings) -> tuple[str, ...]:
+    """What the data cannot teach the model being calibrated (not an error)."""
+    temps = np.unique(np.concatenate([e.schedule.temperature_c for e in census]))
+    limbs = [n for n in settings.parameter_names() if n in LIMB_NAMES]
+    if limbs and temps.size == 1:
+        return (f"all experiments run at {temps[0]:g} C: the curve parameters "
+                f"{', '.join(limbs)} stay at their priors (run cages at other temperatures, "
+                "or give --fixed-curves)",)
+    return ()
+
+
 def calibrate(census: CensusData, settings: CalibrationSettings = CalibrationSettings(),
               base: ParameterSet | None = None, progressbar: bool = True
               ) -> tuple[az.InferenceData, Diagnostics, object, Calibration]:
     """Build the model, sample, and diagnose. Returns (idata, diagnostics, summary, model)."""
     cal = Calibration(census, settings, base or paper_parameters())
+    data_notes = data_warnings(census, settings)
+    for note in data_notes:
+        print(f"warning: {note}", file=sys.stderr)
     start = time.perf_counter()
     try:
         idata = cal.sample(progressbar=progressbar)
@@ -284,7 +349,8 @@ def calibrate(census: CensusData, settings: CalibrationSettings = CalibrationSet
         raise NumericalError(f"sampling failed: {str(err).splitlines()[0]}") from None
     seconds = time.perf_counter() - start
     diag, summary = diagnose(idata, settings.parameter_names(), seconds)
-    for note in diag.warnings:
+    diag = replace(diag, warnings=(*data_notes, *diag.warnings))
+    for note in diag.warnings[len(data_notes):]:
         print(f"warning: {note}", file=sys.stderr)
     return idata, diag, summary, cal
 
@@ -296,15 +362,16 @@ def census_predictive(census: CensusData, draws: ParameterDraws, base: Parameter
 
     With ``egg_sigma_log`` (one per draw) the observation noise of
     :class:`ObservationNoise` is drawn on top (the posterior predictive); without it the
-    values are the model's trajectories (the noise-free band).
+    values are the model's trajectories (the noise-free band). Each experiment has its own
+    cage effect when the draws carry them.
     """
     rng = np.random.default_rng(seed)
     days = max(exp.n_days for exp in census) + 1
     out = np.full((len(draws), len(census), days, len(OBSERVED_COLUMNS)), np.nan)
     noise = ObservationNoise(missing_fraction=0.0)
     for e, exp in enumerate(census):
-        levels = measure(BatchSimulator(exp.n_days).run(draws.theta(base, exp.cage),
-                                                        exp.schedule))
+        theta = draws.for_experiment(exp.name).theta(base, exp.cage)
+        levels = measure(BatchSimulator(exp.n_days).run(theta, exp.schedule))
         if egg_sigma_log is not None:
             levels = noise.sample(levels, rng, egg_sigma_log, blanks=False)
         out[:, e, : exp.n_days + 1] = levels
@@ -347,6 +414,36 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         "n_male_0": (("experiment",), [exp.cage.n_male_0 for exp in census])}, coords=coords)
     return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
                             observed_data=obs, constant_data=const, posterior_predictive=pp)
+
+
+#: Where the curve figures show the temperature responses: the model's domain.
+CURVE_GRID_C = np.linspace(*TEMPERATURE_BOUNDS_C, 101)
+
+
+def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],
+                n_prior: int = 1000) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Egg and energy responses on :data:`CURVE_GRID_C` under prior draws of the calibrated
+    limbs and under the posterior draws: curve -> (prior, posterior), each (draws, grid)."""
+    rng = np.random.default_rng(cal.settings.seed)
+    prior = {}
+    for name in limbs:
+        family, mu, sigma = cal.prior(name)
+        z = mu + sigma * rng.standard_normal(n_prior)
+        prior[name] = np.exp(z) if family == "lognormal" else z
+    posterior = {n: draws.values[:, draws.names.index(n)] for n in limbs}
+    out = {}
+    for curve in ("egg", "energy"):
+        if not any(n.endswith(f"_{curve}") for n in limbs):
+            continue
+        base = cal.base.curve(curve)
+
+        def responses(values, size, base=base, curve=curve):
+            fields = {f: values.get(f"{f}_{curve}", np.full(size, getattr(base, f)))
+                      for f in LOGAN_FIELDS}
+            return logan10(CURVE_GRID_C[None, :], *(fields[f][:, None] for f in LOGAN_FIELDS))
+
+        out[curve] = (responses(prior, n_prior), responses(posterior, len(draws)))
+    return out
 
 
 def band_coverage(observed: np.ndarray, predicted: np.ndarray,

@@ -45,6 +45,9 @@ INPUTS: dict[str, tuple[str, str, str]] = {
     "posterior": ("--posterior", "PATH", "posterior.nc or its folder (without it, draws from "
                   f"the prior: lognormal, sigma_log {CalibrationSettings().prior_sigma_log:g})"),
     "schedule": ("--schedule", "CSV", "schedule CSV: day,temperature_c,light_h"),
+    "world": ("--world", "TOML", "the world to draw from: parameters, cage-to-cage sd, noise "
+              "and experiments (data/worlds/reference.toml made the shipped census); "
+              "without it the parameter set, no cage effects, the default design"),
     "out": ("--out", "DIR", "output folder (written atomically)"),
 }
 
@@ -139,9 +142,16 @@ def _synth(settings: SynthSettings, args, say) -> None:
                                                         settings.seed))
         print(f"wrote {args.out}: {settings.response} response curve, seed {settings.seed}")
         return
-    label = f"{args.params}" if args.params else "paper (data/parameters/paper.toml)"
-    census = synthesize(params=params, seed=settings.seed, params_label=label,
-                        observation=settings.noise)
+    if args.world:
+        from .data import World
+
+        if {"noise.egg_sigma_log", "noise.missing_fraction"} & set(vars(args)) or args.params:
+            raise InputError("with --world, parameters and noise come from the world file")
+        census = World.load(args.world).synthesize(settings.seed)
+    else:
+        label = f"{args.params}" if args.params else "paper (data/parameters/paper.toml)"
+        census = synthesize(params=params, seed=settings.seed, params_label=label,
+                            observation=settings.noise)
     census.save(args.out)
     print(f"wrote {args.out}: {len(census)} experiments, seed {settings.seed}")
 
@@ -311,8 +321,9 @@ COMMANDS: tuple[Command, ...] = (
             "observation model (bsf_robust.observation): flies alive on day d are Binomial "
             "survivors of those counted on day d-1, daily egg-mass increments carry lognormal "
             "noise, and a few cells are left blank.",
-            SynthSettings, {"params": False}, _synth,
-            "Example:\n  bsf-robust synth --out data/synthetic/census.csv --seed 20261212"),
+            SynthSettings, {"world": False, "params": False}, _synth,
+            "Example:\n  bsf-robust synth --world data/worlds/reference.toml --seed 20261213 "
+            "--out data/synthetic/census.csv"),
     Command("fit", "least-squares parameter identification",
             "Least-squares identification (the paper's lsqcurvefit step) with exact CasADi "
             "Jacobians. A census CSV fits dynamic parameters (default the 12 of Table III) in "

@@ -18,8 +18,8 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-from .io import atomic_write_text, read_text
-from .model import LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C
+from .io import atomic_write_text, read_text, read_toml
+from .model import LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C, THETA_INDEX
 from .observation import OBSERVED_COLUMNS, ObservationNoise, measure
 from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
@@ -290,18 +290,101 @@ def default_designs() -> tuple[ExperimentDesign, ...]:
     )
 
 
+@dataclass(frozen=True)
+class World:
+    """A truth to draw synthetic census data from (SPEC sections 3 and 7): a parameter set,
+    the cage-to-cage sd of fecundity (lognormal multiplier on k_ovi), the observation noise
+    and the experiments run in it.
+
+    TOML: ``parameters`` (a parameter file, relative to the world file; default the paper's),
+    ``[values]`` (parameters by their theta names, e.g. ``k_ovi``, ``T_let_egg``),
+    ``[cages] sd``, ``[observation] egg_sigma_log, missing_fraction`` and optional
+    ``[[experiment]]`` tables (``name, feed, n0, days, temperature_c, light_h``: a number
+    or one value per day; default: :func:`default_designs`).
+    """
+
+    params: ParameterSet
+    cage_sd: float = 0.0
+    noise: ObservationNoise = ObservationNoise()
+    designs: tuple[ExperimentDesign, ...] = ()
+    label: str = "paper"
+
+    @classmethod
+    def load(cls, path: str | Path) -> World:
+        path = Path(path)
+        doc = read_toml(path)
+        file = str(path)
+        base = doc.get("parameters")
+        params = ParameterSet.load(path.parent / base) if base else paper_parameters()
+        values = doc.get("values", {})
+        if not isinstance(values, dict):
+            raise InputError("[values] must be a table of parameter = number", file)
+        params = params.with_values(values, file)
+        cage_sd = _number_in(doc.get("cages", {}), "sd", 0.0, file, "cages")
+        obs = doc.get("observation", {})
+        try:
+            noise = ObservationNoise(_number_in(obs, "egg_sigma_log", 0.1, file, "observation"),
+                                     _number_in(obs, "missing_fraction", 0.03, file,
+                                                "observation"))
+        except InputError as err:
+            raise InputError(err.problem, file) from None
+        if cage_sd < 0:
+            raise InputError(f"[cages] sd must be >= 0, got {cage_sd:g}", file)
+        designs = tuple(_design(e, file) for e in doc.get("experiment", []))
+        return cls(params, cage_sd, noise, designs, file)
+
+    def synthesize(self, seed: int) -> CensusData:
+        """A census of this world: each experiment a cage with its own fecundity effect."""
+        rng = np.random.default_rng([seed, 4])
+        effects = np.exp(self.cage_sd * rng.standard_normal(len(self.designs or
+                                                                default_designs())))
+        census = synthesize(self.designs, self.params, seed, self.noise, self.label, effects)
+        note = (f"world: {self.label}; cage effects (multipliers on k_ovi, sd {self.cage_sd:g}): "
+                + ", ".join(f"{e.name} {f:.3f}" for e, f in zip(census, effects, strict=True)))
+        return CensusData(census.experiments, (*census.provenance, note))
+
+
+def _number_in(table, key: str, default: float, file: str, where: str) -> float:
+    if not isinstance(table, dict):
+        raise InputError(f"[{where}] must be a table", file)
+    value = table.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"[{where}] {key} must be a number, got {value!r}", file)
+    return float(value)
+
+
+def _design(table, file: str) -> ExperimentDesign:
+    try:
+        name, feed, days = str(table["name"]), str(table["feed"]), int(table["days"])
+        n0 = float(table["n0"])
+        climate = [np.broadcast_to(np.asarray(table[k], dtype=float), (days,))
+                   for k in ("temperature_c", "light_h")]
+    except (KeyError, TypeError, ValueError) as err:
+        raise InputError(f"[[experiment]] needs name, feed, n0, days, temperature_c and light_h "
+                         f"(a number or one per day): {err}", file) from None
+    try:
+        return ExperimentDesign(name, Cage(feed, n0, n0), Schedule(*climate))
+    except InputError as err:
+        raise InputError(f"experiment '{name}': {err.problem}", file) from None
+
+
 def synthesize(designs: tuple[ExperimentDesign, ...] = (), params: ParameterSet | None = None,
                seed: int = 0, observation: ObservationNoise = ObservationNoise(),
-               params_label: str = "paper") -> CensusData:
+               params_label: str = "paper", cage_effects: np.ndarray | None = None
+               ) -> CensusData:
     """Simulate census experiments from the model and draw observations (seeded) with the
-    observation model of :mod:`bsf_robust.observation`."""
+    observation model of :mod:`bsf_robust.observation`; ``cage_effects`` multiply each
+    experiment's k_ovi."""
     designs = designs or default_designs()
     params = params or paper_parameters()
     rng = np.random.default_rng(seed)
     sim = Simulator()
     experiments = []
-    for design in designs:
-        levels = measure(sim.simulate(design.schedule, params, design.cage).states)
+    for e, design in enumerate(designs):
+        theta = params.theta(design.cage)
+        if cage_effects is not None:
+            theta[THETA_INDEX["k_ovi"]] *= cage_effects[e]
+        levels = measure(sim.run(design.schedule, theta).states)
         observed = observation.sample(levels, rng)
         experiments.append(Experiment(design.name, design.cage, design.schedule, *observed.T))
     provenance = (

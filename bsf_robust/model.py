@@ -84,6 +84,24 @@ def logan_denominator(temperature_c, k_L, p, T_let, T_R, dT, exp=None):
     return 1 + k_L * exp(-p * (temperature_c - T_R)) + exp(-(T_let - temperature_c) / dT)
 
 
+def logan_t_let_max(k_L, p, T_R, dT, exp=None, log=None, minimum=None):
+    """The largest ``T_let`` for which Eq. (1)'s denominator stays positive on the guard grid.
+
+    Where ``f(T) = 1 + k_L exp(-p (T - T_R))`` is negative, the denominator
+    ``f(T) + exp(-(T_let - T) / dT)`` is positive exactly when
+    ``T_let < T + dT log(-1 / f(T))``; the bound is the smallest of those over the grid (the
+    same grid and algebra as :func:`logan_denominator`), about 1e6 where ``f`` stays
+    positive. A prior truncated there keeps NUTS off the guard's wall (SPEC section 7).
+    Works on numbers and numpy arrays, or on PyTensor with its ``exp``, ``log``, ``minimum``.
+    """
+    exp, log, minimum = exp or np.exp, log or np.log, minimum or np.min
+    temp = GUARD_TEMPERATURES_C
+    f = 1 + k_L * exp(-p * (temp - T_R))
+    negative = (f < 0) * 1.0
+    ratio = -1 / (f * negative - (1 - negative))  # -1/f where f < 0, else 1 (no bound)
+    return minimum(temp + dT * log(ratio) + 1e6 * (1 - negative))
+
+
 def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT, exp=None):
     """Logan-10 temperature response, Eqs. (1)-(2): ``r(T) = alpha / denominator``.
 

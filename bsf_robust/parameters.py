@@ -174,6 +174,26 @@ class ParameterSet:
         return replace(self, stage_rates=replace(self.stage_rates, **stage),
                        energy=replace(self.energy, **energy))
 
+    def with_values(self, values: dict[str, float], file: str | None = None) -> ParameterSet:
+        """A copy with parameters replaced by their theta names (rate constants, Logan-10
+        fields as ``<field>_<curve>``, light ``a1``/``a2``), validated."""
+        out = self
+        for name, value in values.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise InputError(f"{name} must be a number, got {value!r}", file)
+            field_, _, curve = name.rpartition("_")
+            if name in DYNAMIC_PARAMETER_NAMES:
+                out = out.with_dynamic(**{name: float(value)})
+            elif curve in LOGAN_CURVES and field_ in LOGAN_FIELDS:
+                out = replace(out, **{f"logan_{curve}": replace(out.curve(curve),
+                                                                **{field_: float(value)})})
+            elif name in ("a1", "a2"):
+                out = replace(out, light=replace(out.light, **{name: float(value)}))
+            else:
+                raise InputError(f"unknown parameter '{name}' (a rate constant, "
+                                 "<field>_<curve> of a Logan curve, a1 or a2)", file)
+        return out.validate(file)
+
     def logan_min_denominator(self) -> float:
         """Smallest Logan-10 denominator over all three curves on [15, 40] C (SPEC section 2).
 
@@ -190,9 +210,10 @@ class ParameterSet:
         for name, value in self.dynamic().items():
             if value < 0:
                 raise InputError(f"parameter {name} must be >= 0, got {value}", file)
-        if self.logan_min_denominator() <= 0:
-            raise InputError("a Logan-10 curve is not positive on 15-40 C (denominator <= 0)",
-                             file)
+        for c in LOGAN_CURVES:
+            if self.curve(c).min_denominator() <= 0:
+                raise InputError(f"the {c} Logan-10 curve is not positive on 15-40 C (its "
+                                 "denominator reaches 0)", file)
         return self
 
     # -- TOML ---------------------------------------------------------------------------------

@@ -200,18 +200,26 @@ def plot_predictive_bands(census, predicted: np.ndarray, path: str | Path, title
     _save(fig, path)
 
 
-def plot_prior_posterior(draws, names, prior_centres, prior_sigma_log, path: str | Path) -> None:
-    """Posterior histogram of each parameter against its lognormal prior density."""
+def prior_distribution(family: str, mu: float, sigma: float):
+    """scipy distribution of a prior given as (family, mu, sigma) (lognormal: of the log)."""
     from scipy import stats
 
+    if family == "lognormal":
+        return stats.lognorm(s=sigma, scale=np.exp(mu))
+    if family == "halfnormal":
+        return stats.halfnorm(scale=sigma)
+    return stats.norm(loc=mu, scale=sigma)
+
+
+def plot_prior_posterior(draws, names, priors, path: str | Path) -> None:
+    """Posterior histogram of each parameter against its prior density.
+
+    priors: one (family, mu, sigma) per name, as :meth:`Calibration.prior` gives them.
+    """
     fig, axes = _grid(len(names), width=3.2, height=2.4)
     for j, (ax, name) in enumerate(zip(axes, names, strict=True)):
-        centre = prior_centres[j]
+        prior = prior_distribution(*priors[j])
         values = draws[:, j]
-        if centre > 0:
-            prior = stats.lognorm(s=prior_sigma_log, scale=centre)
-        else:
-            prior = stats.norm(loc=centre, scale=prior_sigma_log * abs(centre))
         lo, hi = prior.ppf(0.005), prior.ppf(0.995)
         lo, hi = min(lo, values.min()), max(hi, values.max())
         grid = np.linspace(lo, hi, 200)
@@ -220,6 +228,26 @@ def plot_prior_posterior(draws, names, prior_centres, prior_sigma_log, path: str
         ax.set_title(name, fontsize=9)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7)
+    _save(fig, path)
+
+
+def plot_curve_bands(curves: dict[str, tuple[np.ndarray, np.ndarray]], grid_c: np.ndarray,
+                     data_range_c: tuple[float, float], path: str | Path) -> None:
+    """Temperature responses under prior and posterior draws, 5-95 % bands and medians, with
+    the data's temperature range shaded: where the data teach the curve and where not.
+
+    curves: name -> (prior responses, posterior responses), each (draws, len(grid_c)).
+    """
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.2 * len(curves), 3.8), squeeze=False)
+    for ax, (name, (prior, post)) in zip(axes[0], curves.items(), strict=True):
+        ax.axvspan(*data_range_c, color="0.85", label="temperatures in the data")
+        for values, color, label in ((prior, "C3", "prior"), (post, "C0", "posterior")):
+            lo, mid, hi = np.quantile(values, [0.05, 0.5, 0.95], axis=0)
+            ax.fill_between(grid_c, lo, hi, color=color, alpha=0.25)
+            ax.plot(grid_c, mid, color=color, label=f"{label} median, 5-95 % band")
+        ax.set(xlabel="temperature (C)", ylabel=f"r_T,{name}", title=f"{name} curve (Logan-10)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
     _save(fig, path)
 
 

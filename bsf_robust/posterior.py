@@ -7,7 +7,7 @@ prior into model parameter vectors theta for any cage.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -15,17 +15,25 @@ import numpy as np
 from .errors import InputError
 from .model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from .parameters import Cage, ParameterSet, positive_logan_mask
-from .priors import CalibrationSettings
+from .priors import CAGE_EFFECT_NAME, CAGE_EFFECT_ON, CAGE_SD_NAME, CalibrationSettings
 
 
 @dataclass(frozen=True, eq=False)
 class ParameterDraws:
     """``values[i, j]`` is draw i of parameter ``names[j]``; all other parameters come from the
-    base set when turned into theta."""
+    base set when turned into theta.
+
+    With cage effects (SPEC section 7) a draw also has ``cage_sd[i]`` and, for the calibrated
+    cages, ``cage_effects[i, e]`` (multipliers on k_ovi): :meth:`new_cages` turns the draws
+    into the predictive for the NEXT cage, :meth:`for_experiment` into one calibrated cage.
+    """
 
     names: tuple[str, ...]
     values: np.ndarray
     source: str
+    cage_sd: np.ndarray | None = None
+    cage_effects: np.ndarray | None = None
+    experiments: tuple[str, ...] = ()
 
     def __post_init__(self):
         values = np.atleast_2d(np.asarray(self.values, dtype=float))
@@ -35,6 +43,38 @@ class ParameterDraws:
 
     def __len__(self) -> int:
         return self.values.shape[0]
+
+    def subset(self, index) -> ParameterDraws:
+        index = np.asarray(index)
+        return replace(self, values=self.values[index],
+                       cage_sd=None if self.cage_sd is None else self.cage_sd[index],
+                       cage_effects=None if self.cage_effects is None else
+                       self.cage_effects[index])
+
+    def _scaled(self, factor: np.ndarray, source: str) -> ParameterDraws:
+        if CAGE_EFFECT_ON not in self.names:
+            raise InputError(f"cage effects need {CAGE_EFFECT_ON} among the draws' parameters")
+        values = self.values.copy()
+        values[:, self.names.index(CAGE_EFFECT_ON)] *= factor
+        return ParameterDraws(self.names, values, source)
+
+    def new_cages(self, seed: int, stream: int = 0) -> ParameterDraws:
+        """Each draw as a NEW cage: k_ovi times a fresh effect ``exp(cage_sd z)``, z standard
+        normal, seeded (``stream`` keeps the stages' cages apart: optimisation, evaluation
+        and sensitivity draw different cages from the same seed). Draws of a model without
+        cage effects are returned as they are."""
+        if self.cage_sd is None:
+            return self
+        z = np.random.default_rng([seed, 3, stream]).standard_normal(len(self))
+        return self._scaled(np.exp(self.cage_sd * z),
+                            f"{self.source}, new cages (seed {seed}, stream {stream})")
+
+    def for_experiment(self, name: str) -> ParameterDraws:
+        """The draws for one calibrated cage, its own effect applied."""
+        if self.cage_effects is None:
+            return self
+        e = self.experiments.index(name)
+        return self._scaled(self.cage_effects[:, e], f"{self.source}, cage {name}")
 
     def theta(self, base: ParameterSet, cage: Cage = Cage(),
               index: np.ndarray | None = None) -> np.ndarray:
@@ -76,7 +116,12 @@ class ParameterDraws:
             raise InputError(f"posterior lacks parameter variable(s) {', '.join(missing) or 'k1'}",
                              source)
         values = np.column_stack([post[n].values.reshape(-1) for n in names])
-        return cls(tuple(names), values, source)
+        if CAGE_SD_NAME not in post.data_vars:
+            return cls(tuple(names), values, source)
+        effects = post[CAGE_EFFECT_NAME]
+        return cls(tuple(names), values, source, post[CAGE_SD_NAME].values.reshape(-1),
+                   effects.values.reshape(-1, effects.sizes["experiment"]),
+                   tuple(str(e) for e in effects["experiment"].values))
 
     @classmethod
     def load(cls, path: str | Path) -> ParameterDraws:

@@ -20,7 +20,7 @@ from .control import Economics, OCPSettings
 from .errors import InputError
 from .parameters import paper_parameters
 from .plots import plot_trajectories, png
-from .priors import CalibrationSettings
+from .priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
 from .schedule import Schedule
 from .settings import Settings, describe, from_dict, option, to_dict
 from .simulate import Integrator, Simulator
@@ -190,10 +190,16 @@ squares of {html.escape(', '.join(run.data_check.report['parameters']))}): egg n
                 _f(e["rmse_egg_mass_mg"], 2)] for e in run.data_check.report["experiments"]])
 
     warnings = diag["warnings"]
+    model = ("the curve upper limbs fixed at the parameter set" if cal.fixed_curves else
+             "the upper limbs of the egg and energy curves (T_let normal, sd 2 C; dT lognormal, "
+             "sigma_log 0.4, around the parameter set)")
+    cages = (f"a fecundity effect per cage (lognormal multiplier on k_ovi; cage_sd half-normal, "
+             f"scale {cal.cage_sd_prior:g})" if cal.cage_effects else "no cage effects (pooled)")
     doc.section("calibrate", "Bayesian calibration", f"""
 PyMC NUTS on {html.escape(', '.join(diag['parameter_names']))}: lognormal priors (sigma_log
-{cal.prior_sigma_log:g}) around the parameter set; the likelihood runs the model for every
-experiment (Binomial survival from the previous count, lognormal egg increments).
+{cal.prior_sigma_log:g}) on the rate constants around the parameter set, {model}, and
+{cages}; the likelihood runs the model for every experiment (Binomial survival from the
+previous count, lognormal egg increments).
 {cal.chains} chains x {cal.draws} draws after {cal.tune} tuning steps, target acceptance
 {cal.target_accept:g}: {diag['sampling_seconds']:.0f} s of sampling; worst R-hat
 {diag['max_r_hat']:.3f}, lowest bulk ESS {diag['min_ess_bulk']:.0f}, {diag['divergences']}
@@ -202,6 +208,20 @@ divergences. {'Warnings: ' + html.escape('; '.join(warnings)) if warnings else
 {diag['predictive_coverage_90']:.0%} of the observations lie inside the 90 % band of the
 predictive with observation noise (the noise-free model band holds
 {diag['model_band_coverage_90']:.0%}).""")
+    taught = _prior_posterior_rows(post)
+    if taught:
+        low, high = diag["data_temperature_range_c"]
+        doc.html.append(f"<p>What the data teach (temperatures {low:g}-{high:g} C): a "
+                        "posterior sd far below the prior's means the data identify the "
+                        "parameter; near 1, it stays at its prior and a plan must hedge.</p>")
+        doc.md += [f"What the data teach (temperatures {low:g}-{high:g} C): a posterior sd "
+                   "far below the prior's means the data identify the parameter; near 1, it "
+                   "stays at its prior and a plan must hedge.", ""]
+        doc.table(["parameter", "prior mean", "prior sd", "posterior mean", "posterior sd",
+                   "90 % interval", "sd ratio"], taught)
+        doc.figure("calibrate_curve_bands.png", post.figures["curve_bands.png"],
+                   "Egg and energy temperature responses under prior and posterior draws "
+                   "(5-95 % bands); grey: the temperatures in the data.")
     summary = post.summary
     doc.table(["parameter", "mean", "sd", "hdi 3%", "hdi 97%", "bulk ESS", "R-hat"], [
         [name, *(f"{row[c]:.4g}" for c in ("mean", "sd", "hdi_3%", "hdi_97%")),
@@ -311,6 +331,25 @@ Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v i
         for name, value, meaning in describe(from_dict(SETTINGS_OF[artefact.manifest.stage],
                                                        artefact.manifest.settings))])
     return _assemble(doc, provenance or {}, settings)
+
+
+def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
+    """Prior against posterior of the curve limbs and cage_sd (what the data teach)."""
+    import numpy as np
+
+    from .plots import prior_distribution
+
+    rows = []
+    for name, prior in post.diagnostics.get("priors", {}).items():
+        if name not in (*LIMB_NAMES, CAGE_SD_NAME) or name not in post.idata.posterior:
+            continue
+        values = post.idata.posterior[name].values.reshape(-1)
+        dist = prior_distribution(*prior)
+        lo, hi = np.quantile(values, [0.05, 0.95])
+        rows.append([name, f"{dist.mean():.3g}", f"{dist.std():.3g}", f"{values.mean():.3g}",
+                     f"{values.std():.3g}", f"{lo:.3g} .. {hi:.3g}",
+                     f"{values.std() / dist.std():.2f}"])
+    return rows
 
 
 def _describe_plan(plan: PlanArtefact) -> str:

@@ -68,12 +68,11 @@ class FactorSpace:
     @classmethod
     def posterior(cls, draws: ParameterDraws, low: float = 0.05,
                   high: float = 0.95) -> FactorSpace:
-        """(b) around the posterior: each parameter uniform between its posterior quantiles."""
-        names = tuple(n for n in draws.names if n in DYNAMIC_PARAMETER_NAMES)
+        """(b) around the posterior: each parameter uniform between its quantiles in
+        ``draws`` (give new-cage draws to include the cage-to-cage variation)."""
         q = np.quantile(draws.values, [low, high], axis=0)
-        bounds = tuple((float(q[0, j]), float(q[1, j])) for j, n in enumerate(draws.names)
-                       if n in names)
-        return cls(names, bounds, label=f"posterior {low:.0%}-{high:.0%} quantiles")
+        bounds = tuple((float(q[0, j]), float(q[1, j])) for j in range(len(draws.names)))
+        return cls(draws.names, bounds, label=f"posterior {low:.0%}-{high:.0%} quantiles")
 
     @classmethod
     def climate(cls) -> FactorSpace:

@@ -29,6 +29,7 @@ from .parameters import CageOptions, ParameterSet
 from .plots import (
     most_correlated,
     plot_census_fit,
+    plot_curve_bands,
     plot_curve_fit,
     plot_egg_distributions,
     plot_fan,
@@ -44,6 +45,7 @@ from .plots import (
     png,
 )
 from .posterior import ParameterDraws
+from .priors import CAGE_SD_NAME, LIMB_NAMES
 from .schedule import Schedule
 from .sensitivity import PARAMETER_SPREAD
 from .settings import Settings, group, option, to_dict
@@ -172,7 +174,7 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     rank plots, pairs, prior against posterior, the model band without observation noise
     and the posterior predictive with it (with the share of observations inside its 90 %
     band)."""
-    from .calibrate import band_coverage, calibrate, census_predictive
+    from .calibrate import CURVE_GRID_C, band_coverage, calibrate, census_predictive, curve_bands
 
     _say(progress, f"{len(census)} experiments; building the model (compiles C once per "
                    "machine) ...")
@@ -180,8 +182,7 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     names = settings.parameter_names()
     draws = ParameterDraws.from_idata(idata, census.source or "census", names)
     rng = np.random.default_rng([settings.seed, 2])
-    subset = ParameterDraws(draws.names, draws.values[np.sort(rng.choice(
-        len(draws), min(200, len(draws)), replace=False))], draws.source)
+    subset = draws.subset(np.sort(rng.choice(len(draws), min(200, len(draws)), replace=False)))
     model_band = census_predictive(census, subset, params, None, settings.seed)
     predictive = np.stack([idata.posterior_predictive[c].values.reshape(
         -1, len(census), idata.posterior_predictive.sizes["day"])
@@ -196,7 +197,7 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
         "parameter_names": list(names),
         "predictive_coverage_90": coverage, "model_band_coverage_90": coverage_model}
     figures = {
-        "trace_rank.png": png(plot_rank, idata, names),
+        "trace_rank.png": png(plot_rank, idata, [*names, *cal.hyper_names()]),
         "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),
         "model_band.png": png(plot_predictive_bands, census, model_band,
                               title="model trajectories under posterior draws (no "
@@ -207,9 +208,21 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
                                               "noise): median and 5-95 % band; "
                                               f"{coverage:.0%} of observations inside (90 % "
                                               "expected)"),
-        "prior_posterior.png": png(plot_prior_posterior, draws.values, names,
-                                   [cal.nominal(n) for n in names], settings.prior_sigma_log),
     }
+    shown, priors = list(names), [cal.prior(n) for n in names]
+    values = draws.values
+    if draws.cage_sd is not None:
+        shown.append(CAGE_SD_NAME)
+        priors.append(("halfnormal", 0.0, settings.cage_sd_prior))
+        values = np.column_stack([values, draws.cage_sd])
+    figures["prior_posterior.png"] = png(plot_prior_posterior, values, shown, priors)
+    diagnostics["priors"] = {n: list(p) for n, p in zip(shown, priors, strict=True)}
+    limbs = [n for n in LIMB_NAMES if n in names]
+    if limbs:
+        temps = np.concatenate([e.schedule.temperature_c for e in census])
+        diagnostics["data_temperature_range_c"] = [float(temps.min()), float(temps.max())]
+        figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs),
+                                         CURVE_GRID_C, (float(temps.min()), float(temps.max())))
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
                              figures, diagnostics, idata, summary)
 
@@ -279,7 +292,7 @@ def factor_space(settings: SensitivitySettings, params: ParameterSet,
     if settings.space == "posterior":
         if draws is None:
             raise InputError("--space posterior needs --posterior PATH")
-        return FactorSpace.posterior(draws)
+        return FactorSpace.posterior(draws.new_cages(settings.seed, stream=3))
     return FactorSpace.load(settings.space)
 
 
@@ -361,6 +374,7 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     else:
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
+        draws = draws.new_cages(settings.seed, stream=1)  # a scenario is a new cage
         valid = np.flatnonzero(draws.valid(params))
         if settings.scenarios > valid.size:
             raise InputError(f"--scenarios {settings.scenarios} exceeds the {valid.size} usable "
@@ -410,6 +424,7 @@ class EvaluationArtefact(Artefact):
 def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
                  draws: ParameterDraws, params: ParameterSet, provenance: dict[str, str],
                  progress: Progress = None) -> EvaluationArtefact:
+    draws = draws.new_cages(settings.seed, stream=2)  # held out: other draws, other cages
     result = evaluate(schedules, draws, params, settings.cage.cage(), settings.draws,
                       settings.seed, settings.evpi_draws, progress=progress)
     figures = {"egg_mass_distributions.png": png(plot_egg_distributions, result),

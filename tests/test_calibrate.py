@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pymc as pm
 import pytensor
 import pytensor.tensor as pt
 import pytest
@@ -16,10 +17,13 @@ from bsf_robust.calibrate import (
 )
 from bsf_robust.cli import main
 from bsf_robust.data import default_designs, synthesize
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from bsf_robust.posterior import ParameterDraws
+from bsf_robust.priors import LIMB_NAMES
 
-TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=1, seed=7)
+# The section 7 model: rate constants, curve upper limbs and cage effects.
+TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=1, seed=7, fixed_curves=False,
+                           cage_effects=True)
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +45,8 @@ def test_op_gradient_matches_finite_differences(small_calibration, paper):
     objective = pt.sum(weights * CensusOp(census_model)(values))
     f = pytensor.function([values], objective)
     g = pytensor.function([values], pytensor.grad(objective, values))
-    base = np.array([paper.dynamic()[n] for n in DYNAMIC_PARAMETER_NAMES])
-    x = np.stack([base * 1.1, base * 0.9])  # two experiments, different values
+    base = np.array([paper.theta()[THETA_INDEX[n]] for n in census_model.names])
+    x = np.stack([base * 1.01, base * 0.99])  # two experiments, different values
     fd = np.empty_like(x)
     for i, j in np.ndindex(x.shape):
         h = 1e-6 * x[i, j]
@@ -78,13 +82,17 @@ def test_model_logp_gradient_matches_finite_differences(small_calibration):
     logp, dlogp = model.compile_logp(), model.compile_dlogp()
     point = model.initial_point()
     grad = dlogp(point)
-    names = [v.name for v in model.value_vars]
-    flat = np.concatenate([np.atleast_1d(point[n]) for n in names])
-    fd = np.empty_like(flat)
-    for j in range(flat.size):
+    # Every entry of every value variable (the cage effects' z is a vector), in the order
+    # of the gradient.
+    entries = [(v.name, k) for v in model.value_vars
+               for k in range(np.atleast_1d(point[v.name]).size)]
+    fd = np.empty(len(entries))
+    for j, (name, k) in enumerate(entries):
         up, down = dict(point), dict(point)
-        up[names[j]] = point[names[j]] + 1e-6
-        down[names[j]] = point[names[j]] - 1e-6
+        for trial, step in ((up, 1e-6), (down, -1e-6)):
+            value = np.array(point[name], dtype=float, copy=True)
+            value.flat[k] += step
+            trial[name] = value
         fd[j] = (logp(up) - logp(down)) / 2e-6
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
 
@@ -105,14 +113,20 @@ def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, 
     np.testing.assert_array_equal(idata.constant_data["temperature_c"].sel(
         experiment=first.name).values[:-1], first.schedule.temperature_c)
     assert idata.observed_data["survivors"].dims == ("count_pair",)
-    for name in (*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME):
+    # SPEC section 4: the rate constants, the curve limbs, the cage effects by experiment.
+    sampled = (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES)
+    for name in (*sampled, EGG_SIGMA_NAME, "cage_sd"):
         assert idata.posterior[name].shape == (2, 20)
-    assert set(summary.index) == {*DYNAMIC_PARAMETER_NAMES, EGG_SIGMA_NAME}
+    assert idata.posterior["cage_effect"].dims == ("chain", "draw", "experiment")
+    assert list(idata.posterior["experiment"].values) == names
+    assert set(summary.index) == {*sampled, EGG_SIGMA_NAME, "cage_sd",
+                                  *(f"cage_effect[{n}]" for n in names)}
     assert diag.warnings  # 20 draws cannot reach ESS 400: the user is told
     path = tmp_path / "posterior.nc"
     idata.to_netcdf(str(path), engine="h5netcdf")
     draws = ParameterDraws.load(path)
-    assert draws.names == DYNAMIC_PARAMETER_NAMES and len(draws) == 40
+    assert set(draws.names) == set(sampled) and len(draws) == 40
+    assert draws.experiments == tuple(names) and draws.cage_effects.shape == (40, 2)
     again, *_ = calibrate(small_census, TINY, paper, progressbar=False)
     np.testing.assert_array_equal(again.posterior["k1"].values, idata.posterior["k1"].values)
 
@@ -166,16 +180,19 @@ def test_predictive_with_noise_covers_new_data_at_its_rate(paper):
 def test_pymc_guard_and_draw_filter_agree(small_census, paper):
     """One positivity guard: the prior's Potential rejects exactly the draws that
     ParameterDraws.valid (positive_logan_mask) rejects, on the same grid."""
-    from bsf_robust.model import LOGAN_CURVES, THETA_INDEX
+    from bsf_robust.model import LOGAN_CURVES
     from bsf_robust.parameters import positive_logan_mask
 
-    cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
+    cal = Calibration(small_census, CalibrationSettings(curves=True, fixed_curves=False), paper)
     logp = cal.model.compile_logp()
     point = cal.model.initial_point()
     rng = np.random.default_rng(4)
     accepted = []
     for _ in range(60):
         trial, theta = dict(point), paper.theta()
+        for name in LIMB_NAMES:  # the sampled limbs, as the point has them
+            value = point.get(name, np.exp(point.get(f"{name}_log__", 0.0)))
+            theta[THETA_INDEX[name]] = float(value)
         for c in LOGAN_CURVES:
             value = paper.curve(c).p * np.exp(0.8 * rng.standard_normal())
             trial[f"p_{c}"] = value
@@ -184,3 +201,42 @@ def test_pymc_guard_and_draw_filter_agree(small_census, paper):
         assert np.isfinite(logp(trial)) == ok
         accepted.append(ok)
     assert 0 < sum(accepted) < len(accepted)  # both outcomes occur
+
+
+def test_new_cage_predictive_draws_fresh_effects_with_the_posterior_sd(paper):
+    """A NEW cage: k_ovi times exp(cage_sd z) with fresh z, seeded; a calibrated cage: its
+    own posterior effect. Known truth: log(k_ovi ratio) has sd cage_sd."""
+    n = 20000
+    names = ("k_ovi", "k5")
+    values = np.tile([0.8, 0.79], (n, 1))
+    cage_sd = np.full(n, 0.2)
+    effects = np.tile([1.3, 0.7], (n, 1))
+    draws = ParameterDraws(names, values, "test", cage_sd, effects, ("a", "b"))
+    new = draws.new_cages(seed=5)
+    ratio = np.log(new.values[:, 0] / values[:, 0])
+    assert ratio.std() == pytest.approx(0.2, rel=0.03) and abs(ratio.mean()) < 0.01
+    np.testing.assert_array_equal(new.values[:, 1], values[:, 1])  # only k_ovi moves
+    np.testing.assert_array_equal(new.values, draws.new_cages(seed=5).values)
+    assert not np.array_equal(new.values, draws.new_cages(seed=5, stream=1).values)
+    np.testing.assert_allclose(draws.for_experiment("b").values[:, 0], 0.8 * 0.7)
+    pooled = ParameterDraws(names, values, "pooled")
+    assert pooled.new_cages(seed=5) is pooled
+    assert draws.subset([0, 1]).cage_effects.shape == (2, 2)
+
+
+def test_curve_limb_prior_stays_where_the_curves_are_positive(small_census, paper):
+    """The lethal temperatures' priors are truncated at the positivity boundary: prior draws
+    of the section 7 model never make a curve non-positive, and still reach below 36 C (a
+    fall-off anywhere from about 34 C up)."""
+    from bsf_robust.model import THETA_INDEX as INDEX
+    from bsf_robust.parameters import positive_logan_mask
+
+    cal = Calibration(small_census, TINY, paper)
+    with cal.model:
+        prior = pm.sample_prior_predictive(2000, var_names=list(LIMB_NAMES), random_seed=1)
+    theta = np.tile(paper.theta(), (2000, 1))
+    for name in LIMB_NAMES:
+        theta[:, INDEX[name]] = prior.prior[name].values.ravel()
+    assert positive_logan_mask(theta).all()
+    t_let = prior.prior["T_let_egg"].values.ravel()
+    assert np.quantile(t_let, 0.05) < 37.0  # the data may find a fall-off from about 34 C

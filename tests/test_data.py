@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bsf_robust.cli import main
-from bsf_robust.data import CENSUS_COLUMNS, CensusData, synthesize
+from bsf_robust.data import CENSUS_COLUMNS, CensusData, World, synthesize
 from bsf_robust.errors import InputError
 from bsf_robust.observation import ObservationNoise
 from bsf_robust.parameters import FEEDS
@@ -150,3 +150,42 @@ def test_synth_cli_writes_a_loadable_file(tmp_path):
     assert len(CensusData.load(out)) == 8
     assert main(["synth", "--out", str(out), "--seed", "3", "--missing", "2"]) == 2
     assert len(CensusData.load(out)) == 8  # still the earlier file
+
+
+def test_world_toml_draws_cages_with_their_own_fecundity(tmp_path):
+    world_file = tmp_path / "world.toml"
+    world_file.write_text(
+        'parameters = "%s"\n[values]\nk_ovi = 0.5\nT_let_egg = 37.0\n[cages]\nsd = 0.3\n'
+        '[observation]\negg_sigma_log = 0.0\nmissing_fraction = 0.0\n'
+        '[[experiment]]\nname = "a"\nfeed = "water"\nn0 = 200\ndays = 5\n'
+        'temperature_c = [25, 26, 27, 28, 29]\nlight_h = 12\n'
+        '[[experiment]]\nname = "b"\nfeed = "milk"\nn0 = 100\ndays = 3\n'
+        'temperature_c = 30\nlight_h = 16\n' % (REPO / "data/parameters/paper.toml"))
+    world = World.load(world_file)
+    assert world.params.dynamic()["k_ovi"] == 0.5 and world.params.logan_egg.T_let == 37.0
+    census = world.synthesize(seed=3)
+    assert census.to_csv_text() == world.synthesize(seed=3).to_csv_text()
+    assert [e.name for e in census] == ["a", "b"]
+    # Without noise the eggs are the model's with the cage's own k_ovi (egg mass is linear
+    # in k_ovi): the recorded effect times the world's k_ovi reproduces them.
+    effects = dict(part.rsplit(" ", 1) for part in census.provenance[-1].split(": ", 2)[2]
+                   .split(", "))
+    for exp in census:
+        scaled = world.params.with_dynamic(k_ovi=0.5 * float(effects[exp.name]))
+        traj = simulate(exp.schedule, scaled, exp.cage)
+        np.testing.assert_allclose(exp.egg_mass_mg, traj.egg_mass_mg, rtol=1e-3, atol=2e-3)
+
+
+@pytest.mark.parametrize("values, problem", [
+    ("T_let_energy = 60.0", "the energy Logan-10 curve is not positive"),
+    ("k_nope = 1.0", "unknown parameter 'k_nope'"),
+    ("k_ovi = 'high'", "k_ovi must be a number"),
+])
+def test_bad_world_is_one_line_exit_2(tmp_path, capsys, values, problem):
+    world = tmp_path / "world.toml"
+    world.write_text(f"[values]\n{values}\n")
+    out = tmp_path / "census.csv"
+    assert main(["synth", "--world", str(world), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [f"bsf-robust: error: {world}: {err.split(': ', 3)[-1]}"]
+    assert problem in err and not out.exists()

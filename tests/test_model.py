@@ -156,3 +156,18 @@ def test_logan_positivity_guard(paper):
     theta[2, THETA_INDEX["k_L_egg"]] = -0.2342 * 1.01  # tiny change, still positive
     assert positive_logan_mask(theta).tolist() == [True, False, True]
     assert paper.logan_min_denominator() > 0
+
+
+@pytest.mark.parametrize("curve", ["egg", "energy", "stage"])
+@pytest.mark.parametrize("dT", [1.0, 2.0, 5.0, 10.0])
+def test_t_let_max_is_the_positivity_boundary(curve, dT):
+    """Just below the bound every denominator on the guard grid is positive, just above one
+    is not (the same grid as the guard)."""
+    from bsf_robust.model import GUARD_TEMPERATURES_C, logan_denominator, logan_t_let_max
+
+    c = paper_parameters().curve(curve)
+    bound = float(logan_t_let_max(c.k_L, c.p, c.T_R, dT))
+    assert 15.0 < bound < 100.0  # a narrow fall-off must start lower
+    below = logan_denominator(GUARD_TEMPERATURES_C, c.k_L, c.p, bound - 1e-6, c.T_R, dT)
+    above = logan_denominator(GUARD_TEMPERATURES_C, c.k_L, c.p, bound + 1e-6, c.T_R, dT)
+    assert below.min() > 0 > above.min()
