@@ -22,7 +22,7 @@ from bsf_robust.posterior import ParameterDraws
 from bsf_robust.priors import LIMB_NAMES
 
 # The section 7 model: rate constants, curve upper limbs and cage effects.
-TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=1, seed=7, fixed_curves=False,
+TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=2, seed=7, fixed_curves=False,
                            cage_effects=True)
 
 
@@ -232,7 +232,9 @@ def test_curve_limb_prior_stays_where_the_curves_are_positive(small_census, pape
     from bsf_robust.parameters import positive_logan_mask
 
     cal = Calibration(small_census, TINY, paper)
-    with cal.model:
+    # Prior predictive sampling ignores the guard Potential (PyMC says so): exactly the point,
+    # the truncation alone must keep the curves positive.
+    with cal.model, pytest.warns(UserWarning, match="Potentials .* ignored"):
         prior = pm.sample_prior_predictive(2000, var_names=list(LIMB_NAMES), random_seed=1)
     theta = np.tile(paper.theta(), (2000, 1))
     for name in LIMB_NAMES:
