@@ -108,6 +108,8 @@ def add_options(parser, cls: type, prefix: str = "", root=None) -> None:
         kind = hints[f.name]
         base = _not_none(kind)
         shown = ",".join(default) if isinstance(default, tuple) else default
+        if isinstance(default, bool):
+            shown = "on" if default else "off"
         unit = f" {meta['unit']}" if meta["unit"] else ""
         text = meta["help"] + (f" (default {shown}{unit})" if default not in (None, "") else "")
         kwargs: dict[str, Any] = {"dest": prefix + f.name, "default": argparse.SUPPRESS,
