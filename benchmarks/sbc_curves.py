@@ -31,11 +31,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--replicates", type=int, default=20)
     parser.add_argument("--draws", type=int, default=150)
+    # Dense adaptation first updates after 101 steps from poorly mixed draws and then runs
+    # at the maximum tree depth on this model; the diagonal one adapts as it goes.
+    parser.add_argument("--init", default="jitter+adapt_diag")
     args = parser.parse_args()
     paper = paper_parameters()
     designs = default_designs()
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2, cores=2,
-                                   fixed_curves=False, cage_effects=True)
+                                   fixed_curves=False, cage_effects=True, init=args.init)
     with Calibration(synthesize(designs, paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,
