@@ -68,7 +68,10 @@ def main() -> None:
         ranks.append(row_rank)
         print(f"replicate {r + 1}: 90 % intervals hold {sum(row90)}/{len(WATCHED)}, worst R-hat "
               f"{diag.max_r_hat:.3f}, {diag.divergences} divergences, "
-              f"{diag.sampling_seconds:.0f} s", flush=True)
+              f"{diag.sampling_seconds:.0f} s; so far 50 % / 90 % coverage "
+              + ", ".join(f"{n} {np.mean(np.array(in50)[:, j]):.0%}/"
+                          f"{np.mean(np.array(in90)[:, j]):.0%}"
+                          for j, n in enumerate(WATCHED)), flush=True)
     in50, in90, ranks = np.array(in50), np.array(in90), np.array(ranks)
     print(f"\n{args.replicates} replicates in {time.perf_counter() - start:.0f} s")
     print(f"{'parameter':>14} {'50 % cover':>10} {'90 % cover':>10} {'rank mean':>9}")
