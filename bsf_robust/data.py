@@ -18,7 +18,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
-from .io import atomic_write_text, read_text, read_toml
+from .io import atomic_write_text, read_text, read_toml, toml_number
 from .model import LIGHT_DOMAIN_H, TEMPERATURE_BOUNDS_C, THETA_INDEX
 from .observation import OBSERVED_COLUMNS, ObservationNoise, measure
 from .parameters import FEEDS, Cage, ParameterSet, paper_parameters
@@ -347,10 +347,7 @@ class World:
 def _number_in(table, key: str, default: float, file: str, where: str) -> float:
     if not isinstance(table, dict):
         raise InputError(f"[{where}] must be a table", file)
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(f"[{where}] {key} must be a number, got {value!r}", file)
-    return float(value)
+    return toml_number(table.get(key, default), f"[{where}] {key}", file)
 
 
 def _design(table, file: str) -> ExperimentDesign:

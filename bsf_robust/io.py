@@ -47,6 +47,13 @@ def read_toml(path: str | Path) -> dict:
         raise InputError(f"not valid TOML: {err}", str(path)) from None
 
 
+def toml_number(value, what: str, file: str | None) -> float:
+    """A TOML value that must be a number (TOML booleans are not), as a float."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{what} must be a number, got {value!r}", file)
+    return float(value)
+
+
 def sha256_file(path: str | Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:

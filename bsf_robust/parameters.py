@@ -13,7 +13,7 @@ import numpy as np
 import tomli_w
 
 from .errors import InputError
-from .io import atomic_write_text, read_toml
+from .io import atomic_write_text, read_toml, toml_number
 from .model import (
     DYNAMIC_PARAMETER_NAMES,
     GUARD_TEMPERATURES_C,
@@ -178,17 +178,16 @@ class ParameterSet:
         """A copy with parameters replaced by their theta names (rate constants, Logan-10
         fields as ``<field>_<curve>``, light ``a1``/``a2``), validated."""
         out = self
-        for name, value in values.items():
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise InputError(f"{name} must be a number, got {value!r}", file)
+        for name, raw in values.items():
+            value = toml_number(raw, name, file)
             field_, _, curve = name.rpartition("_")
             if name in DYNAMIC_PARAMETER_NAMES:
-                out = out.with_dynamic(**{name: float(value)})
+                out = out.with_dynamic(**{name: value})
             elif curve in LOGAN_CURVES and field_ in LOGAN_FIELDS:
                 out = replace(out, **{f"logan_{curve}": replace(out.curve(curve),
-                                                                **{field_: float(value)})})
+                                                                **{field_: value})})
             elif name in ("a1", "a2"):
-                out = replace(out, light=replace(out.light, **{name: float(value)}))
+                out = replace(out, light=replace(out.light, **{name: value}))
             else:
                 raise InputError(f"unknown parameter '{name}' (a rate constant, "
                                  "<field>_<curve> of a Logan curve, a1 or a2)", file)

@@ -24,7 +24,7 @@ from .errors import InputError
 from .evaluate import NamedSchedule, evaluate
 from .io import read_text
 from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
-from .observation import ObservationNoise
+from .observation import OBSERVED_COLUMNS, ObservationNoise
 from .parameters import CageOptions, ParameterSet
 from .plots import (
     most_correlated,
@@ -186,9 +186,8 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     model_band = census_predictive(census, subset, params, None, settings.seed)
     predictive = np.stack([idata.posterior_predictive[c].values.reshape(
         -1, len(census), idata.posterior_predictive.sizes["day"])
-        for c in ("females_alive", "males_alive", "egg_mass_mg")], axis=-1)
-    observed = np.stack([idata.observed_data[c].values for c in
-                         ("females_alive", "males_alive", "egg_mass_mg")], axis=-1)
+        for c in OBSERVED_COLUMNS], axis=-1)
+    observed = np.stack([idata.observed_data[c].values for c in OBSERVED_COLUMNS], axis=-1)
     coverage = band_coverage(observed, predictive, 0.9)
     coverage_model = band_coverage(observed, model_band, 0.9)
     diagnostics = diag.to_dict() | {
