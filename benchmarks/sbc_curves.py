@@ -2,11 +2,12 @@
 
 Run: `.venv/bin/python benchmarks/sbc_curves.py [--replicates 20] [--draws 150]`. Each
 replicate draws a truth from the prior (rate constants lognormal around the paper, the four
-limb parameters from their truncated priors, cage_sd half-normal and one fecundity effect per
-cage), simulates the shipped census design from it with the observation model, calibrates
-the section 7 model (`--no-fixed-curves --cage-effects`, 2 chains, quick) and records the
-rank of the truth among the posterior draws and whether the central 50 % and 90 % intervals
-hold it. A calibrated posterior covers 50 % and 90 % of the time and gives uniform ranks.
+limb parameters from theirs, T_let below its positivity bound by a lognormal margin, cage_sd
+half-normal and one fecundity effect per cage), simulates the shipped census design from it
+with the observation model, calibrates the section 7 model (the default calibration, 2
+chains, quick) and records the rank of the truth among the posterior draws and whether the
+central 50 % and 90 % intervals hold it. A calibrated posterior covers 50 % and 90 % of the
+time and gives uniform ranks.
 """
 
 from __future__ import annotations
@@ -31,14 +32,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--replicates", type=int, default=20)
     parser.add_argument("--draws", type=int, default=150)
-    # Dense adaptation first updates after 101 steps from poorly mixed draws and then runs
-    # at the maximum tree depth on this model; the diagonal one adapts as it goes.
-    parser.add_argument("--init", default="jitter+adapt_diag")
+    parser.add_argument("--init", default=CalibrationSettings().init)
     args = parser.parse_args()
     paper = paper_parameters()
     designs = default_designs()
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2, cores=2,
-                                   fixed_curves=False, cage_effects=True, init=args.init)
+                                   init=args.init)
     with Calibration(synthesize(designs, paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,

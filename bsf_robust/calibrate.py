@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -23,6 +24,7 @@ import casadi as ca
 import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
+from pymc.blocking import DictToArrayBijection, RaveledVars
 from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 
@@ -169,6 +171,16 @@ class _CensusVJPOp(Op):
         outputs[0][0] = self.model.vjp(inputs[0], inputs[1])
 
 
+#: Where T_let's margin is measured from when the curve stays positive for any T_let (no
+#: bound on 15-40 C, e.g. a shallow Logan p under ``curves=True``): above the adults'
+#: critical thermal maxima of 45-51 C, i.e. no fall-off in the model's domain.
+T_LET_CAP_C = 60.0
+
+#: Scale of the half-normal prior of the egg increments' log noise: weakly informative
+#: (the shipped census has 0.1).
+EGG_SIGMA_PRIOR = 0.5
+
+
 @dataclass
 class Calibration:
     """A PyMC model of a census file, ready to sample."""
@@ -190,11 +202,20 @@ class Calibration:
 
     def prior(self, name: str) -> tuple[str, float, float]:
         """(family, mu, sigma) of a parameter's prior: lognormal around the base set for rate
-        constants, :data:`LIMB_PRIORS` for the curve limbs, normal for negative values."""
+        constants, :data:`LIMB_PRIORS` for the curve limbs (T_let: its margin below the
+        positivity bound, lognormal), normal for negative values; half-normal for the noise
+        scale and cage_sd."""
+        if name in (EGG_SIGMA_NAME, CAGE_SD_NAME):
+            return "halfnormal", 0.0, (EGG_SIGMA_PRIOR if name == EGG_SIGMA_NAME
+                                       else self.settings.cage_sd_prior)
         centre = self.nominal(name)
         limb = next((p for p in LIMB_PRIORS if p.name == name), None)
+        if limb is not None and limb.family == "margin":
+            curve = self.base.curve(name.removeprefix("T_let_"))
+            bound = logan_t_let_max(curve.k_L, curve.p, curve.T_R, curve.dT)
+            return "margin", math.log(bound - centre), limb.scale
         if limb is not None:
-            return (limb.family, *limb.mu_sigma(centre))
+            return limb.family, math.log(centre), limb.scale
         sigma = self.settings.prior_sigma_log
         if centre > 0:
             return "lognormal", math.log(centre), sigma
@@ -208,18 +229,18 @@ class Calibration:
             made = {}
             for name in sorted(names, key=lambda n: n.startswith("T_let_")):  # T_let last
                 family, mu, sigma = self.prior(name)
-                if name.startswith("T_let_"):
+                if family == "margin":
                     made[name] = self._t_let(name, mu, sigma, made)
                 else:
                     dist = pm.LogNormal if family == "lognormal" else pm.Normal
                     made[name] = dist(name, mu=mu, sigma=sigma)
             rvs = [made[name] for name in names]
-            egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=0.5)
+            egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=self.prior(EGG_SIGMA_NAME)[2])
             values = pt.tile(pt.stack(rvs)[None, :], (len(self.census), 1))
             if s.cage_effects:
                 # Non-centred: the cage effects' scale and their shape are sampled apart, so
                 # NUTS meets no funnel when cage_sd is small.
-                cage_sd = pm.HalfNormal(CAGE_SD_NAME, sigma=s.cage_sd_prior)
+                cage_sd = pm.HalfNormal(CAGE_SD_NAME, sigma=self.prior(CAGE_SD_NAME)[2])
                 z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
                 effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(cage_sd * z),
                                           dims="experiment")
@@ -231,16 +252,30 @@ class Calibration:
         return model
 
     def _t_let(self, name: str, mu: float, sigma: float, made: dict):
-        """A curve's lethal temperature: its normal prior truncated where the curve would stop
-        being positive on 15-40 C (:func:`logan_t_let_max`, given the curve's other fields,
-        sampled or fixed). A hard guard inside the prior's support is a wall NUTS diverges at:
-        with the paper's egg curve it stands at 40 + 1.5 dT, within the prior."""
+        """A curve's lethal temperature: the positivity bound given the curve's other fields
+        (:func:`logan_t_let_max`, sampled or fixed) minus a lognormal margin. A hard guard
+        inside the prior's support is a wall NUTS diverges at (with the paper's egg curve it
+        stands at 40 + 1.5 dT); a prior truncated at the bound removes the wall but leaves its
+        edge, where NUTS needed steps four times smaller than with the margin."""
         curve = name.removeprefix("T_let_")
         fixed = self.base.curve(curve)
         field = {f: made.get(f"{f}_{curve}", getattr(fixed, f)) for f in ("k_L", "p", "T_R", "dT")}
-        upper = logan_t_let_max(field["k_L"], field["p"], field["T_R"], field["dT"], exp=pt.exp,
-                                log=pt.log, minimum=pt.min)
-        return pm.Truncated(name, pm.Normal.dist(mu=mu, sigma=sigma), upper=upper)
+        upper = pt.minimum(logan_t_let_max(field["k_L"], field["p"], field["T_R"], field["dT"],
+                                           exp=pt.exp, log=pt.log, minimum=pt.min),
+                           T_LET_CAP_C)
+        margin = pm.LogNormal(f"{name}_margin", mu=mu, sigma=sigma)
+        return pm.Deterministic(name, upper - margin)
+
+    def prior_draws(self, n: int, seed: int) -> dict[str, np.ndarray]:
+        """``n`` draws of every sampled scalar (model parameters, noise scale, cage_sd) from
+        the model's own prior, for prior-vs-posterior figures and tables. PyMC's prior
+        sampling skips the guard Potential; the limbs' margins keep the egg and energy curves
+        positive without it (only ``curves=True`` relies on the guard)."""
+        names = [*self.settings.parameter_names(), *self.hyper_names()]
+        with self.model, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "The effect of Potentials")
+            prior = pm.sample_prior_predictive(n, var_names=names, random_seed=seed).prior
+        return {name: prior[name].values.reshape(-1) for name in names}
 
     def hyper_names(self) -> tuple[str, ...]:
         """The scalar variables besides the model parameters: noise scale and cage_sd."""
@@ -252,12 +287,63 @@ class Calibration:
         s = self.settings
         self.check_start()
         with self.model:
+            start = (self._laplace_start() if s.init == "laplace" else
+                     {"init": s.init, "target_accept": s.target_accept})
             idata = pm.sample(draws=s.draws, tune=s.tune, chains=s.chains,
                               cores=min(s.cores, s.chains), random_seed=s.seed,
-                              target_accept=s.target_accept, progressbar=progressbar,
-                              init=s.init, compute_convergence_checks=False)
+                              progressbar=progressbar, compute_convergence_checks=False,
+                              **start)
         return census_inference_data(idata, self.census, self.base,
                                      self.settings.parameter_names(), s.seed + 1)
+
+    def laplace(self) -> tuple[np.ndarray, np.ndarray]:
+        """The posterior mode in the sampler's unconstrained coordinates and the inverse of
+        the negative Hessian there (the Laplace approximation), by L-BFGS on the exact
+        gradient and central differences of it. Eigenvalues are floored so a flat direction
+        gets a wide metric rather than a singular one."""
+        from scipy.optimize import minimize
+
+        fn = self.model.logp_dlogp_function(ravel_inputs=True)
+        fn.set_extra_values({})
+        start = DictToArrayBijection.map(self.model.initial_point())
+        mode = minimize(lambda x: tuple(-v for v in fn(x)), start.data, jac=True,
+                        method="L-BFGS-B").x
+        step = 1e-5
+        rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
+                         for e in np.eye(mode.size)])
+        eigenvalues, vectors = np.linalg.eigh(-(rows + rows.T) / 2)
+        cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
+        return mode, cov
+
+    def _laplace_start(self) -> dict:
+        """``pm.sample`` arguments for ``init="laplace"``: a NUTS step whose dense mass
+        matrix starts at the Laplace covariance and keeps adapting from the draws (PyMC's
+        dense adaptation alone starts from the identity and, on this posterior, ran at the
+        maximum tree depth), and each chain's start drawn from the Laplace approximation."""
+        from pymc.step_methods.hmc.quadpotential import QuadPotentialFullAdapt
+
+        s = self.settings
+        mode, cov = self.laplace()
+        info = DictToArrayBijection.map(self.model.initial_point()).point_map_info
+        rng = np.random.default_rng([s.seed, 7])
+        chol = np.linalg.cholesky(cov)
+        logp = self.model.compile_logp()
+        starts = []
+        for _ in range(s.chains):
+            point = mode
+            for _ in range(20):  # a draw the model can evaluate (the guard may say -inf)
+                candidate = mode + chol @ rng.standard_normal(mode.size)
+                candidate_point = DictToArrayBijection.rmap(RaveledVars(candidate, info))
+                if np.isfinite(logp(candidate_point)):
+                    point = candidate
+                    break
+            starts.append(DictToArrayBijection.rmap(RaveledVars(point, info)))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "QuadPotentialFullAdapt is an experimental")
+            potential = QuadPotentialFullAdapt(mode.size, mode, cov, initial_weight=50,
+                                               adaptation_window=max(s.tune // 4, 25))
+        step = pm.NUTS(potential=potential, target_accept=s.target_accept)
+        return {"step": step, "initvals": starts}
 
     def check_start(self) -> None:
         """Fail early, naming the experiment, if the likelihood is not finite at the prior
@@ -421,15 +507,11 @@ CURVE_GRID_C = np.linspace(*TEMPERATURE_BOUNDS_C, 101)
 
 
 def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],
-                n_prior: int = 1000) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Egg and energy responses on :data:`CURVE_GRID_C` under prior draws of the calibrated
-    limbs and under the posterior draws: curve -> (prior, posterior), each (draws, grid)."""
-    rng = np.random.default_rng(cal.settings.seed)
-    prior = {}
-    for name in limbs:
-        family, mu, sigma = cal.prior(name)
-        z = mu + sigma * rng.standard_normal(n_prior)
-        prior[name] = np.exp(z) if family == "lognormal" else z
+                prior: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Egg and energy responses on :data:`CURVE_GRID_C` under the prior draws
+    (:meth:`Calibration.prior_draws`) of the calibrated limbs and under the posterior draws:
+    curve -> (prior, posterior), each (draws, grid)."""
+    n_prior = len(prior[limbs[0]])
     posterior = {n: draws.values[:, draws.names.index(n)] for n in limbs}
     out = {}
     for curve in ("egg", "energy"):

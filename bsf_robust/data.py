@@ -279,12 +279,12 @@ def default_designs() -> tuple[ExperimentDesign, ...]:
                       np.r_[np.full(7, 16.0), np.full(7, 8.0)])
     const = Schedule.constant
     return (
-        ExperimentDesign("nakamura_25C_16h_water", Cage("water", 500, 500), const(25, 16, 14)),
+        ExperimentDesign("base_25C_16h_water", Cage("water", 500, 500), const(25, 16, 14)),
         ExperimentDesign("cool_20C_12h_none", Cage("none", 300, 300), const(20, 12, 14)),
-        ExperimentDesign("bertinetti_28C_16h_milk", Cage("milk", 400, 400), const(28, 16, 14)),
-        ExperimentDesign("warm_32C_8h_agar", Cage("agar", 400, 400), const(32, 8, 14)),
+        ExperimentDesign("warm_28C_16h_milk", Cage("milk", 400, 400), const(28, 16, 14)),
+        ExperimentDesign("hot_32C_8h_agar", Cage("agar", 400, 400), const(32, 8, 14)),
         ExperimentDesign("dim_22C_4h_water", Cage("water", 500, 500), const(22, 4, 14)),
-        ExperimentDesign("bertinetti_28C_16h_none", Cage("none", 400, 400), const(28, 16, 14)),
+        ExperimentDesign("warm_28C_16h_none", Cage("none", 400, 400), const(28, 16, 14)),
         ExperimentDesign("switch_25C16h_to_30C8h_agar", Cage("agar", 500, 500), change),
         ExperimentDesign("mid_26C_12h_milk", Cage("milk", 300, 300), const(26, 12, 14)),
     )

@@ -91,7 +91,8 @@ def logan_t_let_max(k_L, p, T_R, dT, exp=None, log=None, minimum=None):
     ``f(T) + exp(-(T_let - T) / dT)`` is positive exactly when
     ``T_let < T + dT log(-1 / f(T))``; the bound is the smallest of those over the grid (the
     same grid and algebra as :func:`logan_denominator`), about 1e6 where ``f`` stays
-    positive. A prior truncated there keeps NUTS off the guard's wall (SPEC section 7).
+    positive. The calibration's T_let is this bound minus a margin, so NUTS never meets the
+    guard's wall (SPEC section 7).
     Works on numbers and numpy arrays, or on PyTensor with its ``exp``, ``log``, ``minimum``.
     """
     exp, log, minimum = exp or np.exp, log or np.log, minimum or np.min

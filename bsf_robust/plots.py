@@ -200,31 +200,20 @@ def plot_predictive_bands(census, predicted: np.ndarray, path: str | Path, title
     _save(fig, path)
 
 
-def prior_distribution(family: str, mu: float, sigma: float):
-    """scipy distribution of a prior given as (family, mu, sigma) (lognormal: of the log)."""
-    from scipy import stats
+def plot_prior_posterior(draws: np.ndarray, names, prior_draws: np.ndarray,
+                         path: str | Path) -> None:
+    """Posterior histogram of each parameter against its prior (the model's own prior
+    draws, outlined): where the data teach a parameter and where it stays at its prior.
 
-    if family == "lognormal":
-        return stats.lognorm(s=sigma, scale=np.exp(mu))
-    if family == "halfnormal":
-        return stats.halfnorm(scale=sigma)
-    return stats.norm(loc=mu, scale=sigma)
-
-
-def plot_prior_posterior(draws, names, priors, path: str | Path) -> None:
-    """Posterior histogram of each parameter against its prior density.
-
-    priors: one (family, mu, sigma) per name, as :meth:`Calibration.prior` gives them.
+    draws, prior_draws: (draws, len(names)) each.
     """
     fig, axes = _grid(len(names), width=3.2, height=2.4)
     for j, (ax, name) in enumerate(zip(axes, names, strict=True)):
-        prior = prior_distribution(*priors[j])
-        values = draws[:, j]
-        lo, hi = prior.ppf(0.005), prior.ppf(0.995)
-        lo, hi = min(lo, values.min()), max(hi, values.max())
-        grid = np.linspace(lo, hi, 200)
-        ax.hist(values, bins=40, density=True, color="C0", alpha=0.6, label="posterior")
-        ax.plot(grid, prior.pdf(grid), color="C3", label="prior")
+        values, prior = draws[:, j], prior_draws[:, j]
+        lo, hi = np.quantile(np.r_[values, prior], [0.002, 0.998])
+        bins = np.linspace(min(lo, values.min()), max(hi, values.max()), 50)
+        ax.hist(values, bins=bins, density=True, color="C0", alpha=0.6, label="posterior")
+        ax.hist(prior, bins=bins, density=True, histtype="step", color="C3", label="prior")
         ax.set_title(name, fontsize=9)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7)

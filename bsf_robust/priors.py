@@ -3,12 +3,12 @@ the sampler settings (light to import: the command line builds its options from 
 
 SPEC section 7's model adds to the 12 rate constants of Table III the upper limbs of the egg
 and energy Logan-10 curves (where a schedule above the data's temperatures gains or loses)
-and a fecundity effect per cage (``--no-fixed-curves --cage-effects``).
+and a fecundity effect per cage: the default model (``--fixed-curves`` and
+``--no-cage-effects`` give the smaller ones).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from .errors import InputError
@@ -32,29 +32,30 @@ _LIMITS = ("thermal limits of BSF: immature thermal maxima 37.2-44.0 C (Chia et 
 class LimbPrior:
     """Prior of a Logan-10 upper-limb parameter around its value in the parameter set.
 
-    ``T_let`` (lethal temperature, C): normal, sd ``scale`` C. ``dT`` (width of the fall-off,
-    C): lognormal, sigma_log ``scale``.
+    ``dT`` (width of the fall-off, C): lognormal, sigma_log ``scale``. ``T_let`` (lethal
+    temperature, C): family ``margin``, ``T_let = T_max - margin`` with ``T_max`` the largest
+    T_let that keeps Eq. (1)'s denominator positive on 15-40 C given the curve's other fields
+    (:func:`bsf_robust.model.logan_t_let_max`) and ``margin`` lognormal with sigma_log
+    ``scale`` around the parameter set's margin. Positivity then holds by construction: a
+    prior truncated at ``T_max`` (the first design) put the density's edge where the curve
+    breaks and made NUTS take four times as many steps (README, calibration).
     """
 
     name: str
-    family: str  # "normal" or "lognormal"
+    family: str  # "margin" or "lognormal"
     scale: float
     source: str
 
-    def mu_sigma(self, centre: float) -> tuple[float, float]:
-        if self.family == "normal":
-            return centre, self.scale
-        return math.log(centre), self.scale
-
 
 #: Curve upper limbs calibrated by default (SPEC section 7). With the paper's values (T_let 40,
-#: dT 2) the egg curve peaks at 36 C; T_let 2 sd lower (36 C) moves its fall-off to about 32 C,
-#: so the priors admit a fall-off anywhere from about 34 C up.
+#: dT 2) the egg curve peaks at 36 C and T_max is 43.05 C: the egg margin's 95 % range
+#: 1.1-8.1 C puts T_let at 35-42 C (dT 2), so a fall-off anywhere from about 32-34 C up is
+#: admitted; the energy curve's T_max is 44.3 C (dT 10).
 LIMB_PRIORS: tuple[LimbPrior, ...] = (
-    LimbPrior("T_let_egg", "normal", 2.0, _LIMITS),
+    LimbPrior("T_let_egg", "margin", 0.5, _LIMITS),
     LimbPrior("dT_egg", "lognormal", 0.4, "width of the paper's fall-off (2 C) uncertain by a "
               "factor of 1.5"),
-    LimbPrior("T_let_energy", "normal", 2.0, _LIMITS),
+    LimbPrior("T_let_energy", "margin", 0.5, _LIMITS),
     LimbPrior("dT_energy", "lognormal", 0.4, "width of the paper's fall-off (10 C) uncertain "
               "by a factor of 1.5"),
 )
@@ -72,13 +73,12 @@ class CalibrationSettings(Settings):
     prior_sigma_log: float = option(0.3, "lognormal prior sigma_log of each rate constant "
                                     "around its value in the parameter set", above=0.0,
                                     flag="--prior-sigma")
-    # SPEC section 7 makes the limbs and cage effects the default; they stay opt-in until
-    # their sampling is efficient (issue 11: the egg curve's positivity wall, see README).
-    fixed_curves: bool = option(True, "keep the upper limbs of the egg and energy curves "
-                                "(T_let, dT) at the parameter set's values; --no-fixed-curves "
-                                "calibrates them (SPEC section 7)")
-    cage_effects: bool = option(False, "a fecundity effect per cage (lognormal multiplier on "
-                                "k_ovi, non-centred, cage_sd estimated); off pools the cages")
+    fixed_curves: bool = option(False, "keep the upper limbs of the egg and energy curves "
+                                "(T_let, dT) at the parameter set's values instead of "
+                                "calibrating them (SPEC section 7)")
+    cage_effects: bool = option(True, "a fecundity effect per cage (lognormal multiplier on "
+                                "k_ovi, non-centred, cage_sd estimated); --no-cage-effects "
+                                "pools the cages")
     cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
     curves: bool = option(False, "also calibrate Logan alpha/p of the three curves and light "
                           "a1/a2 (with the positivity guard)")
@@ -88,9 +88,11 @@ class CalibrationSettings(Settings):
     cores: int = option(2, "chains sampled in parallel", minimum=1)
     seed: int = option(0, "random seed of the sampler and the predictive")
     target_accept: float = option(0.9, "NUTS target acceptance rate", above=0.0, below=1.0)
-    init: str = option("jitter+adapt_full", "NUTS initialisation (dense mass matrix by "
-                       "default: the posterior is correlated)",
-                       choices=("jitter+adapt_full", "jitter+adapt_diag", "adapt_diag"))
+    init: str = option("laplace", "NUTS initialisation: 'laplace' starts the chains near "
+                       "the posterior mode with a dense mass matrix from the curvature there "
+                       "(the posterior is strongly correlated), then keeps adapting it",
+                       choices=("laplace", "jitter+adapt_full", "jitter+adapt_diag",
+                                "adapt_diag"))
 
     def __post_init__(self):
         super().__post_init__()

@@ -190,9 +190,14 @@ squares of {html.escape(', '.join(run.data_check.report['parameters']))}): egg n
                 _f(e["rmse_egg_mass_mg"], 2)] for e in run.data_check.report["experiments"]])
 
     warnings = diag["warnings"]
+    priors = diag.get("priors", {})
     model = ("the curve upper limbs fixed at the parameter set" if cal.fixed_curves else
-             "the upper limbs of the egg and energy curves (T_let normal, sd 2 C; dT lognormal, "
-             "sigma_log 0.4, around the parameter set)")
+             "the upper limbs of the egg and energy curves around the parameter set (" +
+             "; ".join(f"{n}: " + (f"its positivity bound minus a lognormal margin, "
+                                  f"sigma_log {priors[n]['sigma']:g}"
+                                  if priors[n]["family"] == "margin" else
+                                  f"{priors[n]['family']}, sigma_log {priors[n]['sigma']:g}")
+                       for n in LIMB_NAMES if n in priors) + ")")
     cages = (f"a fecundity effect per cage (lognormal multiplier on k_ovi; cage_sd half-normal, "
              f"scale {cal.cage_sd_prior:g})" if cal.cage_effects else "no cage effects (pooled)")
     doc.section("calibrate", "Bayesian calibration", f"""
@@ -337,18 +342,15 @@ def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
     """Prior against posterior of the curve limbs and cage_sd (what the data teach)."""
     import numpy as np
 
-    from .plots import prior_distribution
-
     rows = []
     for name, prior in post.diagnostics.get("priors", {}).items():
         if name not in (*LIMB_NAMES, CAGE_SD_NAME) or name not in post.idata.posterior:
             continue
         values = post.idata.posterior[name].values.reshape(-1)
-        dist = prior_distribution(*prior)
         lo, hi = np.quantile(values, [0.05, 0.95])
-        rows.append([name, f"{dist.mean():.3g}", f"{dist.std():.3g}", f"{values.mean():.3g}",
+        rows.append([name, f"{prior['mean']:.3g}", f"{prior['sd']:.3g}", f"{values.mean():.3g}",
                      f"{values.std():.3g}", f"{lo:.3g} .. {hi:.3g}",
-                     f"{values.std() / dist.std():.2f}"])
+                     f"{values.std() / prior['sd']:.2f}"])
     return rows
 
 

@@ -208,19 +208,24 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
                                               f"{coverage:.0%} of observations inside (90 % "
                                               "expected)"),
     }
-    shown, priors = list(names), [cal.prior(n) for n in names]
-    values = draws.values
-    if draws.cage_sd is not None:
-        shown.append(CAGE_SD_NAME)
-        priors.append(("halfnormal", 0.0, settings.cage_sd_prior))
-        values = np.column_stack([values, draws.cage_sd])
-    figures["prior_posterior.png"] = png(plot_prior_posterior, values, shown, priors)
-    diagnostics["priors"] = {n: list(p) for n, p in zip(shown, priors, strict=True)}
+    # Prior against posterior from the model's own prior draws: the limbs' T_let is a
+    # derived quantity (bound minus margin) with no closed-form density.
+    prior = cal.prior_draws(4000, settings.seed + 3)
+    shown = [*names, *([CAGE_SD_NAME] if draws.cage_sd is not None else [])]
+    values = np.column_stack([draws.values, *([draws.cage_sd] if draws.cage_sd is not None
+                                              else [])])
+    prior_values = np.column_stack([prior[n] for n in shown])
+    figures["prior_posterior.png"] = png(plot_prior_posterior, values, shown, prior_values)
+    diagnostics["priors"] = {
+        name: dict(zip(("family", "mu", "sigma"), cal.prior(name), strict=True))
+        | {"mean": float(prior[name].mean()), "sd": float(prior[name].std()),
+           "q05": float(np.quantile(prior[name], 0.05)),
+           "q95": float(np.quantile(prior[name], 0.95))} for name in shown}
     limbs = [n for n in LIMB_NAMES if n in names]
     if limbs:
         temps = np.concatenate([e.schedule.temperature_c for e in census])
         diagnostics["data_temperature_range_c"] = [float(temps.min()), float(temps.max())]
-        figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs),
+        figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs, prior),
                                          CURVE_GRID_C, (float(temps.min()), float(temps.max())))
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
                              figures, diagnostics, idata, summary)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pymc as pm
 import pytensor
 import pytensor.tensor as pt
 import pytest
@@ -21,9 +20,8 @@ from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.priors import LIMB_NAMES
 
-# The section 7 model: rate constants, curve upper limbs and cage effects.
-TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=2, seed=7, fixed_curves=False,
-                           cage_effects=True)
+# The default (section 7) model: rate constants, curve upper limbs and cage effects.
+TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=2, seed=7)
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +142,9 @@ def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):
 def test_curve_parameters_and_positivity_guard(small_census, paper):
     from bsf_robust.priors import CURVE_PARAMETER_NAMES
 
-    cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
+    # Limbs fixed: with them calibrated T_let follows p below the positivity bound, and the
+    # egg and energy curves cannot turn negative (test_pymc_guard_and_draw_filter_agree).
+    cal = Calibration(small_census, CalibrationSettings(curves=True, fixed_curves=True), paper)
     names = [v.name for v in cal.model.free_RVs]
     assert set(CURVE_PARAMETER_NAMES) <= set(names)
     logp = cal.model.compile_logp()
@@ -183,20 +183,22 @@ def test_pymc_guard_and_draw_filter_agree(small_census, paper):
     from bsf_robust.model import LOGAN_CURVES
     from bsf_robust.parameters import positive_logan_mask
 
-    cal = Calibration(small_census, CalibrationSettings(curves=True, fixed_curves=False), paper)
-    logp = cal.model.compile_logp()
-    point = cal.model.initial_point()
+    cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
+    model = cal.model
+    logp = model.compile_logp()
+    limbs = model.compile_fn(model.replace_rvs_by_values([model[n] for n in LIMB_NAMES]),
+                             inputs=model.value_vars, on_unused_input="ignore")
+    point = model.initial_point()
     rng = np.random.default_rng(4)
     accepted = []
     for _ in range(60):
         trial, theta = dict(point), paper.theta()
-        for name in LIMB_NAMES:  # the sampled limbs, as the point has them
-            value = point.get(name, np.exp(point.get(f"{name}_log__", 0.0)))
-            theta[THETA_INDEX[name]] = float(value)
         for c in LOGAN_CURVES:
             value = paper.curve(c).p * np.exp(0.8 * rng.standard_normal())
             trial[f"p_{c}"] = value
             theta[THETA_INDEX[f"p_{c}"]] = value
+        for name, value in zip(LIMB_NAMES, limbs(trial), strict=True):  # T_let follows p
+            theta[THETA_INDEX[name]] = float(value)
         ok = bool(positive_logan_mask(theta[None, :])[0])
         assert np.isfinite(logp(trial)) == ok
         accepted.append(ok)
@@ -225,20 +227,26 @@ def test_new_cage_predictive_draws_fresh_effects_with_the_posterior_sd(paper):
 
 
 def test_curve_limb_prior_stays_where_the_curves_are_positive(small_census, paper):
-    """The lethal temperatures' priors are truncated at the positivity boundary: prior draws
-    of the section 7 model never make a curve non-positive, and still reach below 36 C (a
-    fall-off anywhere from about 34 C up)."""
+    """T_let is the positivity bound minus a lognormal margin: prior draws of the section 7
+    model never make a curve non-positive, reach below 37 C (a fall-off anywhere from about
+    34 C up), and each margin follows its lognormal (median = the parameter set's margin)."""
     from bsf_robust.model import THETA_INDEX as INDEX
+    from bsf_robust.model import logan_t_let_max
     from bsf_robust.parameters import positive_logan_mask
 
     cal = Calibration(small_census, TINY, paper)
-    # Prior predictive sampling ignores the guard Potential (PyMC says so): exactly the point,
-    # the truncation alone must keep the curves positive.
-    with cal.model, pytest.warns(UserWarning, match="Potentials .* ignored"):
-        prior = pm.sample_prior_predictive(2000, var_names=list(LIMB_NAMES), random_seed=1)
+    prior = cal.prior_draws(2000, seed=1)
     theta = np.tile(paper.theta(), (2000, 1))
     for name in LIMB_NAMES:
-        theta[:, INDEX[name]] = prior.prior[name].values.ravel()
+        theta[:, INDEX[name]] = prior[name]
     assert positive_logan_mask(theta).all()
-    t_let = prior.prior["T_let_egg"].values.ravel()
-    assert np.quantile(t_let, 0.05) < 37.0  # the data may find a fall-off from about 34 C
+    assert np.quantile(prior["T_let_egg"], 0.05) < 37.0
+    for curve in ("egg", "energy"):
+        c = paper.curve(curve)
+        bound = logan_t_let_max(c.k_L, c.p, c.T_R, prior[f"dT_{curve}"][:, None],
+                                minimum=lambda a: np.min(a, axis=1))
+        margin = bound - prior[f"T_let_{curve}"]
+        _, mu, sigma = cal.prior(f"T_let_{curve}")
+        assert np.median(np.log(margin)) == pytest.approx(mu, abs=0.05)
+        assert np.log(margin).std() == pytest.approx(sigma, rel=0.06)
+        assert np.exp(mu) == pytest.approx(logan_t_let_max(c.k_L, c.p, c.T_R, c.dT) - c.T_let)

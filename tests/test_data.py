@@ -41,11 +41,11 @@ def test_generator_is_seeded_and_follows_the_model(tmp_path):
     assert CensusData.load(path).to_csv_text() == a  # round trip
     # Without noise and blanks the observations are the model's trajectory (counts rounded).
     exact = synthesize(seed=0, observation=ObservationNoise(0.0, 0.0))
-    bench = next(e for e in exact if e.name.startswith("nakamura"))
+    bench = next(e for e in exact if e.name.startswith("base_"))
     traj = simulate()
     np.testing.assert_allclose(bench.egg_mass_mg, traj.egg_mass_mg, atol=1e-3)
     # Binomial survivors: the mean of many seeds approaches the model's survival curve.
-    finals = [next(e for e in synthesize(seed=s) if e.name.startswith("nakamura"))
+    finals = [next(e for e in synthesize(seed=s) if e.name.startswith("base_"))
               for s in range(40)]
     mean_final = np.nanmean([e.females_alive[-1] for e in finals])
     assert mean_final == pytest.approx(traj.females_alive[-1], rel=0.05)

@@ -227,28 +227,49 @@ def test_report_command_renders_the_same_report(quick_run, tmp_path):
     assert Manifest.read(tmp_path / "again").key == Manifest.read(reports).key
 
 
-def test_quick_posterior_recovers_the_world_the_shipped_census_came_from(quick_run):
-    """The shipped census was generated from the paper's parameter set (its provenance says
-    so): the quick posterior's 90 % intervals hold those values and the data shrink the
-    well-identified parameters far below the prior's sigma_log 0.3. Truths other than the
-    paper's: benchmarks/calibration_coverage.py."""
+def test_quick_posterior_learns_what_the_data_reach_and_no_more(quick_run):
+    """The shipped census comes from the reference world (its provenance says so), with
+    cages up to 32 C. Both sides of identification, against that world's truth: the energy
+    curve's limb acts at 25-32 C, so its interval holds the truth and is far narrower than
+    the prior; the egg curve's acts above about 33 C, so it keeps about its prior width (no
+    false certainty); cage_sd is covered; the rate constants are covered and the
+    well-identified ones shrink far below the prior's sigma_log 0.3. Intervals are central
+    98 % ones: this is one realisation, and the coverage rate itself is what
+    benchmarks/sbc_curves.py measures."""
     import numpy as np
 
-    from bsf_robust.parameters import paper_parameters
+    from bsf_robust.data import World
+    from bsf_robust.model import THETA_INDEX
+    from bsf_robust.priors import LIMB_NAMES
     from bsf_robust.stages import PosteriorArtefact
 
     run, _, _ = quick_run
     posterior = PosteriorArtefact.load(run / "calibrate")
-    assert "parameter set: paper" in posterior.diagnostics["provenance"][0]
+    diag = posterior.diagnostics
+    assert "data/worlds/reference.toml" in diag["provenance"][0]
+    world = World.load(REPO / "data" / "worlds" / "reference.toml")
+    truth = world.params.dynamic() | {n: float(world.params.theta()[THETA_INDEX[n]])
+                                      for n in LIMB_NAMES} | {"cage_sd": world.cage_sd}
+    post = posterior.idata.posterior
+
+    def interval(name):
+        return np.quantile(post[name].values.ravel(), [0.01, 0.99])
+
+    def width_ratio(name):
+        return float(post[name].values.std()) / diag["priors"][name]["sd"]
+
+    for name in ("T_let_energy", "dT_energy", "T_let_egg", "dT_egg", "cage_sd"):
+        lo, hi = interval(name)
+        assert lo <= truth[name] <= hi, (name, lo, hi, truth[name])
+    assert width_ratio("T_let_energy") < 0.2 and width_ratio("dT_energy") < 0.2
+    assert width_ratio("T_let_egg") > 0.6 and width_ratio("dT_egg") > 0.6
     draws = posterior.draws()
-    truth = np.array([paper_parameters().dynamic()[n] for n in draws.names])
-    lo, hi = np.quantile(draws.values, [0.05, 0.95], axis=0)
-    covered = (lo <= truth) & (truth <= hi)
-    assert covered.sum() >= 10, dict(zip(draws.names, covered, strict=True))
-    sd_log = dict(zip(draws.names, np.log(draws.values).std(axis=0), strict=True))
-    assert all(sd_log[n] < 0.15 for n in ("gamma_f", "gamma_m", "eps_f", "eps_m", "k_ovi")), \
-        sd_log
-    assert posterior.diagnostics["divergences"] < 0.05 * len(draws)
+    covered = [interval(n)[0] <= truth[n] <= interval(n)[1] for n in draws.names
+               if n not in LIMB_NAMES]
+    assert sum(covered) >= 11, dict(zip(draws.names, covered, strict=False))
+    sd_log = {n: float(np.log(post[n].values).std()) for n in draws.names}
+    assert all(sd_log[n] < 0.15 for n in ("gamma_f", "gamma_m", "eps_f", "eps_m")), sd_log
+    assert diag["divergences"] < 0.005 * len(draws)
 
 
 def test_report_takes_its_numbers_and_settings_from_the_artefacts(quick_run, tmp_path):
