@@ -340,8 +340,12 @@ class Calibration:
             starts.append(DictToArrayBijection.rmap(RaveledVars(point, info)))
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", "QuadPotentialFullAdapt is an experimental")
+            # After its first window PyMC estimates the matrix from that window's draws
+            # alone: fewer draws than dimensions make it singular (step size -> 0), so the
+            # window is at least 4 per dimension; shorter tuning keeps the Laplace matrix
+            # (blended with the draws).
             potential = QuadPotentialFullAdapt(mode.size, mode, cov, initial_weight=50,
-                                               adaptation_window=max(s.tune // 4, 25))
+                                               adaptation_window=max(s.tune // 4, 4 * mode.size))
         step = pm.NUTS(potential=potential, target_accept=s.target_accept)
         return {"step": step, "initvals": starts}
 
