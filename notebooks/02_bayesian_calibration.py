@@ -13,7 +13,8 @@
 # %% [markdown]
 # # 02 Bayesian calibration
 #
-# Census data (daily live counts and cumulative egg mass) calibrate the 12 dynamic parameters
+# Census data (daily live counts and cumulative egg mass) calibrate the 12 rate constants,
+# the upper limbs of the egg and energy temperature curves and one fecundity effect per cage
 # with PyMC's NUTS. The likelihood runs the model for each experiment; its gradient is
 # CasADi's exact adjoint. Quick settings here (2 chains x 60 draws); the command
 # `bsf-robust calibrate` uses 4 x 1000.
