@@ -246,10 +246,10 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
 
     params = _params(args)
     robust = settings.ocp.mode != "nominal"
-    draws = _draws(args, params, say) if robust else None
+    draws = _draws(args, params, say) if robust or args.posterior else None
     clock = time.perf_counter()
     artefact = run_optimize(settings, params, draws,
-                            _provenance(args, "params", *(["posterior"] if robust else [])),
+                            _provenance(args, "params", *(["posterior"] if draws else [])),
                             progress=say)
     artefact.save(args.out, time.perf_counter() - clock)
     s = artefact.summary
@@ -257,6 +257,17 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
           f"{s['sum_temperature_cd']:.1f} C*d, Sum tau {s['sum_light_h']:.1f} h, egg mass "
           f"{s['egg_mass_mg']:.1f} mg (mean over {s['n_scenarios']} scenario(s)), "
           f"{s['solve_seconds']:.1f} s; wrote {args.out}/")
+    if "held_out" in s:
+        out = s["held_out"]
+        print(f"held out ({out['draws']} new cages): objective {out['objective']:.6g} (95 % CI "
+              f"{out['objective_ci'][0]:.6g} .. {out['objective_ci'][1]:.6g}), egg mass "
+              f"{out['egg_mass_mg']:.1f} mg (95 % CI {out['egg_mass_mg_ci'][0]:.1f} .. "
+              f"{out['egg_mass_mg_ci'][1]:.1f})")
+    ext = s["extrapolation"]
+    if ext["days_outside"]:
+        print(f"extrapolation: {ext['days_outside']} day(s) outside the data's "
+              f"{ext['data_temperature_range_c'][0]:g}-{ext['data_temperature_range_c'][1]:g} C,"
+              f" up to {ext['max_excess_c']:.1f} C beyond")
 
 
 def _evaluate(settings: EvaluateSettings, args, say) -> None:

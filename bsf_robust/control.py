@@ -14,7 +14,7 @@ or, with ``objective="profit"``, minus the profit of :class:`Economics`.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
 
 import casadi as ca
@@ -136,12 +136,44 @@ class OCPSettings(Settings):
                             choices=("paper", "profit"))
     transcription: str = option("single", "single shooting (faster) or multiple shooting",
                                 choices=("single", "multiple"))
+    max_ramp_c: float | None = option(None, "largest change of the temperature from one day "
+                                      "to the next (off: none)", minimum=0.0,
+                                      unit="C per day", flag="--max-ramp", metavar="C")
+    min_egg_mass_mg: float | None = option(None, "chance constraint: final egg mass at least "
+                                           "M with probability --confidence, in the "
+                                           "conservative CVaR form over the scenarios",
+                                           minimum=0.0, unit="mg", flag="--min-egg-mass",
+                                           metavar="M")
+    confidence: float = option(0.9, "probability P of the chance constraint", above=0.0,
+                               below=1.0, metavar="P")
     tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
     max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
     economics: Economics = field(default_factory=Economics)
     integrator: Integrator = DEFAULT_INTEGRATOR
     threads: int = 2
+
+
+    def egg_weights(self) -> tuple[float, float]:
+        """(Q, S) of :func:`egg_loss`: the paper's weights, or (0, value per g) for profit."""
+        if self.objective == "paper":
+            return self.weights.Q, self.weights.S
+        return 0.0, self.economics.egg_value_eur_per_g
+
+    def input_cost(self, temperature_c, light_h):
+        """The objective's input part for daily controls (CasADi rows, or numpy arrays): the
+        paper's effort, or the energy cost (smoothed as IPOPT sees it)."""
+        if self.objective == "paper":
+            return self.weights.effort(temperature_c, light_h)
+        if isinstance(temperature_c, (ca.SX, ca.MX)):
+            return self.economics.symbolic_cost_eur(temperature_c.T, light_h.T)
+        return float(self.economics.symbolic_cost_eur(ca.DM(temperature_c), ca.DM(light_h)))
+
+    def objectives(self, schedule: Schedule, eggs_mg: np.ndarray) -> np.ndarray:
+        """The OCP objective per scenario from egg trajectories (scenarios x N+1) under a
+        schedule: egg loss plus input cost, as the NLP computes it."""
+        return (egg_loss(eggs_mg, *self.egg_weights())
+                + self.input_cost(schedule.temperature_c, schedule.light_h))
 
 
 @dataclass(frozen=True)
@@ -210,20 +242,18 @@ class ScheduleOptimizer:
         scale = ca.MX.sym("loss_scale")
         temperature_c, light_h = self._unscale(v)
         controls = ca.vertcat(temperature_c, light_h)
-        w = s.weights
-        if s.objective == "paper":
-            egg_weights = ca.DM([w.Q, w.S])
-            effort = w.effort(temperature_c, light_h)
-        else:
-            egg_weights = ca.DM([0.0, s.economics.egg_value_eur_per_g])
-            effort = s.economics.symbolic_cost_eur(temperature_c.T, light_h.T)
+        egg_weights = ca.DM(s.egg_weights())
+        effort = s.input_cost(temperature_c, light_h)
         g_parts, lbg, ubg, extra = [], [], [], []
         if s.transcription == "single":
-            loss_fn = scenario_loss(n, s.integrator)
-            mapped = loss_fn.map(m, "thread", s.threads) if m > 1 else loss_fn
-            loss = mapped(ca.repmat(controls, 1, m), theta, ca.repmat(egg_weights, 1, m)) / scale
+            fn = scenario_function(n, s.integrator)
+            mapped = fn.map(m, "thread", s.threads) if m > 1 else fn
+            loss, final_mg = mapped(ca.repmat(controls, 1, m), theta,
+                                    ca.repmat(egg_weights, 1, m))
+            loss = loss / scale
         else:
-            loss, states_var, g, bounds = self._multiple_shooting(controls, theta, egg_weights)
+            loss, final_mg, states_var, g, bounds = self._multiple_shooting(controls, theta,
+                                                                            egg_weights)
             loss = loss / scale
             extra.append(("states", states_var, 0.0, np.inf))
             g_parts.append(g)
@@ -246,6 +276,20 @@ class ScheduleOptimizer:
             g_parts.append((ca.repmat(t, 1, m) - loss).T)  # t >= L_s
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
+        if s.min_egg_mass_mg is not None:
+            # P(m_e >= M) >= P, conservatively: CVaR at 1 - P of the relative shortfall
+            # (M - m_e) / M is <= 0 (Rockafellar-Uryasev, as the cvar mode).
+            shortfall = (s.min_egg_mass_mg - final_mg) / max(s.min_egg_mass_mg, 1.0)
+            eta_c, z_c = ca.MX.sym("eta_c"), ca.MX.sym("z_c", 1, m)
+            extra += [("eta_c", eta_c, -AUX_BOUND, AUX_BOUND), ("z_c", z_c.T, 0.0, AUX_BOUND)]
+            g_parts += [(z_c - shortfall + ca.repmat(eta_c, 1, m)).T,
+                        eta_c + ca.sum2(z_c) / ((1 - s.confidence) * m)]
+            lbg += [np.zeros(m), np.full(1, -np.inf)]
+            ubg += [np.full(m, np.inf), np.zeros(1)]
+        if s.max_ramp_c is not None and n > 1:
+            g_parts.append((temperature_c[1:] - temperature_c[:-1]).T)
+            lbg.append(np.full(n - 1, -s.max_ramp_c))
+            ubg.append(np.full(n - 1, s.max_ramp_c))
         variables = ca.vertcat(ca.vec(v), *[e[1] for e in extra])
         nlp = {"x": variables, "p": ca.vertcat(ca.vec(theta), scale), "f": risk + effort / scale,
                "g": ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)}
@@ -259,7 +303,6 @@ class ScheduleOptimizer:
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self._extra = [(role, int(var.numel()), lo, hi) for role, var, lo, hi in extra]
-        self._effort = ca.Function("effort", [v], [effort])
         self._egg_weights = np.array(egg_weights).ravel()
         self._horizon = horizon_function(day_step(integrator=s.integrator), n)
 
@@ -278,22 +321,37 @@ class ScheduleOptimizer:
         gap = (nxt - states) / ca.repmat(n0, N_STATES, 1)  # scaled by the cage size
         eggs = ca.vertcat(ca.MX.zeros(1, m), ca.reshape(states[EGG, :], n, m))  # day 0..n
         loss = egg_loss(eggs.T, egg_weights[0], egg_weights[1]).T
-        return loss, ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
+        return loss, eggs[n, :], ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
 
-    def warm_start(self, theta: np.ndarray, start: Schedule) -> dict[str, np.ndarray]:
+    def warm_start(self, theta: np.ndarray, start: Schedule,
+                   temperature_bounds_c: tuple[float, float] | None = None
+                   ) -> dict[str, np.ndarray]:
         """NLP start point and bounds from a schedule: each auxiliary variable by its role
-        (multiple-shooting states, CVaR's eta and z, the epigraph t), never by its size."""
+        (multiple-shooting states, CVaR's eta and z, the epigraph t, the chance constraint's
+        eta_c and z_c), never by its size. ``temperature_bounds_c`` narrows the temperature
+        box (the trust region around the data)."""
         s, n = self.settings, self.settings.n_days
         v0 = self._scale(start)
         states0 = self._simulate(start, theta)  # m x (n+1) x 11
         loss_scale = max(float(np.abs(self._losses(states0[:, :, EGG])).mean()), 1e-9)
         loss0 = self._losses(states0[:, :, EGG]) / loss_scale
         var = np.quantile(loss0, 1 - s.alpha)
+        short0 = np.zeros(len(theta))
+        if s.min_egg_mass_mg is not None:
+            short0 = ((s.min_egg_mass_mg - states0[:, -1, EGG])
+                      / max(s.min_egg_mass_mg, 1.0))
+        var_c = np.quantile(short0, s.confidence)
         warm = {"states": states0[:, 1:, :].reshape(-1),  # the warm start's trajectories
                 "eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
                 "z": np.maximum(loss0 - var, 0.0),  # excess over VaR: the tightest feasible z
-                "t": np.full(1, loss0.max())}  # epigraph at the worst loss
-        x0, lbx, ubx = [v0.ravel(order="F")], [np.zeros(2 * n)], [np.ones(2 * n)]
+                "t": np.full(1, loss0.max()),  # epigraph at the worst loss
+                "eta_c": np.full(1, var_c), "z_c": np.maximum(short0 - var_c, 0.0)}
+        lower, upper = np.zeros((2, n)), np.ones((2, n))
+        if temperature_bounds_c is not None:
+            (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, temperature_bounds_c
+            lower[0], upper[0] = (lo - t_lo) / (t_hi - t_lo), (hi - t_lo) / (t_hi - t_lo)
+        x0 = [np.clip(v0, lower, upper).ravel(order="F")]
+        lbx, ubx = [lower.ravel(order="F")], [upper.ravel(order="F")]
         for role, size, lo, hi in self._extra:
             lbx.append(np.full(size, lo))
             ubx.append(np.full(size, hi))
@@ -303,7 +361,8 @@ class ScheduleOptimizer:
                 "roles": np.concatenate([[role] * size for role, size, *_ in
                                          [("controls", 2 * n), *self._extra]])}
 
-    def solve(self, theta: np.ndarray, start: Schedule | None = None) -> OCPResult:
+    def solve(self, theta: np.ndarray, start: Schedule | None = None,
+              temperature_bounds_c: tuple[float, float] | None = None) -> OCPResult:
         """Optimise one schedule for the scenarios ``theta`` (m x N_THETA)."""
         s, n, m = self.settings, self.settings.n_days, self.n_scenarios
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
@@ -312,7 +371,7 @@ class ScheduleOptimizer:
         start = start or Schedule.benchmark(n)
         if start.n_days != n:
             raise InputError(f"warm start has {start.n_days} days, the problem {n}")
-        warm = self.warm_start(theta, start)
+        warm = self.warm_start(theta, start, temperature_bounds_c)
         loss_scale = float(warm["loss_scale"])
         clock = time.perf_counter()
         sol = self.solver(x0=warm["x0"], lbx=warm["lbx"], ubx=warm["ubx"], lbg=self._lbg,
@@ -321,7 +380,7 @@ class ScheduleOptimizer:
         stats = self.solver.stats()
         status = str(stats.get("return_status", "unknown"))
         x_opt = np.array(sol["x"]).ravel()
-        aux = x_opt[np.isin(warm["roles"], ("eta", "z", "t"))]
+        aux = x_opt[np.isin(warm["roles"], ("eta", "z", "t", "eta_c", "z_c"))]
         if np.any(np.abs(aux) > 0.99 * AUX_BOUND):
             status = "Auxiliary_Variable_At_Bound"
         v_opt = x_opt[: 2 * n].reshape(2, n, order="F")
@@ -329,8 +388,7 @@ class ScheduleOptimizer:
         schedule = Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
                             np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo, l_hi))
         states = self._simulate(schedule, theta)
-        effort = float(self._effort(self._scale(schedule)))
-        per_scenario = self._losses(states[:, :, EGG]) + effort
+        per_scenario = s.objectives(schedule, states[:, :, EGG])
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
         return OCPResult(schedule, s, status,
@@ -353,9 +411,10 @@ class ScheduleOptimizer:
 
 
 @lru_cache(maxsize=4)
-def scenario_loss(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> ca.Function:
-    """Egg-related loss of one scenario, ``(U, theta, (Q, S)) -> -(S m_e(t_f) +
-    Q sum_{k<N} m_e(t_k)) / 1000``, compiled to C with its Jacobian (cached per machine).
+def scenario_function(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> ca.Function:
+    """Egg-related loss of one scenario and its final egg mass, ``(U, theta, (Q, S)) ->
+    (-(S m_e(t_f) + Q sum_{k<N} m_e(t_k)) / 1000, m_e(t_f) in mg)``, compiled to C with its
+    Jacobian (cached per machine).
 
     Mapped over scenarios in the NLP; its first derivatives come from the compiled Jacobian,
     so IPOPT runs with a limited-memory Hessian.
@@ -365,8 +424,24 @@ def scenario_loss(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> c
     weights = ca.MX.sym("egg_weights", 2)
     eggs = horizon_function(day_step(integrator=integrator), n_days)(controls, theta)[EGG, :]
     loss = egg_loss(eggs, weights[0], weights[1])
-    fn = ca.Function(f"scenario_loss_{n_days}d", [controls, theta, weights], [loss])
+    fn = ca.Function(f"scenario_{n_days}d", [controls, theta, weights], [loss, eggs[n_days]])
     return compiled(fn, ("-O1",), with_jacobian=True)
+
+
+def risk_measure(objectives, mode: str, alpha: float = 0.1) -> float:
+    """The OCP's risk measure of per-scenario objectives (lower is better): the mean
+    (``nominal``, ``mean``), CVaR at ``alpha`` (``cvar``: the mean of the worst alpha share,
+    the boundary scenario weighted by its fraction, which is the minimum of Rockafellar and
+    Uryasev's ``eta + E[(L - eta)+] / alpha``) or the maximum (``worst``)."""
+    worst_first = np.sort(np.asarray(objectives, dtype=float).ravel())[::-1]
+    if mode in ("nominal", "mean"):
+        return float(worst_first.mean())
+    if mode == "worst":
+        return float(worst_first[0])
+    k = alpha * worst_first.size
+    full = int(np.floor(k))
+    part = (k - full) * worst_first[full] if full < worst_first.size else 0.0
+    return float((worst_first[:full].sum() + part) / k)
 
 
 def _final(stats: dict, key: str) -> float:
@@ -384,20 +459,30 @@ def default_starts(n_days: int) -> tuple[Schedule, ...]:
 
 
 def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
-             starts: tuple[Schedule, ...] | None = None, progress=None) -> OCPResult:
+             starts: tuple[Schedule, ...] | None = None, progress=None,
+             temperature_bounds_c: tuple[float, float] | None = None) -> OCPResult:
     """Solve the OCP for scenarios ``theta`` from each warm start; keep the best.
 
+    ``cvar`` and ``worst`` continue from the ``mean`` solution over the same scenarios
+    (solved first from the same starts): the risk-neutral optimum is where a risk-averse
+    one usually lies close to, and the tail objectives are flatter far from it.
     Raises :class:`NumericalError` with IPOPT's status if no start converges.
     """
     theta = np.atleast_2d(theta)
+    starts = tuple(starts or default_starts(settings.n_days))
+    if settings.mode in ("cvar", "worst"):
+        mean = optimize(theta, replace(settings, mode="mean"), starts, progress,
+                        temperature_bounds_c)
+        starts = (*starts, mean.schedule)
     optimizer = ScheduleOptimizer(settings, theta.shape[0])
     best, statuses = None, []
-    for k, start in enumerate(starts or default_starts(settings.n_days)):
-        result = optimizer.solve(theta, start)
+    for k, start in enumerate(starts):
+        result = optimizer.solve(theta, start, temperature_bounds_c)
         statuses.append(result.status)
         if progress:
-            progress(f"start {k + 1}: {result.status}, objective {result.objective:.6g}, "
-                     f"{result.iterations} iterations, {result.solve_seconds:.1f} s")
+            progress(f"{settings.mode} start {k + 1}/{len(starts)}: {result.status}, objective "
+                     f"{result.objective:.6g}, {result.iterations} iterations, "
+                     f"{result.solve_seconds:.1f} s")
         ok = result.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
         if ok and (best is None or result.objective < best.objective):
             best = result

@@ -34,6 +34,8 @@ class ParameterDraws:
     cage_sd: np.ndarray | None = None
     cage_effects: np.ndarray | None = None
     experiments: tuple[str, ...] = ()
+    #: The temperatures of the data the draws were calibrated on (where extrapolation starts).
+    data_temperature_range_c: tuple[float, float] | None = None
 
     def __post_init__(self):
         values = np.atleast_2d(np.asarray(self.values, dtype=float))
@@ -56,7 +58,8 @@ class ParameterDraws:
             raise InputError(f"cage effects need {CAGE_EFFECT_ON} among the draws' parameters")
         values = self.values.copy()
         values[:, self.names.index(CAGE_EFFECT_ON)] *= factor
-        return ParameterDraws(self.names, values, source)
+        return replace(self, values=values, source=source, cage_sd=None, cage_effects=None,
+                       experiments=())
 
     def new_cages(self, seed: int, stream: int = 0) -> ParameterDraws:
         """Each draw as a NEW cage: k_ovi times a fresh effect ``exp(cage_sd z)``, z standard
@@ -116,12 +119,16 @@ class ParameterDraws:
             raise InputError(f"posterior lacks parameter variable(s) {', '.join(missing) or 'k1'}",
                              source)
         values = np.column_stack([post[n].values.reshape(-1) for n in names])
+        span = None
+        if "constant_data" in idata.groups() and "temperature_c" in idata.constant_data:
+            temps = idata.constant_data["temperature_c"].values
+            span = (float(np.nanmin(temps)), float(np.nanmax(temps)))
         if CAGE_SD_NAME not in post.data_vars:
-            return cls(tuple(names), values, source)
+            return cls(tuple(names), values, source, data_temperature_range_c=span)
         effects = post[CAGE_EFFECT_NAME]
         return cls(tuple(names), values, source, post[CAGE_SD_NAME].values.reshape(-1),
                    effects.values.reshape(-1, effects.sizes["experiment"]),
-                   tuple(str(e) for e in effects["experiment"].values))
+                   tuple(str(e) for e in effects["experiment"].values), span)
 
     @classmethod
     def load(cls, path: str | Path) -> ParameterDraws:

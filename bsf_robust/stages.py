@@ -23,7 +23,7 @@ from .data import CensusData
 from .errors import InputError
 from .evaluate import NamedSchedule, evaluate
 from .io import read_text
-from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
+from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .observation import OBSERVED_COLUMNS, ObservationNoise
 from .parameters import CageOptions, ParameterSet
 from .plots import (
@@ -326,13 +326,64 @@ def run_sensitivity_stage(settings: SensitivitySettings, params: ParameterSet,
 
 @dataclass(frozen=True)
 class OptimizeSettings(Settings):
-    """One schedule: the paper's OCP (nominal) or a scenario OCP over posterior draws."""
+    """One schedule: the paper's OCP (nominal) or a scenario OCP over new cages, with its
+    out-of-sample validation (SPEC sections 4, 7, 8)."""
 
     ocp: OCPSettings = group(OCPSettings, "problem")
-    scenarios: int = option(100, "posterior draws (scenarios) optimised over", minimum=1,
-                            metavar="S")
-    seed: int = option(0, "seed for choosing the scenarios")
+    scenarios: str = option("100", "new cages (posterior draw + fresh cage effect) optimised "
+                            "over, or auto: grow S = 50, 100, 200, ... until the in-sample "
+                            "value lies inside the held-out 95 % CI", metavar="S|auto")
+    max_scenarios: int = option(800, "largest S tried by --scenarios auto", minimum=50)
+    held_out: int = option(1000, "held-out new cages the plan is validated on", minimum=2,
+                           metavar="H")
+    gap_replications: int = option(0, "independent scenario sets re-solved for the "
+                                   "optimality-gap estimate (multiple replications; 0 skips)",
+                                   minimum=0, metavar="K")
+    max_extrapolation_c: float | None = option(None, "trust region: temperatures at most C "
+                                               "beyond the range of the posterior's data "
+                                               "(off: the model's 15-40 C)", minimum=0.0,
+                                               unit="C", flag="--max-extrapolation",
+                                               metavar="C")
+    seed: int = option(0, "seed for choosing the scenarios, their cages and the held-out set")
     cage: CageOptions = group(CageOptions, "cage")
+
+    def __post_init__(self):
+        object.__setattr__(self, "scenarios", str(self.scenarios))
+        super().__post_init__()
+        if self.scenarios != "auto" and not (self.scenarios.isdigit()
+                                             and int(self.scenarios) >= 1):
+            raise InputError(f"--scenarios must be a positive number or auto, got "
+                             f"{self.scenarios!r}")
+
+    @property
+    def scenario_count(self) -> int | None:
+        """S, or None for ``auto``."""
+        return None if self.scenarios == "auto" else int(self.scenarios)
+
+
+def extrapolation(schedule: Schedule, data_range_c: tuple[float, float] | None) -> dict:
+    """How far a schedule leaves the temperatures of the data (SPEC section 4)."""
+    if data_range_c is None:
+        return {"data_temperature_range_c": None, "days_outside": None, "max_excess_c": None}
+    low, high = data_range_c
+    excess = np.maximum(schedule.temperature_c - high, low - schedule.temperature_c)
+    return {"data_temperature_range_c": [low, high],
+            "days_outside": int(np.sum(excess > 1e-6)),
+            "max_excess_c": float(max(excess.max(), 0.0))}
+
+
+def trust_region(settings: OptimizeSettings, data_range_c: tuple[float, float] | None
+                 ) -> tuple[float, float] | None:
+    """Temperature bounds of ``--max-extrapolation``: the data's range widened by C, within
+    the model's 15-40 C."""
+    c = settings.max_extrapolation_c
+    if c is None:
+        return None
+    if data_range_c is None:
+        raise InputError("--max-extrapolation needs a posterior calibrated on census data "
+                         "(--posterior): the data's temperatures set the trust region")
+    (t_lo, t_hi), (low, high) = TEMPERATURE_BOUNDS_C, data_range_c
+    return max(t_lo, low - c), min(t_hi, high + c)
 
 
 @dataclass(frozen=True, eq=False)
@@ -372,23 +423,47 @@ class PlanArtefact(Artefact):
 def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                  draws: ParameterDraws | None, provenance: dict[str, str],
                  progress: Progress = None) -> PlanArtefact:
+    """The nominal optimum always (a warm start of every scenario plan); for a scenario
+    mode the plan over new cages, validated on held-out new cages (in sample vs held out,
+    with CIs; ``--scenarios auto`` grows S until they agree), optionally its optimality gap,
+    and in every summary how far it extrapolates beyond the data's temperatures."""
+    from .planning import ScenarioPool, nominal_starts, optimality_gap, plan, validate
+
     ocp, cage = settings.ocp, settings.cage.cage()
+    data_range = draws.data_temperature_range_c if draws is not None else None
+    bounds = trust_region(settings, data_range)
+    nominal = optimize(params.theta(cage)[None, :], replace(ocp, mode="nominal"),
+                       progress=progress, temperature_bounds_c=bounds)
+    extra: dict = {}
     if ocp.mode == "nominal":
-        theta, used, source = params.theta(cage)[None, :], None, "parameter set"
+        result, used, source = nominal, None, "parameter set"
+        if draws is not None:  # in sample: the parameter set; held out: new cages
+            pool = ScenarioPool(draws, params, cage, settings.seed,
+                                min(settings.held_out, len(draws) - 2))
+            extra = validate(nominal.schedule, params.theta(cage)[None, :], pool.held_out(),
+                             ocp, settings.seed).summary(ocp)
     else:
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
-        draws = draws.new_cages(settings.seed, stream=1)  # a scenario is a new cage
-        valid = np.flatnonzero(draws.valid(params))
-        if settings.scenarios > valid.size:
-            raise InputError(f"--scenarios {settings.scenarios} exceeds the {valid.size} usable "
-                             "draws")
-        used = np.sort(np.random.default_rng(settings.seed).choice(valid, settings.scenarios,
-                                                                   replace=False))
-        theta, source = draws.theta(params, cage, used), draws.source
-        used = used.tolist()
-    result = optimize(theta, ocp, progress=progress)
-    summary = result.summary(used, source) | {
+        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out)
+        chosen = plan(pool, ocp, settings.scenario_count, settings.max_scenarios,
+                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress)
+        result, used, source = chosen.result, chosen.used.tolist(), \
+            f"{draws.source}, new cages"
+        rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out(), ocp,
+                         settings.seed)
+        extra = chosen.validation.summary(ocp) | {
+            "scenario_growth": list(chosen.growth), "warnings": list(chosen.warnings),
+            "nominal_schedule": rival.summary(ocp)}
+        if settings.gap_replications:
+            extra["optimality_gap"] = optimality_gap(pool, ocp, chosen,
+                                                     settings.gap_replications, bounds)
+        for warning in chosen.warnings:
+            _say(progress, f"warning: {warning}")
+    summary = result.summary(used, source) | extra | {
+        "extrapolation": extrapolation(result.schedule, data_range),
+        "temperature_bounds_c": list(bounds or TEMPERATURE_BOUNDS_C),
+        "max_ramp_c": ocp.max_ramp_c,
         "economics_report": Economics().report(result.schedule, float(np.mean(
             result.egg_mass_mg))), "feed": settings.cage.feed, "n0": settings.cage.n0}
     sim = Simulator()

@@ -1,0 +1,169 @@
+"""Scenario plans with their validation: risk measures, CIs, chance constraint, limits,
+the nominal warm start, --scenarios auto and the optimality gap (SPEC sections 4, 7, 8)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from bsf_robust.cli import main
+from bsf_robust.control import EGG, OCPSettings, risk_measure
+from bsf_robust.errors import InputError
+from bsf_robust.parameters import Cage
+from bsf_robust.planning import ScenarioPool, estimate, optimality_gap, plan, validate
+from bsf_robust.posterior import ParameterDraws
+from bsf_robust.simulate import BatchSimulator
+from bsf_robust.stages import OptimizeSettings, extrapolation, run_optimize
+
+SHORT = 6  # days: the planning logic does not need the paper's 14
+
+
+@pytest.fixture(scope="module")
+def draws(paper):
+    prior = ParameterDraws.from_prior(paper, 600, sigma_log=0.25, seed=3)
+    return ParameterDraws(prior.names, prior.values, prior.source,
+                          data_temperature_range_c=(20.0, 32.0))
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.25, 0.37, 1.0])
+def test_cvar_is_the_rockafellar_uryasev_minimum(alpha):
+    """CVaR by sorting (fractional boundary weight) equals the LP min_eta eta + E[(L -
+    eta)+] / alpha solved independently; alpha 1 is the mean."""
+    losses = np.random.default_rng(1).standard_normal(37)
+    m = losses.size
+    # variables (eta, z_1..z_m): minimise eta + sum z / (alpha m), z >= L - eta, z >= 0
+    cost = np.r_[1.0, np.full(m, 1 / (alpha * m))]
+    a_ub = np.hstack([-np.ones((m, 1)), -np.eye(m)])
+    lp = linprog(cost, A_ub=a_ub, b_ub=-losses, bounds=[(None, None)] + [(0, None)] * m)
+    assert risk_measure(losses, "cvar", alpha) == pytest.approx(lp.fun, abs=1e-9)
+    assert risk_measure(losses, "cvar", 1.0) == pytest.approx(losses.mean())
+    assert risk_measure(losses, "worst") == losses.max()
+
+
+def test_confidence_intervals_cover_at_their_rate():
+    """Known truth: the normal CI of the mean and the bootstrap CI of CVaR hold the true
+    value of a standard normal (mean 0; CVaR_0.1 = phi(z_0.9) / 0.1 = 1.7550) in about 95 %
+    of repeated samples."""
+    rng = np.random.default_rng(7)
+    hits = {"mean": 0, "cvar": 0}
+    truth = {"mean": 0.0, "cvar": 1.7550}
+    for trial in range(200):
+        sample = rng.standard_normal(400)
+        for mode in hits:
+            hits[mode] += estimate(sample, mode, 0.1, seed=trial, n_boot=300).contains(
+                truth[mode])
+    assert 0.9 <= hits["mean"] / 200 <= 0.99
+    assert 0.87 <= hits["cvar"] / 200 <= 0.99
+
+
+def test_no_uncertainty_means_no_gap_and_no_optimism(paper):
+    """A world without uncertainty (every draw the parameter set): in-sample and held-out
+    values coincide exactly, the CI has zero width, and the multiple-replication gap of the
+    SAA solution is zero up to the solver's tolerance."""
+    same = ParameterDraws(("k_ovi",), np.full((60, 1), paper.dynamic()["k_ovi"]), "point")
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(same, paper, Cage(), seed=0, held_out_size=20)
+    chosen = plan(pool, settings, 10, 10, ())
+    check = chosen.validation
+    assert check.held_out_objective.value == pytest.approx(check.in_sample_objective, rel=1e-12)
+    assert check.held_out_objective.ci[1] - check.held_out_objective.ci[0] < 1e-9
+    gap = optimality_gap(pool, settings, chosen, 3)
+    assert gap["replications"] == 3
+    assert 0 <= gap["estimate"] <= 1e-6 * abs(check.in_sample_objective)
+
+
+def test_chance_constraint_holds_in_sample_and_is_reported_held_out(paper, draws):
+    """P(m_e >= M) >= P in the conservative CVaR form: the mean of the worst 1 - P of the
+    scenarios reaches M, so at least P of them do (CVaR <= 0 implies VaR <= 0). With M just
+    above what the unconstrained plan's worst tenth lays on average, the constraint binds
+    and costs objective."""
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(draws, paper, Cage(), seed=1, held_out_size=200)
+    free = plan(pool, settings, 40, 40, ())
+    worst_tenth = np.sort(free.result.egg_mass_mg)[:4].mean()
+    target = float(1.01 * worst_tenth)
+    constrained = replace(settings, min_egg_mass_mg=target, confidence=0.9)
+    held = plan(pool, constrained, 40, 40, ())
+    eggs = held.result.egg_mass_mg
+    assert np.mean(eggs >= target * (1 - 1e-6)) >= 0.9
+    assert held.validation.in_sample_objective > free.validation.in_sample_objective  # costs
+    summary = held.validation.summary(constrained)["chance"]
+    assert summary["min_egg_mass_mg"] == target and summary["confidence"] == 0.9
+    assert 0.0 <= summary["achieved_held_out"] <= 1.0
+    assert summary["achieved_in_sample"] >= 0.9
+
+
+def test_ramp_limit_and_trust_region_hold(paper, draws):
+    settings = OptimizeSettings(OCPSettings(n_days=SHORT, mode="mean", max_ramp_c=1.5),
+                                scenarios=10, held_out=50, max_extrapolation_c=1.0)
+    artefact = run_optimize(settings, paper, draws, {})
+    temps = artefact.schedule.temperature_c
+    assert np.abs(np.diff(temps)).max() <= 1.5 + 1e-6
+    assert temps.min() >= 19.0 - 1e-6 and temps.max() <= 33.0 + 1e-6
+    s = artefact.summary
+    assert s["temperature_bounds_c"] == [19.0, 33.0]
+    ext = s["extrapolation"]
+    assert ext == extrapolation(artefact.schedule, (20.0, 32.0))
+    assert ext["max_excess_c"] <= 1.0 + 1e-6
+    assert ext["days_outside"] == int(np.sum((temps > 32 + 1e-6) | (temps < 20 - 1e-6)))
+    with pytest.raises(InputError, match="--max-extrapolation needs a posterior"):
+        run_optimize(settings, paper, ParameterDraws(draws.names, draws.values, "no data"), {})
+
+
+def test_robust_plan_never_loses_to_the_nominal_schedule_in_sample(paper, draws):
+    """The nominal optimum is a warm start: on the plan's own scenarios the robust plan's
+    risk measure is never above the nominal schedule's (CVaR continues from the mean)."""
+    for mode in ("mean", "cvar"):
+        settings = OptimizeSettings(OCPSettings(n_days=SHORT, mode=mode, alpha=0.2),
+                                    scenarios=15, held_out=50)
+        s = run_optimize(settings, paper, draws, {}).summary
+        rival = s["nominal_schedule"]["in_sample"]["objective"]
+        assert s["in_sample"]["objective"] <= rival + 1e-7 * abs(rival)
+        assert s["in_sample"]["objective"] == pytest.approx(s["objective"], rel=1e-6)
+
+
+def test_auto_grows_until_in_sample_lies_inside_the_held_out_ci(paper, draws, monkeypatch):
+    """Nested scenario sets of growing size; it stops at the first size whose in-sample
+    value lies in the held-out CI, or at the cap with a warning."""
+    import bsf_robust.planning as planning
+
+    monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40))
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(draws, paper, Cage(), seed=2, held_out_size=300)
+    chosen = plan(pool, settings, None, 40, ())
+    sizes = [g["scenarios"] for g in chosen.growth]
+    assert sizes == [5, 10, 20, 40][:len(sizes)]
+    inside = [g["inside_ci"] for g in chosen.growth]
+    assert not any(inside[:-1])
+    assert inside[-1] or chosen.warnings
+    assert set(pool.scenario_index(5)) <= set(pool.scenario_index(10))  # nested
+    assert not set(pool.scenario_index(40)) & set(pool.order[-300:])  # held out is apart
+    # The held-out figures are an independent re-simulation of the returned schedule.
+    eggs = BatchSimulator(SHORT).run(pool.held_out(), chosen.result.schedule)[:, -1, EGG]
+    assert chosen.validation.held_out_egg_mass_mg.value == pytest.approx(eggs.mean())
+    again = validate(chosen.result.schedule, pool.scenarios(chosen.used), pool.held_out(),
+                     settings, pool.seed)
+    assert again == chosen.validation
+
+
+def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, capsys):
+    """From the command line: a bad --scenarios is exit 2; a run writes the SPEC section 4
+    names."""
+    assert main(["optimize", "--mode", "mean", "--scenarios", "many", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "--scenarios must be a positive number or auto" in capsys.readouterr().err
+    out = tmp_path / "mean"
+    assert main(["optimize", "--mode", "mean", "--days", str(SHORT), "--scenarios", "12",
+                 "--held-out", "40", "--max-ramp", "3", "--gap-replications", "2",
+                 "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["in_sample"]) == {"objective", "egg_mass_mg"}
+    assert set(s["held_out"]) == {"objective", "objective_ci", "egg_mass_mg",
+                                  "egg_mass_mg_ci", "draws"}
+    assert s["held_out"]["draws"] == 40 and s["optimality_gap"]["replications"] == 2
+    assert set(s["extrapolation"]) == {"data_temperature_range_c", "days_outside",
+                                       "max_excess_c"}
