@@ -2,11 +2,12 @@
 transcription, and against a naive scipy baseline at equal S.
 
 Run: `.venv/bin/python benchmarks/ocp_scaling.py [--posterior runs/posterior]`.
-Scenarios are posterior draws (or, without a posterior, prior draws, sigma_log 0.3). For each
+Scenarios are new cages of a posterior (or, without one, prior draws, sigma_log 0.3). For each
 S in 10, 50, 100, 200 and each mode (mean, cvar at alpha 0.1, worst) the single-shooting OCP is
 solved from the benchmark warm start; multiple shooting is timed at the small sizes only (its
 time grows much faster). The baseline is scipy's L-BFGS-B over the 28 controls with a
-solve_ivp Monte Carlo objective (finite-difference gradient), at S = 10 with a time budget.
+solve_ivp Monte Carlo objective (finite-difference gradient), at S = 10 with a time budget
+(`--baseline-budget 0` skips it).
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def main() -> None:
     parser.add_argument("--baseline-budget", type=float, default=600.0)
     args = parser.parse_args()
     base = paper_parameters()
-    draws = (ParameterDraws.load(args.posterior) if args.posterior
+    draws = (ParameterDraws.load(args.posterior).new_cages(0, stream=1) if args.posterior
              else ParameterDraws.from_prior(base, 1000, seed=1))
     rng = np.random.default_rng(0)
     print(f"scenarios from {draws.source}")
@@ -92,6 +93,8 @@ def main() -> None:
                 print(f"{size:>4} {mode:>6} {transcription:>13} {r.status:>28} "
                       f"{r.iterations:>5} {build:>8.2f} {r.solve_seconds:>8.2f} "
                       f"{r.objective:>12.1f}", flush=True)
+    if args.baseline_budget <= 0:
+        return
     theta10 = draws.theta(base, index=rng.choice(len(draws), 10, replace=False))
     ours = ScheduleOptimizer(OCPSettings(mode="mean"), 10).solve(theta10)
     value, seconds, evaluations = scipy_baseline(theta10, args.baseline_budget)

@@ -32,11 +32,11 @@ from .compiled import PortableFunction
 from .data import CensusData
 from .errors import NumericalError
 from .model import (
+    CURVE_GRID_C,
     GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
     LOGAN_FIELDS,
     N_THETA,
-    TEMPERATURE_BOUNDS_C,
     THETA_INDEX,
     logan10,
     logan_denominator,
@@ -504,10 +504,6 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         "n_male_0": (("experiment",), [exp.cage.n_male_0 for exp in census])}, coords=coords)
     return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
                             observed_data=obs, constant_data=const, posterior_predictive=pp)
-
-
-#: Where the curve figures show the temperature responses: the model's domain.
-CURVE_GRID_C = np.linspace(*TEMPERATURE_BOUNDS_C, 101)
 
 
 def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],

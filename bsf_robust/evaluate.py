@@ -46,11 +46,19 @@ class NamedSchedule:
         except json.JSONDecodeError as err:
             raise InputError(f"not valid JSON: {err.msg}", str(summary_path), err.lineno) from None
         used = summary.get("scenarios_used") or []
-        mode = summary.get("mode")
-        name = mode if mode else path.parent.name
-        if mode == "cvar" and summary.get("alpha") is not None:
-            name = f"cvar{summary['alpha']:g}"
-        return cls(name, schedule, tuple(int(i) for i in used), mode)
+        return cls(plan_label(summary) or path.parent.name, schedule,
+                   tuple(int(i) for i in used), summary.get("mode"))
+
+
+def plan_label(summary: dict) -> str | None:
+    """The name a plan goes by in evaluations and reports, from its ``summary.json``: the
+    mode, ``cvar<alpha>``, or ``chance<M>`` for a chance-constrained plan."""
+    mode = summary.get("mode")
+    if summary.get("chance"):
+        return f"chance{summary['chance']['min_egg_mass_mg']:g}"
+    if mode == "cvar" and summary.get("alpha") is not None:
+        return f"cvar{summary['alpha']:g}"
+    return mode
 
 
 @dataclass(frozen=True)

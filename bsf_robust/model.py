@@ -72,6 +72,8 @@ LIGHT_DOMAIN_H = (0.0, 24.0)
 #: Where every Logan-10 curve must be positive (SPEC section 2): the one grid of the one
 #: positivity guard, used by parameter files, fits, the PyMC prior and sampled draws alike.
 GUARD_TEMPERATURES_C = np.linspace(*TEMPERATURE_BOUNDS_C, 251)
+#: Where figures show the temperature responses: the model's domain, 101 points.
+CURVE_GRID_C = np.linspace(*TEMPERATURE_BOUNDS_C, 101)
 
 
 def logan_denominator(temperature_c, k_L, p, T_let, T_R, dT, exp=None):

@@ -39,6 +39,16 @@ class PipelineSettings(Settings):
     out: str = option("runs/all", "run folder", metavar="DIR")
     reports: str = option("reports", "report folder", metavar="DIR")
     seed: int = option(0, "seed of every random step")
+    min_egg_mass_mg: float = option(300.0, "the chance-constrained plan's target: final egg "
+                                    "mass at least M in --confidence of new cages",
+                                    minimum=0.0, unit="mg", flag="--min-egg-mass",
+                                    metavar="M")
+    confidence: float = option(0.9, "probability of the chance-constrained plan's target",
+                               above=0.0, below=1.0)
+
+
+#: The scenario plans of ``all`` besides the nominal one.
+PLANS = ("mean", "cvar", "chance")
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,7 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
     files = {"data": settings.data, "params": settings.params}
     params = {"params": settings.params}
     scenarios = 30 if quick else 100
+    validation = {"held_out": 200 if quick else 1000, "gap_replications": 2 if quick else 5}
     calibration = CalibrationSettings(draws=150, tune=150, chains=2, seed=seed) if quick else \
         CalibrationSettings(seed=seed)
     return [
@@ -67,15 +78,20 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         Step("sensitivity", "sensitivity",
              SensitivitySettings(n=256 if quick else 1024, seed=seed), params),
         Step("nominal", "optimize", OptimizeSettings(), params),
-        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios, seed),
-             params, ("calibrate",)),
+        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios, seed,
+                                                  **validation), params, ("calibrate",)),
         Step("cvar", "optimize", OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1),
-                                                  scenarios, seed + 1), params, ("calibrate",)),
+                                                  scenarios, seed + 1, **validation),
+             params, ("calibrate",)),
+        Step("chance", "optimize", OptimizeSettings(
+            OCPSettings(mode="mean", min_egg_mass_mg=settings.min_egg_mass_mg,
+                        confidence=settings.confidence), scenarios, seed + 2, **validation),
+             params, ("calibrate",)),
         Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
                                                       evpi_draws=5 if quick else 20, seed=seed),
-             params, ("calibrate", "nominal", "mean", "cvar")),
+             params, ("calibrate", "nominal", *PLANS)),
         Step("report", "report", ReportSettings(), {},
-             ("data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "evaluate")),
+             ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate")),
     ]
 
 

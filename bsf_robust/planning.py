@@ -97,6 +97,22 @@ class ScenarioPool:
             raise InputError(f"{order.size} usable draws: too few for {self.held_out_size} "
                              "held-out new cages and any scenarios (lower --held-out)")
 
+    @classmethod
+    def sized(cls, draws: ParameterDraws, params: ParameterSet, cage: Cage, seed: int,
+              held_out: int, largest: int) -> tuple[ScenarioPool, tuple[str, ...]]:
+        """A pool whose held-out set leaves room for ``largest`` scenarios: smaller than
+        asked (with a warning) when the posterior has few draws, never below 50."""
+        valid = int(draws.valid(params).sum())
+        size = min(held_out, valid - largest)
+        if size < min(held_out, 50):
+            raise InputError(f"{valid} usable draws: too few for {largest} scenarios and "
+                             f"{min(held_out, 50)} held-out new cages (sample more draws or "
+                             "lower --scenarios)")
+        notes = () if size == held_out else (
+            f"held-out set reduced to {size} new cages (the posterior has {valid} usable "
+            f"draws, {largest} go to the scenarios)",)
+        return cls(draws, params, cage, seed, size), notes
+
     @property
     def available(self) -> int:
         """Draws left for scenarios and replications."""
@@ -125,6 +141,7 @@ class Validation:
     in_sample_egg_mass_mg: float
     held_out_objective: Estimate
     held_out_egg_mass_mg: Estimate
+    held_out_egg_mass_band_mg: tuple[float, float]  # 5-95 % of the new cages' egg mass
     chance_in_sample: float | None
     chance_held_out: Estimate | None
 
@@ -135,6 +152,7 @@ class Validation:
                             "objective_ci": list(self.held_out_objective.ci),
                             "egg_mass_mg": self.held_out_egg_mass_mg.value,
                             "egg_mass_mg_ci": list(self.held_out_egg_mass_mg.ci),
+                            "egg_mass_mg_band": list(self.held_out_egg_mass_band_mg),
                             "draws": self.held_out_objective.n}}
         if settings.min_egg_mass_mg is not None:
             out["chance"] = {"min_egg_mass_mg": settings.min_egg_mass_mg,
@@ -161,7 +179,9 @@ def validate(schedule: Schedule, in_sample: np.ndarray, held_out: np.ndarray,
     return Validation(len(in_sample), risk_measure(obj_in, settings.mode, settings.alpha),
                       float(eggs_in.mean()),
                       estimate(obj_out, settings.mode, settings.alpha, seed),
-                      mean_estimate(eggs_out), chance_in, chance_out)
+                      mean_estimate(eggs_out),
+                      tuple(float(q) for q in np.percentile(eggs_out, [5, 95])), chance_in,
+                      chance_out)
 
 
 @dataclass(frozen=True)
@@ -178,7 +198,7 @@ class Plan:
 def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
          max_scenarios: int, starts: tuple[Schedule, ...],
          temperature_bounds_c: tuple[float, float] | None = None,
-         progress: Callable[[str], None] | None = None) -> Plan:
+         progress: Callable[[str], None] | None = None, notes: tuple[str, ...] = ()) -> Plan:
     """Solve the scenario OCP on ``scenarios`` new cages, or (``None``) grow S through
     :data:`AUTO_SIZES` up to ``max_scenarios`` until the in-sample value lies inside the
     held-out CI, each size warm-started from the previous solution too."""
@@ -188,7 +208,7 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
     if not sizes:
         raise InputError(f"--max-scenarios {max_scenarios} is below the smallest automatic "
                          f"size {AUTO_SIZES[0]}")
-    growth, previous, warnings = [], None, []
+    growth, previous, warnings = [], None, list(notes)
     for size in sizes:
         used = pool.scenario_index(size)
         theta = pool.scenarios(used)

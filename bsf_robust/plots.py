@@ -340,3 +340,38 @@ def plot_time_resolved(result, path: str | Path) -> None:
     _save(fig, path)
 
 
+
+
+def plot_schedule_drivers(grid_c: np.ndarray, curves: dict[str, np.ndarray],
+                          data_range_c: tuple[float, float], schedules: dict,
+                          path: str | Path) -> None:
+    """What drives a schedule: the posterior egg and energy curves (median, 5-95 % band,
+    each scaled to its median's peak), where the data stop, and the days each schedule
+    spends at each temperature.
+
+    curves: name -> posterior responses (draws, len(grid_c)); schedules: label -> Schedule.
+    """
+    fig, (ax, ax_days) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
+                                      gridspec_kw={"height_ratios": [2, 1]})
+    for i, (name, values) in enumerate(curves.items()):
+        lo, mid, hi = np.quantile(values, [0.05, 0.5, 0.95], axis=0)
+        top = mid.max()
+        ax.fill_between(grid_c, lo / top, hi / top, color=f"C{i}", alpha=0.2)
+        ax.plot(grid_c, mid / top, color=f"C{i}", label=f"{name} curve (posterior median, "
+                                                        "5-95 %)")
+    for axis in (ax, ax_days):
+        axis.axvspan(*data_range_c, color="0.85", zorder=0)
+        axis.grid(alpha=0.3)
+    ax.set(ylabel="response / its median's peak", ylim=(0, 1.6),
+           title=f"curves against the schedules (grey: the data's {data_range_c[0]:g}-"
+                 f"{data_range_c[1]:g} C)")
+    ax.legend(fontsize=7, loc="upper left")
+    bins = np.arange(grid_c[0], grid_c[-1] + 1.0, 1.0)
+    width = 0.8 / max(len(schedules), 1)
+    for i, (label, sch) in enumerate(schedules.items()):
+        counts, _ = np.histogram(sch.temperature_c, bins)
+        ax_days.bar(bins[:-1] + 0.1 + i * width, counts, width, align="edge",
+                    color=f"C{i + 2}", label=label)
+    ax_days.set(xlabel="temperature (C)", ylabel="days")
+    ax_days.legend(fontsize=7)
+    _save(fig, path)

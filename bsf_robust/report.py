@@ -19,7 +19,7 @@ from .artefacts import Artefact, Manifest
 from .control import Economics, OCPSettings
 from .errors import InputError
 from .parameters import paper_parameters
-from .plots import plot_trajectories, png
+from .plots import plot_schedule_drivers, plot_trajectories, png
 from .priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
 from .schedule import Schedule
 from .settings import Settings, describe, from_dict, option, to_dict
@@ -302,6 +302,9 @@ like. Energy and cost with <code>Economics</code>: {econ.ua_w_per_k:g} W/K cage,
                "light kWh", "energy cost EUR", "solve s"], rows)
     doc.figure("evaluate_schedules.png", evaluation.figures["schedules.png"],
                "Benchmark, nominal and robust schedules.")
+    _plan_validation(doc, run)
+    _plan_drivers(doc, run, paper)
+    _daily_table(doc, run, econ)
 
     evpi_n = len(voi.get("evpi_draw_indices", []))
     doc.section("evaluation", "Out of sample: egg mass against the benchmark", f"""
@@ -352,6 +355,127 @@ def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
                      f"{values.std():.3g}", f"{lo:.3g} .. {hi:.3g}",
                      f"{values.std() / prior['sd']:.2f}"])
     return rows
+
+
+def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
+    """In sample against held out, with CIs; how S was chosen; the optimality gap; how far
+    each plan leaves the data's temperatures (SPEC sections 4 and 7)."""
+    rows, growth = [], []
+    for label, plan in run.plans.items():
+        s = plan.summary
+        if "held_out" not in s:
+            continue
+        out, ext, gap = s["held_out"], s["extrapolation"], s.get("optimality_gap")
+        inside = out["objective_ci"][0] <= s["in_sample"]["objective"] <= out["objective_ci"][1]
+        rows.append([label, s["n_scenarios"] if s["mode"] != "nominal" else "parameter set",
+                     f"{s['in_sample']['objective']:.6g}",
+                     f"{out['objective']:.6g} ({out['objective_ci'][0]:.6g} .. "
+                     f"{out['objective_ci'][1]:.6g})", "yes" if inside else "no",
+                     _f(s["in_sample"]["egg_mass_mg"]),
+                     f"{out['egg_mass_mg']:.1f} ({out['egg_mass_mg_ci'][0]:.1f} .. "
+                     f"{out['egg_mass_mg_ci'][1]:.1f})",
+                     "-" if not gap else f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
+                     "-" if ext["days_outside"] is None else ext["days_outside"],
+                     "-" if ext["max_excess_c"] is None else _f(ext["max_excess_c"])])
+        growth += [[label, g["scenarios"], f"{g['in_sample_objective']:.6g}",
+                    f"{g['held_out_objective']:.6g} ({g['held_out_objective_ci'][0]:.6g} .. "
+                    f"{g['held_out_objective_ci'][1]:.6g})", "yes" if g["inside_ci"] else "no",
+                    _f(g["solve_seconds"], 1)] for g in s.get("scenario_growth", [])]
+        chance = s.get("chance")
+        if chance:
+            doc.md += [f"Chance constraint of `{label}`: P(egg mass >= "
+                       f"{chance['min_egg_mass_mg']:g} mg) >= {chance['confidence']:g}; "
+                       f"achieved {chance['achieved_in_sample']:.2f} in sample, "
+                       f"{chance['achieved_held_out']:.3f} on held-out new cages.", ""]
+            doc.html.append(f"<p>Chance constraint of <code>{html.escape(label)}</code>: "
+                            f"P(egg mass &ge; {chance['min_egg_mass_mg']:g} mg) &ge; "
+                            f"{chance['confidence']:g}; achieved "
+                            f"{chance['achieved_in_sample']:.2f} in sample, "
+                            f"{chance['achieved_held_out']:.3f} on held-out new cages.</p>")
+    if not rows:
+        return
+    doc.html.append("<p>Each plan judged on its own scenarios (in sample, optimistic) and on "
+                    "held-out new cages it never saw, with 95 % confidence intervals; the gap "
+                    "is the multiple-replication estimate of how far the plan is from the "
+                    "best plan for the predictive (with its one-sided 95 % bound).</p>")
+    doc.md += ["Each plan judged on its own scenarios (in sample, optimistic) and on held-out "
+               "new cages it never saw, with 95 % confidence intervals; the gap is the "
+               "multiple-replication estimate of how far the plan is from the best plan for "
+               "the predictive (with its one-sided 95 % bound).", ""]
+    doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
+               "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
+               "optimality gap", "days beyond data", "max excess (C)"], rows)
+    if len(growth) > len(rows):
+        doc.table(["plan", "S", "in sample", "held out (95 % CI)", "inside", "solve s"],
+                  growth)
+
+
+def _plan_drivers(doc: _Doc, run: RunArtefacts, base) -> None:
+    """What drives each schedule: the curves' posterior peaks against its temperatures."""
+    import numpy as np
+
+    from .model import CURVE_GRID_C, LOGAN_FIELDS, logan10
+
+    post, diag = run.posterior, run.posterior.diagnostics
+    span = diag.get("data_temperature_range_c")
+    if not span:
+        return
+    curves, peaks = {}, {}
+    for curve in ("egg", "energy"):
+        fixed = base.curve(curve)
+        fields = {f: (post.idata.posterior[f"{f}_{curve}"].values.reshape(-1)
+                      if f"{f}_{curve}" in post.idata.posterior else
+                      np.full(1, getattr(fixed, f))) for f in LOGAN_FIELDS}
+        curves[curve] = logan10(CURVE_GRID_C[None, :], *(fields[f][:, None]
+                                                         for f in LOGAN_FIELDS))
+        peaks[curve] = np.quantile(CURVE_GRID_C[np.argmax(curves[curve], axis=1)],
+                                   [0.05, 0.5, 0.95])
+    schedules = {label: p.schedule for label, p in run.plans.items()}
+    priors = diag.get("priors", {})
+    width = ""
+    if "T_let_egg" in priors:
+        sd = float(post.idata.posterior["T_let_egg"].values.std())
+        width = (f" The egg curve's lethal temperature has posterior sd {sd:.2f} C against "
+                 f"the prior's {priors['T_let_egg']['sd']:.2f} C: "
+                 + ("the data barely teach it, so a plan above the data hedges against a "
+                    "fall-off anywhere in that range." if sd > 0.5 * priors["T_let_egg"]["sd"]
+                    else "the data identify it."))
+    plans = "; ".join(f"{label}: up to {p.schedule.temperature_c.max():.1f} C, "
+                      f"{int(np.sum(p.schedule.temperature_c > span[1] + 1e-6))} day(s) above "
+                      f"{span[1]:g} C" for label, p in run.plans.items())
+    text = (f"The posterior egg curve peaks at {peaks['egg'][1]:.1f} C (5-95 % of draws: "
+            f"{peaks['egg'][0]:.1f}-{peaks['egg'][2]:.1f} C), the energy curve at "
+            f"{peaks['energy'][1]:.1f} C; the census data run at {span[0]:g}-{span[1]:g} C."
+            f"{width} Schedules: {plans}.")
+    doc.html.append(f"<p>{html.escape(text)}</p>")
+    doc.md += [text, ""]
+    doc.figure("plan_drivers.png", png(plot_schedule_drivers, CURVE_GRID_C, curves,
+                                       tuple(span), schedules),
+               "What drives the schedules: posterior curves (scaled to their median's peak), "
+               "the data's temperatures (grey) and the days each plan spends at each "
+               "temperature.")
+
+
+def _daily_table(doc: _Doc, run: RunArtefacts, econ: Economics) -> None:
+    """The daily climate of the plan to run (the CVaR plan if there is one, else the
+    first scenario plan, else the nominal), with its energy and cost."""
+    import numpy as np
+
+    label = next((k for k in run.plans if k.startswith("cvar")),
+                 next((k for k in run.plans if k != "nominal"), "nominal"))
+    sch = run.plans[label].schedule
+    heat, light = econ.heating_kwh(sch.temperature_c), econ.lighting_kwh(sch.light_h)
+    cost = (heat + light) * econ.price_eur_per_kwh
+    text = (f"Daily climate of the {label} plan, as a climate controller takes it (heating or "
+            f"cooling and light energy per day, {econ.price_eur_per_kwh:.2f} EUR/kWh): "
+            f"{heat.sum():.2f} kWh heat/cool, {light.sum():.2f} kWh light, "
+            f"{cost.sum():.2f} EUR in all.")
+    doc.html.append(f"<p>{html.escape(text)}</p>")
+    doc.md += [text, ""]
+    doc.table(["day", "temperature (C)", "light (h)", "heat/cool kWh", "light kWh", "EUR"],
+              [[d, f"{t:.1f}", f"{h:.1f}", f"{q:.3f}", f"{w:.3f}", f"{c:.3f}"]
+               for d, t, h, q, w, c in zip(np.arange(sch.n_days), sch.temperature_c,
+                                           sch.light_h, heat, light, cost, strict=True)])
 
 
 def _describe_plan(plan: PlanArtefact) -> str:

@@ -21,9 +21,9 @@ from .artefacts import Artefact, Manifest
 from .control import Economics, OCPSettings, optimize
 from .data import CensusData
 from .errors import InputError
-from .evaluate import NamedSchedule, evaluate
+from .evaluate import NamedSchedule, evaluate, plan_label
 from .io import read_text
-from .model import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
+from .model import CURVE_GRID_C, DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .observation import OBSERVED_COLUMNS, ObservationNoise
 from .parameters import CageOptions, ParameterSet
 from .plots import (
@@ -174,7 +174,7 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     rank plots, pairs, prior against posterior, the model band without observation noise
     and the posterior predictive with it (with the share of observations inside its 90 %
     band)."""
-    from .calibrate import CURVE_GRID_C, band_coverage, calibrate, census_predictive, curve_bands
+    from .calibrate import band_coverage, calibrate, census_predictive, curve_bands
 
     _say(progress, f"{len(census)} experiments; building the model (compiles C once per "
                    "machine) ...")
@@ -401,10 +401,8 @@ class PlanArtefact(Artefact):
 
     @property
     def label(self) -> str:
-        """The name evaluation gives this plan (cvar with its alpha)."""
-        if self.mode == "cvar":
-            return f"cvar{self.summary['alpha']:g}"
-        return self.mode
+        """The name evaluation gives this plan (:func:`bsf_robust.evaluate.plan_label`)."""
+        return plan_label(self.summary)
 
     def write_files(self, out: Path) -> None:
         super().write_files(out)
@@ -427,7 +425,14 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     mode the plan over new cages, validated on held-out new cages (in sample vs held out,
     with CIs; ``--scenarios auto`` grows S until they agree), optionally its optimality gap,
     and in every summary how far it extrapolates beyond the data's temperatures."""
-    from .planning import ScenarioPool, nominal_starts, optimality_gap, plan, validate
+    from .planning import (
+        AUTO_SIZES,
+        ScenarioPool,
+        nominal_starts,
+        optimality_gap,
+        plan,
+        validate,
+    )
 
     ocp, cage = settings.ocp, settings.cage.cage()
     data_range = draws.data_temperature_range_c if draws is not None else None
@@ -438,16 +443,19 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     if ocp.mode == "nominal":
         result, used, source = nominal, None, "parameter set"
         if draws is not None:  # in sample: the parameter set; held out: new cages
-            pool = ScenarioPool(draws, params, cage, settings.seed,
-                                min(settings.held_out, len(draws) - 2))
+            pool, _ = ScenarioPool.sized(draws, params, cage, settings.seed,
+                                         settings.held_out, 0)
             extra = validate(nominal.schedule, params.theta(cage)[None, :], pool.held_out(),
                              ocp, settings.seed).summary(ocp)
     else:
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
-        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out)
+        largest = settings.scenario_count or max(
+            [s for s in AUTO_SIZES if s <= settings.max_scenarios], default=AUTO_SIZES[0])
+        pool, notes = ScenarioPool.sized(draws, params, cage, settings.seed, settings.held_out,
+                                         largest)
         chosen = plan(pool, ocp, settings.scenario_count, settings.max_scenarios,
-                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress)
+                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress, notes)
         result, used, source = chosen.result, chosen.used.tolist(), \
             f"{draws.source}, new cages"
         rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out(), ocp,

@@ -69,7 +69,8 @@ def fake_run(tmp_path):
     return settings, runner
 
 
-ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "evaluate", "report"]
+ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "chance", "evaluate",
+       "report"]
 
 
 def test_every_step_runs_once_then_is_reused(fake_run):
@@ -108,7 +109,7 @@ def test_changed_input_file_reruns_what_reads_it(fake_run):
     runner = FakeRunner()
     run_pipeline(settings, runner)
     # data and calibrate read the census; everything downstream of calibrate follows.
-    assert runner.ran == ["data", "calibrate", "mean", "cvar", "evaluate", "report"]
+    assert runner.ran == ["data", "calibrate", "mean", "cvar", "chance", "evaluate", "report"]
 
 
 def test_changed_setting_reruns_only_the_steps_it_enters(fake_run):
@@ -117,7 +118,8 @@ def test_changed_setting_reruns_only_the_steps_it_enters(fake_run):
     run_pipeline(PipelineSettings(**{**settings.__dict__, "seed": 5}), runner)
     # The seed enters calibration, sensitivity, the robust plans and evaluation, not the data
     # check or the nominal plan.
-    assert runner.ran == ["calibrate", "sensitivity", "mean", "cvar", "evaluate", "report"]
+    assert runner.ran == ["calibrate", "sensitivity", "mean", "cvar", "chance", "evaluate",
+                          "report"]
 
 
 def test_changed_source_code_reruns_everything(fake_run, monkeypatch):

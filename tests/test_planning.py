@@ -163,7 +163,7 @@ def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, 
     s = json.loads((out / "summary.json").read_text())
     assert set(s["in_sample"]) == {"objective", "egg_mass_mg"}
     assert set(s["held_out"]) == {"objective", "objective_ci", "egg_mass_mg",
-                                  "egg_mass_mg_ci", "draws"}
+                                  "egg_mass_mg_ci", "egg_mass_mg_band", "draws"}
     assert s["held_out"]["draws"] == 40 and s["optimality_gap"]["replications"] == 2
     assert set(s["extrapolation"]) == {"data_temperature_range_c", "days_outside",
                                        "max_excess_c"}
