@@ -65,6 +65,9 @@ def main() -> None:
         in50.append(row50)
         in90.append(row90)
         ranks.append(row_rank)
+        print(f"replicate {r + 1}: truth (rank among the draws) "
+              + ", ".join(f"{n} {truth[n]:.3g} ({q:.2f})" for n, q in zip(WATCHED, row_rank,
+                                                                      strict=True)))
         print(f"replicate {r + 1}: 90 % intervals hold {sum(row90)}/{len(WATCHED)}, worst R-hat "
               f"{diag.max_r_hat:.3f}, {diag.divergences} divergences, "
               f"{diag.sampling_seconds:.0f} s; so far 50 % / 90 % coverage "
