@@ -158,8 +158,12 @@ def test_fit_cli_on_shipped_data(tmp_path, capsys):
         "estimates.csv", "fit_report.json", "fit_residuals.png", "fit_trajectories.png",
         "manifest.json", "parameters.toml"]
     report = json.loads((out / "fit_report.json").read_text())
-    # The shipped census comes from the paper set, so the estimates land near it.
-    assert report["parameters"]["gamma_f"]["estimate"] == pytest.approx(0.3513, rel=0.1)
+    # The shipped census comes from the reference world (other rate constants, lower curve
+    # limbs, cage effects): three refitted rate constants on the paper's set cut the misfit
+    # by more than half but cannot remove it, and the data check says so (counts
+    # over-dispersed against the Binomial survival model, egg noise above the world's 0.1).
+    assert report["cost"] < 0.5 * min(report["start_costs"])
+    assert report["count_dispersion"] > 1.3 and report["egg_sigma_log"] > 0.15
     assert len(report["experiments"]) == 8
     fitted = ParameterSet.load(out / "parameters.toml")
     assert fitted.dynamic()["k_ovi"] == pytest.approx(report["parameters"]["k_ovi"]["estimate"])
