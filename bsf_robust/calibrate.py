@@ -17,7 +17,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import arviz as az
 import casadi as ca
@@ -296,6 +296,19 @@ class Calibration:
         return census_inference_data(idata, self.census, self.base,
                                      self.settings.parameter_names(), s.seed + 1)
 
+    @cached_property
+    def _logp_dlogp(self):
+        """The model's log density and gradient on the sampler's raveled unconstrained
+        coordinates, compiled once for the start check, the Laplace step and the starts."""
+        fn = self.model.logp_dlogp_function(ravel_inputs=True)
+        fn.set_extra_values({})
+        fn.trust_input = True  # called with float64 arrays only, as PyMC's own
+        return fn
+
+    @cached_property
+    def _initial_point(self) -> dict:
+        return self.model.initial_point()
+
     def laplace(self) -> tuple[np.ndarray, np.ndarray]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
         the negative Hessian there (the Laplace approximation), by L-BFGS on the exact
@@ -303,9 +316,8 @@ class Calibration:
         gets a wide metric rather than a singular one."""
         from scipy.optimize import minimize
 
-        fn = self.model.logp_dlogp_function(ravel_inputs=True)
-        fn.set_extra_values({})
-        start = DictToArrayBijection.map(self.model.initial_point())
+        fn = self._logp_dlogp
+        start = DictToArrayBijection.map(self._initial_point)
         mode = minimize(lambda x: tuple(-v for v in fn(x)), start.data, jac=True,
                         method="L-BFGS-B").x
         step = 1e-5
@@ -324,17 +336,15 @@ class Calibration:
 
         s = self.settings
         mode, cov = self.laplace()
-        info = DictToArrayBijection.map(self.model.initial_point()).point_map_info
+        info = DictToArrayBijection.map(self._initial_point).point_map_info
         rng = np.random.default_rng([s.seed, 7])
         chol = np.linalg.cholesky(cov)
-        logp = self.model.compile_logp()
         starts = []
         for _ in range(s.chains):
             point = mode
             for _ in range(20):  # a draw the model can evaluate (the guard may say -inf)
                 candidate = mode + chol @ rng.standard_normal(mode.size)
-                candidate_point = DictToArrayBijection.rmap(RaveledVars(candidate, info))
-                if np.isfinite(logp(candidate_point)):
+                if np.isfinite(self._logp_dlogp(candidate)[0]):
                     point = candidate
                     break
             starts.append(DictToArrayBijection.rmap(RaveledVars(point, info)))
@@ -346,17 +356,18 @@ class Calibration:
             # (blended with the draws).
             potential = QuadPotentialFullAdapt(mode.size, mode, cov, initial_weight=50,
                                                adaptation_window=max(s.tune // 4, 4 * mode.size))
-        step = pm.NUTS(potential=potential, target_accept=s.target_accept)
+        step = pm.NUTS(potential=potential, target_accept=s.target_accept,
+                       logp_dlogp_func=self._logp_dlogp)
         return {"step": step, "initvals": starts}
 
     def check_start(self) -> None:
         """Fail early, naming the experiment, if the likelihood is not finite at the prior
         centre (e.g. counts the model cannot produce)."""
-        point = self.model.initial_point()
-        logps = self.model.point_logps(point)
-        bad = [k for k, v in logps.items() if not np.isfinite(v)]
-        if not bad:
+        point = self._initial_point
+        if np.isfinite(self._logp_dlogp(DictToArrayBijection.map(point).data)[0]):
             return
+        logps = self.model.point_logps(point)  # per variable, to name the culprit
+        bad = [k for k, v in logps.items() if not np.isfinite(v)]
         pairs = ObservationPairs.of(self.census)
         nominal = [self.nominal(n) for n in self.settings.parameter_names()]
         levels = self.census_model.predict(np.tile(nominal, (len(self.census), 1)))

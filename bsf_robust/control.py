@@ -487,7 +487,10 @@ def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
         if ok and (best is None or result.objective < best.objective):
             best = result
     if best is None:
-        raise NumericalError(f"IPOPT failed from every start: {', '.join(statuses)}")
+        hint = ("; the chance constraint may be out of reach for these scenarios (lower "
+                "--min-egg-mass or --confidence)" if settings.min_egg_mass_mg is not None
+                else "")
+        raise NumericalError(f"IPOPT failed from every start: {', '.join(statuses)}{hint}")
     return best
 
 

@@ -39,8 +39,10 @@ class PipelineSettings(Settings):
     out: str = option("runs/all", "run folder", metavar="DIR")
     reports: str = option("reports", "report folder", metavar="DIR")
     seed: int = option(0, "seed of every random step")
-    min_egg_mass_mg: float = option(300.0, "the chance-constrained plan's target: final egg "
-                                    "mass at least M in --confidence of new cages",
+    min_egg_mass_mg: float = option(200.0, "the chance-constrained plan's target: final egg "
+                                    "mass at least M in --confidence of new cages (the "
+                                    "shipped census's worst tenth of new cages lays about "
+                                    "200-220 mg under the robust plans)",
                                     minimum=0.0, unit="mg", flag="--min-egg-mass",
                                     metavar="M")
     confidence: float = option(0.9, "probability of the chance-constrained plan's target",
@@ -78,14 +80,15 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         Step("sensitivity", "sensitivity",
              SensitivitySettings(n=256 if quick else 1024, seed=seed), params),
         Step("nominal", "optimize", OptimizeSettings(), params),
-        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios, seed,
-                                                  **validation), params, ("calibrate",)),
+        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios,
+                                                  seed=seed, **validation), params, ("calibrate",)),
         Step("cvar", "optimize", OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1),
-                                                  scenarios, seed + 1, **validation),
+                                                  scenarios, seed=seed + 1, **validation),
              params, ("calibrate",)),
         Step("chance", "optimize", OptimizeSettings(
             OCPSettings(mode="mean", min_egg_mass_mg=settings.min_egg_mass_mg,
-                        confidence=settings.confidence), scenarios, seed + 2, **validation),
+                        confidence=settings.confidence), scenarios, seed=seed + 2,
+            **validation),
              params, ("calibrate",)),
         Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
                                                       evpi_draws=5 if quick else 20, seed=seed),

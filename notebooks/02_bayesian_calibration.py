@@ -31,7 +31,7 @@ small = CensusData(census.experiments[:3], census.provenance, census.source)
 print([e.name for e in small])
 
 # %%
-settings = CalibrationSettings(draws=60, tune=60, chains=2, cores=1, seed=1)
+settings = CalibrationSettings(draws=60, tune=60, chains=2, cores=2, seed=1)
 idata, diagnostics, summary, model = calibrate(small, settings, paper_parameters(),
                                                progressbar=False)
 print(diagnostics)
