@@ -9,7 +9,12 @@ benchmark warm start (IPOPT status, iterations, seconds, objective, Sum T). Meas
 Maximum_Iterations_Exceeded (500 iterations, 23 s); on another draw of 400 prior cages mean
 took 56-111 iterations at S = 100-200 and CVaR failed at 100 and 200, needing 279 at 150.
 The open convergence issue: the epigraph form with a limited-memory Hessian over S + 29
-variables.
+variables. Through `control.optimize` (all warm starts, CVaR continued from the mean
+solution) every start fails at S = 100; the warm dim start (35 C / 8 h) is Invalid_Number
+at iteration 0 because 2 of the 100 prior cages have T_let_energy 25-28 C with dT_energy
+about 4 C: the energy curve stays positive but its rate explodes near 35 C and the states
+diverge (NaN). Such worlds are what the energy limb's wide prior admits (5-95 % 28.7-51.4
+C); a calibrated posterior excludes them.
 """
 
 from __future__ import annotations
