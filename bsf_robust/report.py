@@ -108,6 +108,11 @@ class _Doc:
         plain = html.unescape(re.sub(r"<[^>]+>", "", text)).replace("\n", " ").strip()
         self.md += [f"## {title}", "", re.sub(r" +", " ", plain), ""]
 
+    def paragraph(self, text: str) -> None:
+        """Plain text, escaped for HTML, as is in Markdown."""
+        self.html.append(f"<p>{html.escape(text)}</p>")
+        self.md += [text, ""]
+
     def table(self, header: list[str], rows: list[list]) -> None:
         head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
         body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row)
@@ -216,12 +221,9 @@ predictive with observation noise (the noise-free model band holds
     taught = _prior_posterior_rows(post)
     if taught:
         low, high = diag["data_temperature_range_c"]
-        doc.html.append(f"<p>What the data teach (temperatures {low:g}-{high:g} C): a "
-                        "posterior sd far below the prior's means the data identify the "
-                        "parameter; near 1, it stays at its prior and a plan must hedge.</p>")
-        doc.md += [f"What the data teach (temperatures {low:g}-{high:g} C): a posterior sd "
-                   "far below the prior's means the data identify the parameter; near 1, it "
-                   "stays at its prior and a plan must hedge.", ""]
+        doc.paragraph(f"What the data teach (temperatures {low:g}-{high:g} C): a posterior "
+                      "sd far below the prior's means the data identify the parameter; near "
+                      "1, it stays at its prior and a plan must hedge.")
         doc.table(["parameter", "prior mean", "prior sd", "posterior mean", "posterior sd",
                    "90 % interval", "sd ratio"], taught)
         doc.figure("calibrate_curve_bands.png", post.figures["curve_bands.png"],
@@ -383,25 +385,16 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
                     _f(g["solve_seconds"], 1)] for g in s.get("scenario_growth", [])]
         chance = s.get("chance")
         if chance:
-            doc.md += [f"Chance constraint of `{label}`: P(egg mass >= "
-                       f"{chance['min_egg_mass_mg']:g} mg) >= {chance['confidence']:g}; "
-                       f"achieved {chance['achieved_in_sample']:.2f} in sample, "
-                       f"{chance['achieved_held_out']:.3f} on held-out new cages.", ""]
-            doc.html.append(f"<p>Chance constraint of <code>{html.escape(label)}</code>: "
-                            f"P(egg mass &ge; {chance['min_egg_mass_mg']:g} mg) &ge; "
-                            f"{chance['confidence']:g}; achieved "
-                            f"{chance['achieved_in_sample']:.2f} in sample, "
-                            f"{chance['achieved_held_out']:.3f} on held-out new cages.</p>")
+            doc.paragraph(f"Chance constraint of {label}: P(egg mass >= "
+                          f"{chance['min_egg_mass_mg']:g} mg) >= {chance['confidence']:g}; "
+                          f"achieved {chance['achieved_in_sample']:.2f} in sample, "
+                          f"{chance['achieved_held_out']:.3f} on held-out new cages.")
     if not rows:
         return
-    doc.html.append("<p>Each plan judged on its own scenarios (in sample, optimistic) and on "
-                    "held-out new cages it never saw, with 95 % confidence intervals; the gap "
-                    "is the multiple-replication estimate of how far the plan is from the "
-                    "best plan for the predictive (with its one-sided 95 % bound).</p>")
-    doc.md += ["Each plan judged on its own scenarios (in sample, optimistic) and on held-out "
-               "new cages it never saw, with 95 % confidence intervals; the gap is the "
-               "multiple-replication estimate of how far the plan is from the best plan for "
-               "the predictive (with its one-sided 95 % bound).", ""]
+    doc.paragraph("Each plan judged on its own scenarios (in sample, optimistic) and on "
+                  "held-out new cages it never saw, with 95 % confidence intervals; the gap is "
+                  "the multiple-replication estimate of how far the plan is from the best plan "
+                  "for the predictive (with its one-sided 95 % bound).")
     doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
                "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
                "optimality gap", "days beyond data", "max excess (C)"], rows)
@@ -447,8 +440,7 @@ def _plan_drivers(doc: _Doc, run: RunArtefacts, base) -> None:
             f"{peaks['egg'][0]:.1f}-{peaks['egg'][2]:.1f} C), the energy curve at "
             f"{peaks['energy'][1]:.1f} C; the census data run at {span[0]:g}-{span[1]:g} C."
             f"{width} Schedules: {plans}.")
-    doc.html.append(f"<p>{html.escape(text)}</p>")
-    doc.md += [text, ""]
+    doc.paragraph(text)
     doc.figure("plan_drivers.png", png(plot_schedule_drivers, CURVE_GRID_C, curves,
                                        tuple(span), schedules),
                "What drives the schedules: posterior curves (scaled to their median's peak), "
@@ -470,8 +462,7 @@ def _daily_table(doc: _Doc, run: RunArtefacts, econ: Economics) -> None:
             f"cooling and light energy per day, {econ.price_eur_per_kwh:.2f} EUR/kWh): "
             f"{heat.sum():.2f} kWh heat/cool, {light.sum():.2f} kWh light, "
             f"{cost.sum():.2f} EUR in all.")
-    doc.html.append(f"<p>{html.escape(text)}</p>")
-    doc.md += [text, ""]
+    doc.paragraph(text)
     doc.table(["day", "temperature (C)", "light (h)", "heat/cool kWh", "light kWh", "EUR"],
               [[d, f"{t:.1f}", f"{h:.1f}", f"{q:.3f}", f"{w:.3f}", f"{c:.3f}"]
                for d, t, h, q, w, c in zip(np.arange(sch.n_days), sch.temperature_c,
