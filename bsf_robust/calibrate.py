@@ -32,13 +32,11 @@ from .compiled import PortableFunction
 from .data import CensusData
 from .errors import NumericalError
 from .model import (
-    CURVE_GRID_C,
     GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
-    LOGAN_FIELDS,
     N_THETA,
     THETA_INDEX,
-    logan10,
+    logan10_draws,
     logan_denominator,
     logan_t_let_max,
 )
@@ -519,23 +517,16 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
 
 def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],
                 prior: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Egg and energy responses on :data:`CURVE_GRID_C` under the prior draws
+    """Egg and energy responses on :data:`bsf_robust.model.CURVE_GRID_C` under the prior draws
     (:meth:`Calibration.prior_draws`) of the calibrated limbs and under the posterior draws:
     curve -> (prior, posterior), each (draws, grid)."""
-    n_prior = len(prior[limbs[0]])
     posterior = {n: draws.values[:, draws.names.index(n)] for n in limbs}
     out = {}
     for curve in ("egg", "energy"):
-        if not any(n.endswith(f"_{curve}") for n in limbs):
-            continue
-        base = cal.base.curve(curve)
-
-        def responses(values, size, base=base, curve=curve):
-            fields = {f: values.get(f"{f}_{curve}", np.full(size, getattr(base, f)))
-                      for f in LOGAN_FIELDS}
-            return logan10(CURVE_GRID_C[None, :], *(fields[f][:, None] for f in LOGAN_FIELDS))
-
-        out[curve] = (responses(prior, n_prior), responses(posterior, len(draws)))
+        if any(n.endswith(f"_{curve}") for n in limbs):
+            fixed = cal.base.curve(curve)
+            out[curve] = (logan10_draws(curve, prior, fixed),
+                          logan10_draws(curve, posterior, fixed))
     return out
 
 

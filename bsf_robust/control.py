@@ -303,7 +303,6 @@ class ScheduleOptimizer:
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self._extra = [(role, int(var.numel()), lo, hi) for role, var, lo, hi in extra]
-        self._egg_weights = np.array(egg_weights).ravel()
         self._horizon = horizon_function(day_step(integrator=s.integrator), n)
 
     def _multiple_shooting(self, controls, theta, egg_weights):
@@ -403,7 +402,7 @@ class ScheduleOptimizer:
 
     def _losses(self, eggs_mg: np.ndarray) -> np.ndarray:
         """Egg-related loss per scenario from egg trajectories (m x n+1), as in the NLP."""
-        return egg_loss(eggs_mg, *self._egg_weights)
+        return egg_loss(eggs_mg, *self.settings.egg_weights())
 
     def _simulate(self, schedule: Schedule, theta: np.ndarray) -> np.ndarray:
         controls = schedule.controls()
@@ -498,5 +497,4 @@ def paper_objective(egg_mass_mg: np.ndarray, schedule: Schedule,
                     weights: ObjectiveWeights = ObjectiveWeights()) -> np.ndarray:
     """The paper objective for egg-mass trajectories (..., n_days + 1) under a schedule:
     ``-S m_e(t_N) + sum_{k=0}^{N-1} [-Q m_e(t_k) + R11 (T_k - T_amb)^2 + R22 tau_k^2]``."""
-    return (egg_loss(egg_mass_mg, weights.Q, weights.S)
-            + weights.effort(schedule.temperature_c, schedule.light_h))
+    return OCPSettings(weights=weights).objectives(schedule, egg_mass_mg)

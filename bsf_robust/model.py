@@ -113,6 +113,20 @@ def logan10(temperature_c, alpha, k_L, p, T_let, T_R, dT, exp=None):
     return alpha / logan_denominator(temperature_c, k_L, p, T_let, T_R, dT, exp)
 
 
+def logan10_draws(curve: str, values, fixed, grid_c: np.ndarray = CURVE_GRID_C) -> np.ndarray:
+    """Eq. (1) of one curve on ``grid_c`` for many parameter draws: (draws, grid).
+
+    ``values`` maps theta names (``T_let_egg``, ...) to one value per draw; the curve's
+    fields not among them come from ``fixed`` (an object with the fields as attributes, e.g.
+    the parameter set's curve).
+    """
+    sizes = [len(values[f"{f}_{curve}"]) for f in LOGAN_FIELDS if f"{f}_{curve}" in values]
+    size = max(sizes, default=1)
+    fields = {f: np.asarray(values.get(f"{f}_{curve}", np.full(size, getattr(fixed, f))))
+              for f in LOGAN_FIELDS}
+    return logan10(grid_c[None, :], *(fields[f][:, None] for f in LOGAN_FIELDS))
+
+
 def light_factor(light_h, a1, a2, exp=None):
     """Light response of partner finding, Eq. (3): ``r_L(tau) = a1 (1 - exp(-a2 tau))``."""
     exp = exp or _exp_for(light_h)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from scipy import stats
@@ -77,41 +78,38 @@ def mean_estimate(values: np.ndarray) -> Estimate:
 
 @dataclass(frozen=True)
 class ScenarioPool:
-    """The valid draws of a posterior split once, seeded, into scenarios (the first
-    ``len - held_out``, nested in S) and a held-out set (the last ``held_out``), each a NEW
-    cage: scenarios and replication batches draw their cage effects on stream 1, the
-    held-out set on stream 3 (evaluation uses stream 2)."""
+    """The valid draws of a posterior split once, seeded, into scenarios (nested in S) and a
+    held-out set (the last ``held_out_size`` of the permutation), each a NEW cage:
+    scenarios and replication batches draw their cage effects on stream 1, the held-out set
+    on stream 3 (evaluation uses stream 2).
+
+    ``held_out`` new cages are asked for; when the posterior has few draws the set shrinks
+    to leave room for ``largest`` scenarios (never below 50 or what was asked), with a note.
+    """
 
     draws: ParameterDraws
     params: ParameterSet
     cage: Cage
     seed: int
-    held_out_size: int
+    held_out: int
+    largest: int = 0
     order: np.ndarray = field(init=False)
+    held_out_size: int = field(init=False)
+    notes: tuple[str, ...] = field(init=False)
 
     def __post_init__(self):
         valid = np.flatnonzero(self.draws.valid(self.params))
-        order = np.random.default_rng(self.seed).permutation(valid)
-        object.__setattr__(self, "order", order)
-        if order.size < self.held_out_size + 2:
-            raise InputError(f"{order.size} usable draws: too few for {self.held_out_size} "
-                             "held-out new cages and any scenarios (lower --held-out)")
-
-    @classmethod
-    def sized(cls, draws: ParameterDraws, params: ParameterSet, cage: Cage, seed: int,
-              held_out: int, largest: int) -> tuple[ScenarioPool, tuple[str, ...]]:
-        """A pool whose held-out set leaves room for ``largest`` scenarios: smaller than
-        asked (with a warning) when the posterior has few draws, never below 50."""
-        valid = int(draws.valid(params).sum())
-        size = min(held_out, valid - largest)
-        if size < min(held_out, 50):
-            raise InputError(f"{valid} usable draws: too few for {largest} scenarios and "
-                             f"{min(held_out, 50)} held-out new cages (sample more draws or "
-                             "lower --scenarios)")
-        notes = () if size == held_out else (
-            f"held-out set reduced to {size} new cages (the posterior has {valid} usable "
-            f"draws, {largest} go to the scenarios)",)
-        return cls(draws, params, cage, seed, size), notes
+        size = min(self.held_out, valid.size - self.largest)
+        if size < min(self.held_out, 50):
+            raise InputError(f"{valid.size} usable draws: too few for {self.largest} "
+                             f"scenarios and {min(self.held_out, 50)} held-out new cages "
+                             "(sample more draws or lower --scenarios)")
+        notes = () if size == self.held_out else (
+            f"held-out set reduced to {size} new cages (the posterior has {valid.size} "
+            f"usable draws, {self.largest} go to the scenarios)",)
+        object.__setattr__(self, "order", np.random.default_rng(self.seed).permutation(valid))
+        object.__setattr__(self, "held_out_size", size)
+        object.__setattr__(self, "notes", notes)
 
     @property
     def available(self) -> int:
@@ -127,7 +125,9 @@ class ScenarioPool:
     def scenarios(self, index: np.ndarray) -> np.ndarray:
         return self.draws.new_cages(self.seed, stream=1).theta(self.params, self.cage, index)
 
-    def held_out(self) -> np.ndarray:
+    @cached_property
+    def held_out_theta(self) -> np.ndarray:
+        """theta of the held-out new cages (computed once: every plan is judged on them)."""
         index = np.sort(self.order[self.order.size - self.held_out_size:])
         return self.draws.new_cages(self.seed, stream=3).theta(self.params, self.cage, index)
 
@@ -195,20 +195,26 @@ class Plan:
     warnings: tuple[str, ...]
 
 
-def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
-         max_scenarios: int, starts: tuple[Schedule, ...],
-         temperature_bounds_c: tuple[float, float] | None = None,
-         progress: Callable[[str], None] | None = None, notes: tuple[str, ...] = ()) -> Plan:
-    """Solve the scenario OCP on ``scenarios`` new cages, or (``None``) grow S through
-    :data:`AUTO_SIZES` up to ``max_scenarios`` until the in-sample value lies inside the
-    held-out CI, each size warm-started from the previous solution too."""
-    held_out = pool.held_out()
-    sizes = [scenarios] if scenarios is not None else \
-        [s for s in AUTO_SIZES if s <= min(max_scenarios, pool.available)]
+def auto_sizes(max_scenarios: int) -> tuple[int, ...]:
+    """The scenario counts ``--scenarios auto`` tries, up to the cap."""
+    sizes = tuple(s for s in AUTO_SIZES if s <= max_scenarios)
     if not sizes:
         raise InputError(f"--max-scenarios {max_scenarios} is below the smallest automatic "
                          f"size {AUTO_SIZES[0]}")
-    growth, previous, warnings = [], None, list(notes)
+    return sizes
+
+
+def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
+         max_scenarios: int, starts: tuple[Schedule, ...],
+         temperature_bounds_c: tuple[float, float] | None = None,
+         progress: Callable[[str], None] | None = None) -> Plan:
+    """Solve the scenario OCP on ``scenarios`` new cages, or (``None``) grow S through
+    :func:`auto_sizes` (as far as the pool reaches) until the in-sample value lies inside
+    the held-out CI, each size warm-started from the previous solution too."""
+    held_out = pool.held_out_theta
+    sizes = [scenarios] if scenarios is not None else \
+        [s for s in auto_sizes(max_scenarios) if s <= pool.available]
+    growth, previous, warnings = [], None, list(pool.notes)
     for size in sizes:
         used = pool.scenario_index(size)
         theta = pool.scenarios(used)

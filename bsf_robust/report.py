@@ -407,20 +407,17 @@ def _plan_drivers(doc: _Doc, run: RunArtefacts, base) -> None:
     """What drives each schedule: the curves' posterior peaks against its temperatures."""
     import numpy as np
 
-    from .model import CURVE_GRID_C, LOGAN_FIELDS, logan10
+    from .model import CURVE_GRID_C, logan10_draws
 
     post, diag = run.posterior, run.posterior.diagnostics
     span = diag.get("data_temperature_range_c")
     if not span:
         return
     curves, peaks = {}, {}
+    values = {name: var.values.reshape(-1) for name, var in post.idata.posterior.items()
+              if var.ndim == 2}  # one value per draw: parameters, not cage effects
     for curve in ("egg", "energy"):
-        fixed = base.curve(curve)
-        fields = {f: (post.idata.posterior[f"{f}_{curve}"].values.reshape(-1)
-                      if f"{f}_{curve}" in post.idata.posterior else
-                      np.full(1, getattr(fixed, f))) for f in LOGAN_FIELDS}
-        curves[curve] = logan10(CURVE_GRID_C[None, :], *(fields[f][:, None]
-                                                         for f in LOGAN_FIELDS))
+        curves[curve] = logan10_draws(curve, values, base.curve(curve))
         peaks[curve] = np.quantile(CURVE_GRID_C[np.argmax(curves[curve], axis=1)],
                                    [0.05, 0.5, 0.95])
     schedules = {label: p.schedule for label, p in run.plans.items()}

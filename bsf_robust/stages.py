@@ -223,10 +223,10 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
            "q95": float(np.quantile(prior[name], 0.95))} for name in shown}
     limbs = [n for n in LIMB_NAMES if n in names]
     if limbs:
-        temps = np.concatenate([e.schedule.temperature_c for e in census])
-        diagnostics["data_temperature_range_c"] = [float(temps.min()), float(temps.max())]
+        span = draws.data_temperature_range_c  # from the census climates in posterior.nc
+        diagnostics["data_temperature_range_c"] = list(span)
         figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs, prior),
-                                         CURVE_GRID_C, (float(temps.min()), float(temps.max())))
+                                         CURVE_GRID_C, span)
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
                              figures, diagnostics, idata, summary)
 
@@ -426,8 +426,8 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     with CIs; ``--scenarios auto`` grows S until they agree), optionally its optimality gap,
     and in every summary how far it extrapolates beyond the data's temperatures."""
     from .planning import (
-        AUTO_SIZES,
         ScenarioPool,
+        auto_sizes,
         nominal_starts,
         optimality_gap,
         plan,
@@ -443,23 +443,20 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     if ocp.mode == "nominal":
         result, used, source = nominal, None, "parameter set"
         if draws is not None:  # in sample: the parameter set; held out: new cages
-            pool, _ = ScenarioPool.sized(draws, params, cage, settings.seed,
-                                         settings.held_out, 0)
-            extra = validate(nominal.schedule, params.theta(cage)[None, :], pool.held_out(),
-                             ocp, settings.seed).summary(ocp)
+            pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out)
+            extra = validate(nominal.schedule, params.theta(cage)[None, :],
+                             pool.held_out_theta, ocp, settings.seed).summary(ocp)
     else:
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
-        largest = settings.scenario_count or max(
-            [s for s in AUTO_SIZES if s <= settings.max_scenarios], default=AUTO_SIZES[0])
-        pool, notes = ScenarioPool.sized(draws, params, cage, settings.seed, settings.held_out,
-                                         largest)
+        largest = settings.scenario_count or auto_sizes(settings.max_scenarios)[-1]
+        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out, largest)
         chosen = plan(pool, ocp, settings.scenario_count, settings.max_scenarios,
-                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress, notes)
+                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress)
         result, used, source = chosen.result, chosen.used.tolist(), \
             f"{draws.source}, new cages"
-        rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out(), ocp,
-                         settings.seed)
+        rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out_theta,
+                         ocp, settings.seed)
         extra = chosen.validation.summary(ocp) | {
             "scenario_growth": list(chosen.growth), "warnings": list(chosen.warnings),
             "nominal_schedule": rival.summary(ocp)}

@@ -66,7 +66,7 @@ def test_no_uncertainty_means_no_gap_and_no_optimism(paper):
     SAA solution is zero up to the solver's tolerance."""
     same = ParameterDraws(("k_ovi",), np.full((60, 1), paper.dynamic()["k_ovi"]), "point")
     settings = OCPSettings(n_days=SHORT, mode="mean")
-    pool = ScenarioPool(same, paper, Cage(), seed=0, held_out_size=20)
+    pool = ScenarioPool(same, paper, Cage(), seed=0, held_out=20)
     chosen = plan(pool, settings, 10, 10, ())
     check = chosen.validation
     assert check.held_out_objective.value == pytest.approx(check.in_sample_objective, rel=1e-12)
@@ -82,7 +82,7 @@ def test_chance_constraint_holds_in_sample_and_is_reported_held_out(paper, draws
     above what the unconstrained plan's worst tenth lays on average, the constraint binds
     and costs objective."""
     settings = OCPSettings(n_days=SHORT, mode="mean")
-    pool = ScenarioPool(draws, paper, Cage(), seed=1, held_out_size=200)
+    pool = ScenarioPool(draws, paper, Cage(), seed=1, held_out=200)
     free = plan(pool, settings, 40, 40, ())
     worst_tenth = np.sort(free.result.egg_mass_mg)[:4].mean()
     target = float(1.01 * worst_tenth)
@@ -133,7 +133,7 @@ def test_auto_grows_until_in_sample_lies_inside_the_held_out_ci(paper, draws, mo
 
     monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40))
     settings = OCPSettings(n_days=SHORT, mode="mean")
-    pool = ScenarioPool(draws, paper, Cage(), seed=2, held_out_size=300)
+    pool = ScenarioPool(draws, paper, Cage(), seed=2, held_out=300)
     chosen = plan(pool, settings, None, 40, ())
     sizes = [g["scenarios"] for g in chosen.growth]
     assert sizes == [5, 10, 20, 40][:len(sizes)]
@@ -143,9 +143,9 @@ def test_auto_grows_until_in_sample_lies_inside_the_held_out_ci(paper, draws, mo
     assert set(pool.scenario_index(5)) <= set(pool.scenario_index(10))  # nested
     assert not set(pool.scenario_index(40)) & set(pool.order[-300:])  # held out is apart
     # The held-out figures are an independent re-simulation of the returned schedule.
-    eggs = BatchSimulator(SHORT).run(pool.held_out(), chosen.result.schedule)[:, -1, EGG]
+    eggs = BatchSimulator(SHORT).run(pool.held_out_theta, chosen.result.schedule)[:, -1, EGG]
     assert chosen.validation.held_out_egg_mass_mg.value == pytest.approx(eggs.mean())
-    again = validate(chosen.result.schedule, pool.scenarios(chosen.used), pool.held_out(),
+    again = validate(chosen.result.schedule, pool.scenarios(chosen.used), pool.held_out_theta,
                      settings, pool.seed)
     assert again == chosen.validation
 
@@ -167,3 +167,12 @@ def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, 
     assert s["held_out"]["draws"] == 40 and s["optimality_gap"]["replications"] == 2
     assert set(s["extrapolation"]) == {"data_temperature_range_c", "days_outside",
                                        "max_excess_c"}
+
+
+def test_nominal_plan_on_a_small_posterior_uses_every_draw_as_held_out(paper, draws):
+    """The nominal plan needs no scenarios: a posterior with fewer draws than --held-out
+    (here 600 against 1000) validates it on all of its valid draws, with a note."""
+    s = run_optimize(OptimizeSettings(OCPSettings(n_days=SHORT)), paper, draws, {}).summary
+    assert s["held_out"]["draws"] == int(draws.valid(paper).sum())
+    pool = ScenarioPool(draws, paper, Cage(), seed=0, held_out=1000)
+    assert pool.held_out_size == s["held_out"]["draws"] and "reduced" in pool.notes[0]
