@@ -1,58 +1,105 @@
-"""Scenario OCP on heavy-tailed scenarios: new cages drawn from the section 7 PRIOR.
+"""Scenario OCP on heavy-tailed scenario sets: why the mean mode stalled, and what breaks it.
 
-Run: `.venv/bin/python benchmarks/ocp_heavy_tails.py [--sizes 100,150,200]`. The prior's
-rate constants, curve upper limbs (T_let_egg anywhere from about 35 C up) and cage effects
-make the egg losses of one schedule spread over an order of magnitude: the case in which a
-prototype's mean mode stalled. For each S, mean and CVaR (alpha 0.1) are solved once from the
-benchmark warm start (IPOPT status, iterations, seconds, objective, Sum T). Measured
-2026-12-13: at S = 100 mean converges (71 iterations, 1.7 s) and CVaR ends in
-Maximum_Iterations_Exceeded (500 iterations, 23 s); on another draw of 400 prior cages mean
-took 56-111 iterations at S = 100-200 and CVaR failed at 100 and 200, needing 279 at 150.
-The open convergence issue: the epigraph form with a limited-memory Hessian over S + 29
-variables. Through `control.optimize` (all warm starts, CVaR continued from the mean
-solution) every start fails at S = 100; the warm dim start (35 C / 8 h) is Invalid_Number
-at iteration 0 because 2 of the 100 prior cages have T_let_energy 25-28 C with dT_energy
-about 4 C: the energy curve stays positive but its rate explodes near 35 C and the states
-diverge (NaN). Such worlds are what the energy limb's wide prior admits (5-95 % 28.7-51.4
-C); a calibrated posterior excludes them.
+Run: `.venv/bin/python benchmarks/ocp_heavy_tails.py [--sizes 100,150,200] [--prior]`.
+
+Part 1, the issue's failing case: new cages whose egg curve falls off anywhere from about
+36 C (``T_let_egg ~ N(40, 1.75)``, ``dT_egg`` lognormal around 2 C, rate constants lognormal
+0.25, cage effects sd 0.25): the losses of one schedule spread over a factor of 5. Mean and
+CVaR (alpha 0.1) are solved from both default warm starts with IPOPT's default quasi-Newton
+memory (6 pairs) and with the tool's (60, more than the 28 controls). Measured 2026-12-13 at
+S = 150: memory 6 ends at the iteration limit (500 iterations, 23 s) from both starts; memory
+60 converges in 108 / 86 iterations (4.0 / 3.6 s), CVaR in 61 / 50. With 6 pairs the
+Hessian model forgets the directions in which the tail scenarios curve the objective, and the
+steps zig-zag along the flat late-day temperatures.
+
+Part 2 (``--prior``): new cages from the section 7 PRIOR. 2-8 % of them have an energy curve
+that falls off at 20-29 C (``T_let_energy``) with ``dT_energy`` about 4 C; above 33 C their
+reserves collapse, the ageing rate ``1 - E_f / E_f0`` exceeds what 12 explicit steps a day
+can integrate, and the states become NaN. IPOPT rejects every step into that region, so
+plans whose optimum lies at its edge (CVaR, whose tail is those cages) end at the iteration
+limit. A calibrated posterior excludes such cages; the trust region (``--max-extrapolation``)
+keeps a plan out of that region.
 """
 
 from __future__ import annotations
 
 import argparse
+import warnings
 
 import numpy as np
 
 from bsf_robust.calibrate import Calibration
-from bsf_robust.control import OCPSettings, ScheduleOptimizer
+from bsf_robust.control import OCPSettings, ScheduleOptimizer, default_starts
 from bsf_robust.data import default_designs, synthesize
-from bsf_robust.parameters import paper_parameters
+from bsf_robust.model import STATE_INDEX, THETA_INDEX
+from bsf_robust.parameters import ParameterSet, paper_parameters
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.priors import CAGE_SD_NAME, CalibrationSettings
+from bsf_robust.schedule import Schedule
+
+
+def egg_tail_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:
+    """Theta of about ``n`` new cages with a heavy-tailed egg curve (the valid ones)."""
+    rng = np.random.default_rng(seed)
+    rates = ParameterDraws.from_prior(paper, n, sigma_log=0.25, seed=seed)
+    limb = np.column_stack([rng.normal(40.0, 1.75, n), np.exp(rng.normal(np.log(2.0), 0.4, n))])
+    draws = ParameterDraws((*rates.names, "T_let_egg", "dT_egg"),
+                           np.column_stack([rates.values, limb]), "egg-tail world",
+                           cage_sd=np.full(n, 0.25)).new_cages(seed, stream=1)
+    return draws.theta(paper, index=np.flatnonzero(draws.valid(paper)))
+
+
+def prior_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:
+    """Theta of new cages drawn from the section 7 prior (the valid ones)."""
+    cal = Calibration(synthesize(default_designs()[:2], paper, seed=1), CalibrationSettings(),
+                      paper)
+    prior = cal.prior_draws(n, seed=seed)
+    names = cal.settings.parameter_names()
+    draws = ParameterDraws(names, np.column_stack([prior[k] for k in names]),
+                           "section 7 prior", prior[CAGE_SD_NAME]).new_cages(seed, 1)
+    return draws.theta(paper, index=np.flatnonzero(draws.valid(paper)))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="100,150,200")
-    parser.add_argument("--seed", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--prior", action="store_true", help="also part 2 (prior cages)")
     args = parser.parse_args()
+    warnings.filterwarnings("ignore")
     paper = paper_parameters()
-    sizes = [int(s) for s in args.sizes.split(",")]
-    cal = Calibration(synthesize(default_designs()[:2], paper, seed=1), CalibrationSettings(),
-                      paper)
-    prior = cal.prior_draws(2 * max(sizes), seed=args.seed)
-    names = cal.settings.parameter_names()
-    draws = ParameterDraws(names, np.column_stack([prior[n] for n in names]),
-                           "section 7 prior", prior[CAGE_SD_NAME]).new_cages(args.seed, 1)
-    valid = np.flatnonzero(draws.valid(paper))
-    print(f"{'S':>4} {'mode':>5} {'status':>28} {'iter':>5} {'s':>7} {'objective':>10} "
-          f"{'Sum T':>7}")
-    for size in sizes:
-        theta = draws.theta(paper, index=valid[:size])
+    print("Part 1: egg-tail scenarios; IPOPT quasi-Newton memory 6 (IPOPT's default) vs 60")
+    print(f"{'S':>4} {'mode':>5} {'memory':>6} {'start':>5} {'status':>28} {'iter':>5} "
+          f"{'s':>7} {'objective':>10}")
+    for size in (int(s) for s in args.sizes.split(",")):
+        theta = egg_tail_scenarios(paper, size, args.seed)
         for mode in ("mean", "cvar"):
-            r = ScheduleOptimizer(OCPSettings(mode=mode), size).solve(theta)
-            print(f"{size:>4} {mode:>5} {r.status:>28} {r.iterations:>5} {r.solve_seconds:>7.2f} "
-                  f"{r.objective:>10.1f} {r.schedule.sum_temperature_cd:>7.1f}", flush=True)
+            for memory in (6, 60):
+                optimizer = ScheduleOptimizer(OCPSettings(mode=mode, hessian_memory=memory),
+                                              len(theta))
+                for k, start in enumerate(default_starts(14)):
+                    r = optimizer.solve(theta, start)
+                    print(f"{len(theta):>4} {mode:>5} {memory:>6} {k + 1:>5} {r.status:>28} "
+                          f"{r.iterations:>5} {r.solve_seconds:>7.2f} {r.objective:>10.1f}",
+                          flush=True)
+    if not args.prior:
+        return
+    theta = prior_scenarios(paper, 400, args.seed)
+    horizon = ScheduleOptimizer(OCPSettings(), 1)
+    print(f"\nPart 2: {len(theta)} new cages from the section 7 prior, constant climate, 8 h")
+    for temperature_c in (30.0, 33.0, 35.0, 37.0, 40.0):
+        states = horizon._simulate(Schedule.constant(temperature_c, 8.0, 14), theta)
+        broken = ~np.isfinite(states).all(axis=(1, 2))
+        reserve = states[:, :, STATE_INDEX["E_f"]].min(axis=1) / theta[:, THETA_INDEX[
+            "n_female_0"]]
+        print(f"{temperature_c:.0f} C: NaN states in {broken.sum()} cages (T_let_energy "
+              f"{np.round(theta[broken, THETA_INDEX['T_let_energy']], 1).tolist()[:6]} ...); "
+              f"median lowest E_f / E_f0 {np.nanmedian(reserve):.2f}")
+    for size in (int(s) for s in args.sizes.split(",")):
+        for mode in ("mean", "cvar"):
+            r = ScheduleOptimizer(OCPSettings(mode=mode), size).solve(theta[:size])
+            print(f"S = {size} {mode}: {r.status}, {r.iterations} iterations, "
+                  f"{r.solve_seconds:.1f} s")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,14 @@
-"""Scenario OCP scaling: solve time and iterations vs number of scenarios, per mode and
-transcription, and against a naive scipy baseline at equal S.
+"""Scenario OCP scaling: solve time and iterations vs number of scenarios, per mode, solver
+variant and transcription, and against a naive scipy baseline at equal S.
 
-Run: `.venv/bin/python benchmarks/ocp_scaling.py [--posterior runs/posterior]`.
+Run: `.venv/bin/python benchmarks/ocp_scaling.py [--posterior runs/posterior.nc]`.
 Scenarios are new cages of a posterior (or, without one, prior draws, sigma_log 0.3). For each
-S in 10, 50, 100, 200 and each mode (mean, cvar at alpha 0.1, worst) the single-shooting OCP is
-solved from the benchmark warm start; multiple shooting is timed at the small sizes only (its
+S in 10, 50, 100, 200, 1000 the single-shooting OCP is solved once from the benchmark warm
+start, variants side by side on the same scenarios: mean (the tool's quasi-Newton memory of
+60 pairs, and IPOPT's default 6 up to S = 200), CVaR at alpha 0.1 in the smooth form (the
+default) and the exact epigraph form (the previous default), and the worst case. Then the
+full ``control.optimize`` of the CVaR plan (every warm start, continued from the mean
+solution), as ``optimize`` runs it. Multiple shooting is timed at the small sizes only (its
 time grows much faster). The baseline is scipy's L-BFGS-B over the 28 controls with a
 solve_ivp Monte Carlo objective (finite-difference gradient), at S = 10 with a time budget
 (`--baseline-budget 0` skips it).
@@ -19,7 +23,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
-from bsf_robust.control import OCPSettings, ScheduleOptimizer, paper_objective
+from bsf_robust.control import OCPSettings, ScheduleOptimizer, optimize, paper_objective
 from bsf_robust.model import build_rhs, initial_state
 from bsf_robust.parameters import paper_parameters
 from bsf_robust.posterior import ParameterDraws
@@ -65,10 +69,19 @@ def scipy_baseline(theta: np.ndarray, budget_s: float) -> tuple[float, float, in
     return best[0], time.perf_counter() - start, count[0]
 
 
+VARIANTS = (("mean", {}), ("mean", {"hessian_memory": 6}), ("cvar", {}),
+            ("cvar", {"cvar_form": "epigraph"}), ("worst", {}))
+
+
+def label(mode: str, options: dict) -> str:
+    return "/".join([mode, *(f"{v}" if k == "cvar_form" else f"memory {v}"
+                             for k, v in options.items())])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--posterior")
-    parser.add_argument("--sizes", default="10,50,100,200")
+    parser.add_argument("--sizes", default="10,50,100,200,1000")
     parser.add_argument("--multiple-sizes", default="10,50")
     parser.add_argument("--baseline-budget", type=float, default=600.0)
     args = parser.parse_args()
@@ -77,21 +90,28 @@ def main() -> None:
              else ParameterDraws.from_prior(base, 1000, seed=1))
     rng = np.random.default_rng(0)
     print(f"scenarios from {draws.source}")
-    print(f"{'S':>4} {'mode':>6} {'transcription':>13} {'status':>28} {'iter':>5} {'build s':>8} "
-          f"{'solve s':>8} {'objective':>12}")
-    results = {}
+    print(f"{'S':>4} {'variant':>16} {'transcription':>13} {'status':>28} {'iter':>5} "
+          f"{'build s':>8} {'solve s':>8} {'objective':>12}")
     for transcription, sizes in (("single", args.sizes), ("multiple", args.multiple_sizes)):
         for size in (int(s) for s in sizes.split(",") if s):
             theta = draws.theta(base, index=rng.choice(len(draws), size, replace=False))
-            for mode in ("mean", "cvar", "worst"):
+            for mode, options in VARIANTS:
+                if options.get("hessian_memory") == 6 and (size > 200 or
+                                                           transcription == "multiple"):
+                    continue  # hundreds of iterations: minutes at S = 1000
                 clock = time.perf_counter()
-                opt = ScheduleOptimizer(OCPSettings(mode=mode, transcription=transcription),
-                                        size)
+                opt = ScheduleOptimizer(OCPSettings(mode=mode, transcription=transcription,
+                                                    **options), size)
                 build = time.perf_counter() - clock
                 r = opt.solve(theta)
-                results[(size, mode, transcription)] = r
-                print(f"{size:>4} {mode:>6} {transcription:>13} {r.status:>28} "
-                      f"{r.iterations:>5} {build:>8.2f} {r.solve_seconds:>8.2f} "
+                print(f"{size:>4} {label(mode, options):>16} {transcription:>13} "
+                      f"{r.status:>28} {r.iterations:>5} {build:>8.2f} "
+                      f"{r.solve_seconds:>8.2f} {r.objective:>12.1f}", flush=True)
+            if transcription == "single" and size >= 100:
+                clock = time.perf_counter()
+                r = optimize(theta, OCPSettings(mode="cvar"))
+                print(f"{size:>4} {'cvar optimize()':>16} {transcription:>13} "
+                      f"{r.status:>28} {'':>5} {'':>8} {time.perf_counter() - clock:>8.2f} "
                       f"{r.objective:>12.1f}", flush=True)
     if args.baseline_budget <= 0:
         return

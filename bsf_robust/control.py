@@ -4,7 +4,9 @@ ONE daily schedule (temperature T_k, light tau_k, piecewise constant) is optimis
 CasADi + IPOPT. The nominal problem has one parameter set; the scenario problem has S, each with
 its own dynamics (the same horizon function, mapped over scenarios), and one of three risk
 measures of the egg-related loss: expected value (``mean``), CVaR at level alpha
-(``cvar``, Rockafellar-Uryasev) or worst case (``worst``, epigraph form).
+(``cvar``, Rockafellar-Uryasev) or worst case (``worst``, epigraph form). The CVaR forms (the
+``cvar`` objective and the chance constraint) are smoothed by default
+(:func:`smoothed_cvar`), or exact in epigraph form (``cvar_form="epigraph"``).
 
 Objective (paper section III, SPEC section 2), egg mass in grams:
 ``J = -S m_e(t_f) + sum_k [-Q m_e(t_k) + R11 (T_k - T_amb)^2 + R22 tau_k^2]``,
@@ -146,6 +148,15 @@ class OCPSettings(Settings):
                                            metavar="M")
     confidence: float = option(0.9, "probability P of the chance constraint", above=0.0,
                                below=1.0, metavar="P")
+    cvar_form: str = option("smooth", "the CVaR forms in the NLP: smooth (softplus, one extra "
+                            "variable; faster) or epigraph (exact: S extra variables and "
+                            "constraints)", choices=("smooth", "epigraph"))
+    smoothing: float = option(1e-3, "width of the softplus of the smooth CVaR form, in units "
+                              "of the warm start's mean loss (smaller: closer to the exact "
+                              "CVaR)", above=0.0, maximum=0.1)
+    hessian_memory: int = option(60, "IPOPT's limited-memory Hessian: number of gradient "
+                                 "pairs kept (IPOPT's default 6 stalls on heavy-tailed "
+                                 "scenario sets)", minimum=1)
     tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
     max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
@@ -262,13 +273,7 @@ class ScheduleOptimizer:
         if s.mode in ("nominal", "mean"):
             risk = ca.sum2(loss) / m
         elif s.mode == "cvar":
-            eta, z = ca.MX.sym("eta"), ca.MX.sym("z", 1, m)
-            extra += [("eta", eta, -AUX_BOUND, AUX_BOUND), ("z", z.T, 0.0, AUX_BOUND)]
-            risk = eta + ca.sum2(z) / (s.alpha * m)
-            # repmat: MX does not broadcast a 1x1 symbol over a row here (only entry 0 got it).
-            g_parts.append((z - loss + ca.repmat(eta, 1, m)).T)  # z_s >= L_s - eta
-            lbg.append(np.zeros(m))
-            ubg.append(np.full(m, np.inf))
+            risk = self._cvar(loss, s.alpha, "", extra, g_parts, lbg, ubg)
         else:
             t = ca.MX.sym("t")
             extra.append(("t", t, -AUX_BOUND, AUX_BOUND))
@@ -278,14 +283,13 @@ class ScheduleOptimizer:
             ubg.append(np.full(m, np.inf))
         if s.min_egg_mass_mg is not None:
             # P(m_e >= M) >= P, conservatively: CVaR at 1 - P of the relative shortfall
-            # (M - m_e) / M is <= 0 (Rockafellar-Uryasev, as the cvar mode).
+            # (M - m_e) / M is <= 0 (Rockafellar-Uryasev, as the cvar mode; the smoothing
+            # only over-estimates the CVaR, so the constraint stays conservative).
             shortfall = (s.min_egg_mass_mg - final_mg) / max(s.min_egg_mass_mg, 1.0)
-            eta_c, z_c = ca.MX.sym("eta_c"), ca.MX.sym("z_c", 1, m)
-            extra += [("eta_c", eta_c, -AUX_BOUND, AUX_BOUND), ("z_c", z_c.T, 0.0, AUX_BOUND)]
-            g_parts += [(z_c - shortfall + ca.repmat(eta_c, 1, m)).T,
-                        eta_c + ca.sum2(z_c) / ((1 - s.confidence) * m)]
-            lbg += [np.zeros(m), np.full(1, -np.inf)]
-            ubg += [np.full(m, np.inf), np.zeros(1)]
+            cvar_c = self._cvar(shortfall, 1 - s.confidence, "_c", extra, g_parts, lbg, ubg)
+            g_parts.append(cvar_c)
+            lbg.append(np.full(1, -np.inf))
+            ubg.append(np.zeros(1))
         if s.max_ramp_c is not None and n > 1:
             g_parts.append((temperature_c[1:] - temperature_c[:-1]).T)
             lbg.append(np.full(n - 1, -s.max_ramp_c))
@@ -295,15 +299,34 @@ class ScheduleOptimizer:
                "g": ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)}
         options = {"ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter, "ipopt.print_level": 0,
                    "print_time": False, "ipopt.acceptable_tol": 1e-6,
-                   # 60 > the 28 controls: quasi-Newton with a full-rank memory
-                   # (IPOPT's default of 6 needs three times the iterations here).
+                   # 60 > the 28 controls: quasi-Newton with a full-rank memory (IPOPT's
+                   # default of 6 needs three times the iterations, and on heavy-tailed
+                   # scenario sets ends at the iteration limit: benchmarks/ocp_heavy_tails.py).
                    "ipopt.hessian_approximation": "limited-memory" if s.transcription
-                   == "single" else "exact", "ipopt.limited_memory_max_history": 60}
+                   == "single" else "exact",
+                   "ipopt.limited_memory_max_history": s.hessian_memory}
         self.solver = ca.nlpsol("ocp", "ipopt", nlp, options)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self._extra = [(role, int(var.numel()), lo, hi) for role, var, lo, hi in extra]
         self._horizon = horizon_function(day_step(integrator=s.integrator), n)
+
+    def _cvar(self, losses, alpha: float, suffix: str, extra, g_parts, lbg, ubg):
+        """Rockafellar-Uryasev CVaR of a row of losses in the chosen form, its variables
+        (``eta``, and for the epigraph ``z``, with ``suffix``) added to ``extra`` and the
+        epigraph's constraints ``z_s >= L_s - eta`` to ``g_parts``."""
+        m, s = losses.shape[1], self.settings
+        eta = ca.MX.sym("eta" + suffix)
+        extra.append(("eta" + suffix, eta, -AUX_BOUND, AUX_BOUND))
+        if s.cvar_form == "smooth":
+            return smoothed_cvar(losses, eta, alpha, s.smoothing)
+        z = ca.MX.sym("z" + suffix, 1, m)
+        extra.append(("z" + suffix, z.T, 0.0, AUX_BOUND))
+        # repmat: MX does not broadcast a 1x1 symbol over a row here (only entry 0 got it).
+        g_parts.append((z - losses + ca.repmat(eta, 1, m)).T)
+        lbg.append(np.zeros(m))
+        ubg.append(np.full(m, np.inf))
+        return eta + ca.sum2(z) / (alpha * m)
 
     def _multiple_shooting(self, controls, theta, egg_weights):
         """States of every scenario and day as variables, continuity as constraints."""
@@ -391,7 +414,8 @@ class ScheduleOptimizer:
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
         return OCPResult(schedule, s, status,
-                         bool(stats.get("success", False)), float(sol["f"]) * loss_scale,
+                         bool(stats.get("success", False)),
+                         risk_measure(per_scenario, s.mode, s.alpha),
                          int(stats.get("iter_count", -1)), seconds, states[:, -1, EGG],
                          per_scenario, kkt, v_opt)
 
@@ -425,6 +449,22 @@ def scenario_function(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) 
     loss = egg_loss(eggs, weights[0], weights[1])
     fn = ca.Function(f"scenario_{n_days}d", [controls, theta, weights], [loss, eggs[n_days]])
     return compiled(fn, ("-O1",), with_jacobian=True)
+
+
+def smoothed_cvar(losses, eta, alpha: float, width: float):
+    """Rockafellar-Uryasev's CVaR form ``eta + sum_s (L_s - eta)+ / (alpha S)`` of a row of
+    losses with the kink smoothed: ``(x)+ ~ width * log(1 + exp(x / width))``.
+
+    The smooth form keeps the NLP in the controls and one auxiliary variable, so IPOPT's
+    quasi-Newton Hessian sees a mean-like objective; the exact epigraph form (S more variables
+    and S constraints) took two to three times the iterations and twice the time per
+    iteration. The softplus is above the kink, by at most ``width log 2`` per scenario and
+    only for scenarios within a few widths of eta, so the minimum over eta is an upper bound
+    on the exact CVaR, close to it (measured: 2e-6 of the objective at width 1e-3).
+    """
+    x = (losses - ca.repmat(eta, 1, losses.shape[1])) / width
+    softplus = ca.fmax(x, 0) + ca.log1p(ca.exp(-ca.fabs(x)))  # without overflow
+    return eta + width * ca.sum2(softplus) / (alpha * losses.shape[1])
 
 
 def risk_measure(objectives, mode: str, alpha: float = 0.1) -> float:

@@ -7,11 +7,13 @@ import json
 import numpy as np
 import pytest
 
+from benchmarks.ocp_heavy_tails import egg_tail_scenarios
 from bsf_robust.cli import main
 from bsf_robust.control import (
     Economics,
     OCPSettings,
     ScheduleOptimizer,
+    default_starts,
     optimize,
     paper_objective,
 )
@@ -189,17 +191,55 @@ def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x").exists()
 
 
+def test_smooth_cvar_form_reaches_the_exact_epigraph_optimum(paper, draws):
+    """The softplus CVaR (default) and the exact epigraph form reach the same optimal CVaR
+    (exactly re-evaluated) from the same start, and the same chance-constrained plan."""
+    theta = draws.theta(paper, index=np.arange(40))
+    for extra in ({"mode": "cvar", "alpha": 0.2},
+                  {"mode": "mean", "min_egg_mass_mg": 300.0, "confidence": 0.8}):
+        smooth, exact = (ScheduleOptimizer(OCPSettings(**extra, cvar_form=form), 40).solve(
+            theta, Schedule.constant(33.0, 10.0, 14)) for form in ("smooth", "epigraph"))
+        assert smooth.success and exact.success, extra
+        assert smooth.objective == pytest.approx(exact.objective, rel=1e-4), extra
+        np.testing.assert_allclose(smooth.schedule.temperature_c,
+                                   exact.schedule.temperature_c, atol=0.5)
+
+
+def test_mean_and_cvar_converge_on_a_heavy_tailed_scenario_set(paper):
+    """The issue's failing case: new cages whose egg curve falls off anywhere from about 36 C
+    (T_let_egg ~ N(40, 1.75), dT_egg lognormal) spread the losses of one schedule over a
+    factor of 5. With IPOPT's default quasi-Newton memory of 6 the mean mode ends at the
+    iteration limit on such sets (benchmarks/ocp_heavy_tails.py); with the full-rank memory
+    both modes converge from both warm starts, to the same optimum."""
+    theta = egg_tail_scenarios(paper, 100, seed=2)
+    spread = np.ptp(np.log(-ScheduleOptimizer(OCPSettings(mode="mean"), len(theta))
+                           .solve(theta).scenario_objectives))
+    assert spread > np.log(3)  # heavy-tailed indeed
+    for mode in ("mean", "cvar"):
+        optimizer = ScheduleOptimizer(OCPSettings(mode=mode), len(theta))
+        results = [optimizer.solve(theta, start) for start in default_starts(14)]
+        assert all(r.status == "Solve_Succeeded" for r in results), mode
+        assert all(r.iterations < 150 for r in results), mode
+        assert results[0].objective == pytest.approx(results[1].objective, rel=2e-3), mode
+
+
 def test_one_scenario_cvar_warm_start_gives_each_variable_its_role(paper):
-    """z (the excess over VaR) starts at max(L - eta, 0) = 0 and eta at the loss, also when
-    there is one scenario and z has the size of eta."""
+    """The smoothed CVaR has one auxiliary variable, eta, started at the loss (the VaR of one
+    scenario); the epigraph t of the worst case starts at the worst loss."""
     optimizer = ScheduleOptimizer(OCPSettings(mode="cvar", alpha=0.5), 1)
     warm = optimizer.warm_start(paper.theta()[None, :], Schedule.benchmark())
     roles = warm["roles"]
-    eta, z = warm["x0"][roles == "eta"], warm["x0"][roles == "z"]
-    assert eta.size == z.size == 1
+    assert list(np.unique(roles)) == ["controls", "eta"]
+    eta = warm["x0"][roles == "eta"]
+    assert eta.size == 1
     assert eta[0] == pytest.approx(-1.0)  # the loss in units of the warm start's loss
-    assert z[0] == 0.0
     assert np.all(warm["lbx"] <= warm["x0"]) and np.all(warm["x0"] <= warm["ubx"])
+    # The exact epigraph form adds z (the excess over VaR), started at max(L - eta, 0) = 0,
+    # also when there is one scenario and z has the size of eta.
+    epigraph = ScheduleOptimizer(OCPSettings(mode="cvar", alpha=0.5, cvar_form="epigraph"), 1)
+    warm = epigraph.warm_start(paper.theta()[None, :], Schedule.benchmark())
+    assert warm["x0"][warm["roles"] == "eta"] == pytest.approx(-1.0)
+    assert warm["x0"][warm["roles"] == "z"] == 0.0
     worst = ScheduleOptimizer(OCPSettings(mode="worst"), 3).warm_start(
         np.tile(paper.theta(), (3, 1)), Schedule.benchmark())
     assert worst["x0"][worst["roles"] == "t"] == pytest.approx(-1.0)

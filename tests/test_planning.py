@@ -6,12 +6,13 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import casadi as ca
 import numpy as np
 import pytest
-from scipy.optimize import linprog
+from scipy.optimize import linprog, minimize_scalar
 
 from bsf_robust.cli import main
-from bsf_robust.control import EGG, OCPSettings, risk_measure
+from bsf_robust.control import EGG, OCPSettings, risk_measure, smoothed_cvar
 from bsf_robust.errors import InputError
 from bsf_robust.parameters import Cage
 from bsf_robust.planning import ScenarioPool, estimate, optimality_gap, plan, validate
@@ -42,6 +43,21 @@ def test_cvar_is_the_rockafellar_uryasev_minimum(alpha):
     assert risk_measure(losses, "cvar", alpha) == pytest.approx(lp.fun, abs=1e-9)
     assert risk_measure(losses, "cvar", 1.0) == pytest.approx(losses.mean())
     assert risk_measure(losses, "worst") == losses.max()
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.37])
+def test_smoothed_cvar_bounds_the_exact_cvar_from_above_within_its_width(alpha):
+    """The NLP's softplus CVaR form, minimised over eta (scipy, independently of IPOPT), lies
+    between the exact CVaR and CVaR + width log 2 / alpha, and tends to it as width -> 0."""
+    losses = np.random.default_rng(2).standard_normal(53)
+    exact = risk_measure(losses, "cvar", alpha)
+    eta = ca.SX.sym("eta")
+    for width in (1e-1, 1e-3, 1e-6):
+        form = ca.Function("f", [eta], [smoothed_cvar(ca.DM(losses).T, eta, alpha, width)])
+        best = minimize_scalar(lambda e, form=form: float(form(e)), bounds=(-5, 5),
+                               method="bounded", options={"xatol": 1e-10}).fun
+        assert exact - 1e-9 <= best <= exact + width * np.log(2) / alpha
+    assert best == pytest.approx(exact, abs=1e-5)
 
 
 def test_confidence_intervals_cover_at_their_rate():
