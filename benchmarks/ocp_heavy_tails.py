@@ -13,12 +13,22 @@ Hessian model forgets the directions in which the tail scenarios curve the objec
 steps zig-zag along the flat late-day temperatures.
 
 Part 2 (``--prior``): new cages from the section 7 PRIOR. 2-8 % of them have an energy curve
-that falls off at 20-29 C (``T_let_energy``) with ``dT_energy`` about 4 C; above 33 C their
-reserves collapse, the ageing rate ``1 - E_f / E_f0`` exceeds what 12 explicit steps a day
-can integrate, and the states become NaN. IPOPT rejects every step into that region, so
-plans whose optimum lies at its edge (CVaR, whose tail is those cages) end at the iteration
-limit. A calibrated posterior excludes such cages; the trust region (``--max-extrapolation``)
-keeps a plan out of that region.
+that falls off at 20-29 C (``T_let_energy``) with ``dT_energy`` about 4 C; above 30-33 C
+their reserves collapse, the ageing rate ``1 - E_f / E_f0`` of Eq. (6) feeds back through the
+reserve drain of Eq. (9) and grows at tens to thousands per day, faster than 12 explicit steps
+a day can follow, and the states overflow to NaN within a day. The exact solution is finite
+(a stiff solver, scipy's Radau, has all flies dead within the day and the eggs below 0.02 mg;
+the benchmark prints it). IPOPT rejects every step into that region, so a plan whose optimum
+lies at its edge (CVaR, whose tail is those cages) can end at the iteration limit; a warm
+start inside it is reported as ``Non_Finite_States_At_Warm_Start``. Measured 2026-12-13
+(seed 5): at 35 C 13 of 400 cages overflow; mean converges at S = 100 / 200 (71 / 66
+iterations), CVaR ends at the iteration limit at both. With seed 1 (17 of 400 at 35 C) both
+modes converge at S = 150. Bounding the integrator's stages (counts >= 0, reserves above a
+cap) removes the NaN and matches Radau, but costs 50 % more time in every simulation and
+gradient; bounding once per step is cheap but gives wrong eggs (59 mg where Radau has 0).
+A calibrated posterior excludes such cages (the energy limb is identified near 38 C); the
+trust region (``--max-extrapolation``) keeps a plan out of that region; a narrower energy-limb
+prior (adults are kept and mate at 27-30 C) would remove them from the prior.
 """
 
 from __future__ import annotations
@@ -27,11 +37,12 @@ import argparse
 import warnings
 
 import numpy as np
+from scipy.integrate import solve_ivp
 
 from bsf_robust.calibrate import Calibration
-from bsf_robust.control import OCPSettings, ScheduleOptimizer, default_starts
+from bsf_robust.control import EGG, OCPSettings, ScheduleOptimizer, default_starts
 from bsf_robust.data import default_designs, synthesize
-from bsf_robust.model import STATE_INDEX, THETA_INDEX
+from bsf_robust.model import STATE_INDEX, THETA_INDEX, build_rhs, initial_state
 from bsf_robust.parameters import ParameterSet, paper_parameters
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.priors import CAGE_SD_NAME, CalibrationSettings
@@ -58,6 +69,16 @@ def prior_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:
     draws = ParameterDraws(names, np.column_stack([prior[k] for k in names]),
                            "section 7 prior", prior[CAGE_SD_NAME]).new_cages(seed, 1)
     return draws.theta(paper, index=np.flatnonzero(draws.valid(paper)))
+
+
+def stiff_solution(theta: np.ndarray, temperature_c: float, light_h: float) -> np.ndarray:
+    """States at days 0..14 under a constant climate by scipy's implicit Radau method."""
+    rhs = build_rhs()
+    x0 = np.array(initial_state(theta), dtype=float).ravel()
+    sol = solve_ivp(lambda _t, x: np.array(rhs(x, [temperature_c, light_h], theta)).ravel(),
+                    (0.0, 14.0), x0, method="Radau", rtol=1e-8, atol=1e-8,
+                    t_eval=np.arange(15.0))
+    return sol.y.T
 
 
 def main() -> None:
@@ -95,6 +116,10 @@ def main() -> None:
         print(f"{temperature_c:.0f} C: NaN states in {broken.sum()} cages (T_let_energy "
               f"{np.round(theta[broken, THETA_INDEX['T_let_energy']], 1).tolist()[:6]} ...); "
               f"median lowest E_f / E_f0 {np.nanmedian(reserve):.2f}")
+        for i in np.flatnonzero(broken)[:2]:
+            exact = stiff_solution(theta[i], temperature_c, 8.0)
+            print(f"    cage {i}, Radau: eggs {exact[-1, EGG]:.4f} mg, live flies "
+                  f"{exact[-1, :STATE_INDEX['E_f']].sum():.2g} at day 14")
     for size in (int(s) for s in args.sizes.split(",")):
         for mode in ("mean", "cvar"):
             r = ScheduleOptimizer(OCPSettings(mode=mode), size).solve(theta[:size])

@@ -43,6 +43,10 @@ MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
 #: run away; a solution on this box is reported as a failure.
 AUX_BOUND = 50.0
 EGG = STATE_INDEX["egg_mass_mg"]
+#: Status of a warm start under which some scenario's states are not finite: cages whose
+#: energy curve falls off below the climate lose their reserves faster than the fixed-step
+#: integrator can follow (the exact solution has the flies dead within hours).
+NON_FINITE_START = "Non_Finite_States_At_Warm_Start"
 
 
 @dataclass(frozen=True)
@@ -355,7 +359,8 @@ class ScheduleOptimizer:
         s, n = self.settings, self.settings.n_days
         v0 = self._scale(start)
         states0 = self._simulate(start, theta)  # m x (n+1) x 11
-        loss_scale = max(float(np.abs(self._losses(states0[:, :, EGG])).mean()), 1e-9)
+        mean_loss = float(np.abs(self._losses(states0[:, :, EGG])).mean())
+        loss_scale = max(mean_loss, 1e-9) if np.isfinite(mean_loss) else float("nan")
         loss0 = self._losses(states0[:, :, EGG]) / loss_scale
         var = np.quantile(loss0, 1 - s.alpha)
         short0 = np.zeros(len(theta))
@@ -395,6 +400,13 @@ class ScheduleOptimizer:
             raise InputError(f"warm start has {start.n_days} days, the problem {n}")
         warm = self.warm_start(theta, start, temperature_bounds_c)
         loss_scale = float(warm["loss_scale"])
+        if not np.isfinite(loss_scale):
+            # Some scenarios' states overflow under this start (benchmarks/ocp_heavy_tails.py):
+            # IPOPT could only stop at its first evaluation.
+            return OCPResult(start, s, NON_FINITE_START, False, float("nan"), 0, 0.0,
+                             np.full(m, np.nan), np.full(m, np.nan),
+                             {"dual_infeasibility": float("nan"),
+                              "primal_infeasibility": float("nan")}, self._scale(start))
         clock = time.perf_counter()
         sol = self.solver(x0=warm["x0"], lbx=warm["lbx"], ubx=warm["ubx"], lbg=self._lbg,
                           ubg=self._ubg, p=np.r_[theta.T.ravel(order="F"), loss_scale])
@@ -529,6 +541,9 @@ def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
         hint = ("; the chance constraint may be out of reach for these scenarios (lower "
                 "--min-egg-mass or --confidence)" if settings.min_egg_mass_mg is not None
                 else "")
+        if NON_FINITE_START in statuses:
+            hint += ("; some scenarios' states overflow (reserves collapsing at these "
+                     "temperatures): keep the plan nearer the data with --max-extrapolation")
         raise NumericalError(f"IPOPT failed from every start: {', '.join(statuses)}{hint}")
     return best
 

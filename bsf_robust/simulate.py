@@ -22,7 +22,6 @@ from .model import (
     N_THETA,
     STATE_INDEX,
     STATE_NAMES,
-    THETA_INDEX,
     ModelOptions,
     build_rhs,
     initial_state,
@@ -31,16 +30,6 @@ from .observation import live_flies
 from .parameters import Cage, ParameterSet, paper_parameters
 from .schedule import Schedule
 from .settings import Settings, option
-
-#: Largest ageing rate ``1 - E/E0`` (per day) the integrator lets the equations see. Where
-#: reserves collapse (an energy curve that falls off below the climate, e.g. prior worlds
-#: with T_let_energy 20-29 C at 33 C and more), Eqs. (6) and (9) feed back: the ageing rate
-#: grows at tens per day, faster than 12 explicit steps a day can follow, counts swing
-#: negative and the states overflow to NaN within a day (benchmarks/ocp_heavy_tails.py).
-#: Flies ageing at 24 per day are dead within hours either way. 24 x (1/12 d) = 2 is inside
-#: DP5's stability interval (about 3.3).
-MAX_AGEING_PER_DAY = 24.0
-_RESERVES = (("E_f", "n_female_0"), ("E_m", "n_male_0"))
 
 #: Explicit Runge-Kutta tableaus (A, b) for the fixed-step day integrator.
 TABLEAUS: dict[str, tuple[tuple[tuple[float, ...], ...], tuple[float, ...]]] = {
@@ -71,21 +60,6 @@ class Integrator(Settings):
 
 DEFAULT_INTEGRATOR = Integrator()
 
-
-def _as_the_equations_see_it(x, theta):
-    """A Runge-Kutta stage's state inside the region the equations describe: counts >= 0,
-    each reserve in ``[E0 (1 - MAX_AGEING_PER_DAY), E0]`` (reserves only drain, Eqs.
-    (9)-(10)). Exact solutions never leave it below the ageing cap, so every paper figure and
-    calibrated world is unchanged; only steps that could not follow a collapse are bounded."""
-    x = [ca.fmax(v, 0) if STATE_NAMES[i].startswith("N_") else v
-         for i, v in enumerate(ca.vertsplit(x))]
-    for state, size in _RESERVES:
-        n0 = theta[THETA_INDEX[size]]
-        x[STATE_INDEX[state]] = ca.fmin(ca.fmax(x[STATE_INDEX[state]],
-                                                n0 * (1 - MAX_AGEING_PER_DAY)), n0)
-    return ca.vertcat(*x)
-
-
 @lru_cache(maxsize=8)
 def day_step(options: ModelOptions = ModelOptions(),
              integrator: Integrator = DEFAULT_INTEGRATOR) -> ca.Function:
@@ -106,7 +80,7 @@ def day_step(options: ModelOptions = ModelOptions(),
         for row in a:
             increment = sum((aij * kj for aij, kj in zip(row, stages, strict=True) if aij),
                             ca.SX.zeros(N_STATES))
-            stages.append(rhs(_as_the_equations_see_it(xk + h * increment, theta), u, theta))
+            stages.append(rhs(xk + h * increment, u, theta))
         xk = xk + h * sum(bi * ki for bi, ki in zip(b, stages, strict=True) if bi)
     return ca.Function("day_step", [x, u, theta], [ca.cse(xk)], ["x", "u", "theta"], ["x_next"])
 

@@ -10,6 +10,7 @@ import pytest
 from benchmarks.ocp_heavy_tails import egg_tail_scenarios
 from bsf_robust.cli import main
 from bsf_robust.control import (
+    NON_FINITE_START,
     Economics,
     OCPSettings,
     ScheduleOptimizer,
@@ -19,6 +20,7 @@ from bsf_robust.control import (
 )
 from bsf_robust.errors import NumericalError
 from bsf_robust.evaluate import NamedSchedule, evaluate
+from bsf_robust.model import THETA_INDEX
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.schedule import Schedule
 from bsf_robust.simulate import Simulator
@@ -221,6 +223,20 @@ def test_mean_and_cvar_converge_on_a_heavy_tailed_scenario_set(paper):
         assert all(r.status == "Solve_Succeeded" for r in results), mode
         assert all(r.iterations < 150 for r in results), mode
         assert results[0].objective == pytest.approx(results[1].objective, rel=2e-3), mode
+
+
+def test_a_warm_start_where_states_overflow_is_reported_not_solved(paper):
+    """A cage whose energy curve falls off at 26 C (dT 4 C) loses its reserves faster at
+    35 C than the integrator can follow (its states are NaN): that warm start is reported
+    with its own status, and optimize names the cause when no start is left."""
+    collapsing = paper.theta().copy()
+    collapsing[THETA_INDEX["T_let_energy"]], collapsing[THETA_INDEX["dT_energy"]] = 26.0, 4.0
+    theta = np.vstack([paper.theta(), collapsing])
+    hot = Schedule.constant(35.0, 8.0, 14)
+    result = ScheduleOptimizer(OCPSettings(mode="mean"), 2).solve(theta, hot)
+    assert result.status == NON_FINITE_START and not result.success
+    with pytest.raises(NumericalError, match="--max-extrapolation"):
+        optimize(theta, OCPSettings(mode="mean"), starts=(hot,))
 
 
 def test_one_scenario_cvar_warm_start_gives_each_variable_its_role(paper):
