@@ -157,10 +157,10 @@ class OCPSettings(Settings):
                             "constraints)", choices=("smooth", "epigraph"))
     smoothing: float = option(1e-3, "width of the softplus of the smooth CVaR form, in units "
                               "of the warm start's mean loss (smaller: closer to the exact "
-                              "CVaR)", above=0.0, maximum=0.1)
+                              "CVaR)", above=0.0, maximum=0.1, metavar="W")
     hessian_memory: int = option(60, "IPOPT's limited-memory Hessian: number of gradient "
                                  "pairs kept (IPOPT's default 6 stalls on heavy-tailed "
-                                 "scenario sets)", minimum=1)
+                                 "scenario sets)", minimum=1, metavar="K")
     tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
     max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
