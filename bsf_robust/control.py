@@ -192,6 +192,35 @@ class OCPSettings(Settings):
 
 
 @dataclass(frozen=True)
+class ControlBox:
+    """Where a schedule's controls may go besides the model's box: the temperatures of the
+    trust region (``--max-extrapolation``) and the first days already applied (replanning
+    a running cage, SPEC section 9: the census climate, fixed as applied)."""
+
+    temperature_c: tuple[float, float] | None = None
+    applied: Schedule | None = None
+
+    @property
+    def fixed_days(self) -> int:
+        return 0 if self.applied is None else self.applied.n_days
+
+    def with_applied(self, schedule: Schedule) -> Schedule:
+        """``schedule`` with its first days replaced by the applied ones."""
+        d = self.fixed_days
+        if d == 0:
+            return schedule
+        if d >= schedule.n_days:
+            raise InputError(f"{d} days already applied leave nothing to plan in a "
+                             f"{schedule.n_days}-day horizon")
+        return Schedule(np.r_[self.applied.temperature_c, schedule.temperature_c[d:]],
+                        np.r_[self.applied.light_h, schedule.light_h[d:]])
+
+
+#: No limits besides the model's control box.
+MODEL_BOX = ControlBox()
+
+
+@dataclass(frozen=True)
 class OCPResult:
     """The optimal schedule with its solver record."""
 
@@ -349,14 +378,14 @@ class ScheduleOptimizer:
         loss = egg_loss(eggs.T, egg_weights[0], egg_weights[1]).T
         return loss, eggs[n, :], ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
 
-    def warm_start(self, theta: np.ndarray, start: Schedule,
-                   temperature_bounds_c: tuple[float, float] | None = None
+    def warm_start(self, theta: np.ndarray, start: Schedule, box: ControlBox = MODEL_BOX
                    ) -> dict[str, np.ndarray]:
         """NLP start point and bounds from a schedule: each auxiliary variable by its role
         (multiple-shooting states, CVaR's eta and z, the epigraph t, the chance constraint's
-        eta_c and z_c), never by its size. ``temperature_bounds_c`` narrows the temperature
-        box (the trust region around the data)."""
+        eta_c and z_c), never by its size. ``box`` narrows the temperatures (the trust
+        region around the data) and fixes the days already applied."""
         s, n = self.settings, self.settings.n_days
+        start = box.with_applied(start)
         v0 = self._scale(start)
         states0 = self._simulate(start, theta)  # m x (n+1) x 11
         mean_loss = float(np.abs(self._losses(states0[:, :, EGG])).mean())
@@ -374,9 +403,11 @@ class ScheduleOptimizer:
                 "t": np.full(1, loss0.max()),  # epigraph at the worst loss
                 "eta_c": np.full(1, var_c), "z_c": np.maximum(short0 - var_c, 0.0)}
         lower, upper = np.zeros((2, n)), np.ones((2, n))
-        if temperature_bounds_c is not None:
-            (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, temperature_bounds_c
+        if box.temperature_c is not None:
+            (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, box.temperature_c
             lower[0], upper[0] = (lo - t_lo) / (t_hi - t_lo), (hi - t_lo) / (t_hi - t_lo)
+        d = box.fixed_days  # as applied, even where outside the boxes (a census's dark days)
+        lower[:, :d] = upper[:, :d] = v0[:, :d]
         x0 = [np.clip(v0, lower, upper).ravel(order="F")]
         lbx, ubx = [lower.ravel(order="F")], [upper.ravel(order="F")]
         for role, size, lo, hi in self._extra:
@@ -389,7 +420,7 @@ class ScheduleOptimizer:
                                          [("controls", 2 * n), *self._extra]])}
 
     def solve(self, theta: np.ndarray, start: Schedule | None = None,
-              temperature_bounds_c: tuple[float, float] | None = None) -> OCPResult:
+              box: ControlBox = MODEL_BOX) -> OCPResult:
         """Optimise one schedule for the scenarios ``theta`` (m x N_THETA)."""
         s, n, m = self.settings, self.settings.n_days, self.n_scenarios
         theta = np.atleast_2d(np.asarray(theta, dtype=float))
@@ -398,7 +429,7 @@ class ScheduleOptimizer:
         start = start or Schedule.benchmark(n)
         if start.n_days != n:
             raise InputError(f"warm start has {start.n_days} days, the problem {n}")
-        warm = self.warm_start(theta, start, temperature_bounds_c)
+        warm = self.warm_start(theta, start, box)
         loss_scale = float(warm["loss_scale"])
         if not np.isfinite(loss_scale):
             # Some scenarios' states overflow under this start (benchmarks/ocp_heavy_tails.py):
@@ -419,8 +450,9 @@ class ScheduleOptimizer:
             status = "Auxiliary_Variable_At_Bound"
         v_opt = x_opt[: 2 * n].reshape(2, n, order="F")
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
-        schedule = Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
-                            np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo, l_hi))
+        schedule = box.with_applied(Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
+                                             np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo,
+                                                     l_hi)))
         states = self._simulate(schedule, theta)
         per_scenario = s.objectives(schedule, states[:, :, EGG])
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
@@ -511,7 +543,7 @@ def default_starts(n_days: int) -> tuple[Schedule, ...]:
 
 def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
              starts: tuple[Schedule, ...] | None = None, progress=None,
-             temperature_bounds_c: tuple[float, float] | None = None) -> OCPResult:
+             box: ControlBox = MODEL_BOX) -> OCPResult:
     """Solve the OCP for scenarios ``theta`` from each warm start; keep the best.
 
     ``cvar`` and ``worst`` continue from the ``mean`` solution over the same scenarios
@@ -522,13 +554,12 @@ def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
     theta = np.atleast_2d(theta)
     starts = tuple(starts or default_starts(settings.n_days))
     if settings.mode in ("cvar", "worst"):
-        mean = optimize(theta, replace(settings, mode="mean"), starts, progress,
-                        temperature_bounds_c)
+        mean = optimize(theta, replace(settings, mode="mean"), starts, progress, box)
         starts = (*starts, mean.schedule)
     optimizer = ScheduleOptimizer(settings, theta.shape[0])
     best, statuses = None, []
     for k, start in enumerate(starts):
-        result = optimizer.solve(theta, start, temperature_bounds_c)
+        result = optimizer.solve(theta, start, box)
         statuses.append(result.status)
         if progress:
             progress(f"{settings.mode} start {k + 1}/{len(starts)}: {result.status}, objective "

@@ -27,6 +27,8 @@ from scipy import stats
 
 from .control import (
     EGG,
+    MODEL_BOX,
+    ControlBox,
     OCPResult,
     OCPSettings,
     ScheduleOptimizer,
@@ -206,7 +208,7 @@ def auto_sizes(max_scenarios: int) -> tuple[int, ...]:
 
 def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
          max_scenarios: int, starts: tuple[Schedule, ...],
-         temperature_bounds_c: tuple[float, float] | None = None,
+         box: ControlBox = MODEL_BOX,
          progress: Callable[[str], None] | None = None) -> Plan:
     """Solve the scenario OCP on ``scenarios`` new cages, or (``None``) grow S through
     :func:`auto_sizes` (as far as the pool reaches) until the in-sample value lies inside
@@ -219,7 +221,7 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
         used = pool.scenario_index(size)
         theta = pool.scenarios(used)
         tried = (*starts, *((previous.result.schedule,) if previous else ()))
-        result = optimize(theta, settings, tried, progress, temperature_bounds_c)
+        result = optimize(theta, settings, tried, progress, box)
         check = validate(result.schedule, theta, held_out, settings, pool.seed)
         inside = check.held_out_objective.contains(check.in_sample_objective)
         growth.append({"scenarios": size, "in_sample_objective": check.in_sample_objective,
@@ -246,7 +248,7 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
 
 def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Plan,
                    replications: int,
-                   temperature_bounds_c: tuple[float, float] | None = None) -> dict | None:
+                   box: ControlBox = MODEL_BOX) -> dict | None:
     """Multiple-replication estimate of the candidate's optimality gap: ``replications``
     batches of S fresh new cages (drawn after the candidate's scenarios), each solved from
     the candidate; ``G_k = f_k(candidate) - z_k*`` >= 0 up to solver tolerance. Returns the
@@ -265,7 +267,7 @@ def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Plan,
         eggs = sim.run(theta, candidate.result.schedule)[:, :, EGG]
         value = risk_measure(settings.objectives(candidate.result.schedule, eggs),
                              settings.mode, settings.alpha)
-        best = optimizer.solve(theta, candidate.result.schedule, temperature_bounds_c)
+        best = optimizer.solve(theta, candidate.result.schedule, box)
         gaps.append(value - min(best.objective, value))
     gaps = np.array(gaps)
     upper = gaps.mean() + stats.t.ppf(0.95, k - 1) * gaps.std(ddof=1) / np.sqrt(k)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .artefacts import Artefact, Manifest
-from .control import Economics, OCPSettings, optimize
+from .control import ControlBox, Economics, OCPSettings, optimize
 from .data import CensusData
 from .errors import InputError
 from .evaluate import NamedSchedule, evaluate, plan_label
@@ -420,11 +420,12 @@ class PlanArtefact(Artefact):
 
 def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                  draws: ParameterDraws | None, provenance: dict[str, str],
-                 progress: Progress = None) -> PlanArtefact:
+                 progress: Progress = None, applied: Schedule | None = None) -> PlanArtefact:
     """The nominal optimum always (a warm start of every scenario plan); for a scenario
     mode the plan over new cages, validated on held-out new cages (in sample vs held out,
     with CIs; ``--scenarios auto`` grows S until they agree), optionally its optimality gap,
-    and in every summary how far it extrapolates beyond the data's temperatures."""
+    and in every summary how far it extrapolates beyond the data's temperatures.
+    ``applied``: the first days, already run (replanning), fixed in every plan."""
     from .planning import (
         ScenarioPool,
         auto_sizes,
@@ -437,8 +438,9 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     ocp, cage = settings.ocp, settings.cage.cage()
     data_range = draws.data_temperature_range_c if draws is not None else None
     bounds = trust_region(settings, data_range)
+    box = ControlBox(bounds, applied)
     nominal = optimize(params.theta(cage)[None, :], replace(ocp, mode="nominal"),
-                       progress=progress, temperature_bounds_c=bounds)
+                       progress=progress, box=box)
     extra: dict = {}
     if ocp.mode == "nominal":
         result, used, source = nominal, None, "parameter set"
@@ -452,7 +454,7 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
         largest = settings.scenario_count or auto_sizes(settings.max_scenarios)[-1]
         pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out, largest)
         chosen = plan(pool, ocp, settings.scenario_count, settings.max_scenarios,
-                      nominal_starts(ocp.n_days, nominal.schedule), bounds, progress)
+                      nominal_starts(ocp.n_days, nominal.schedule), box, progress)
         result, used, source = chosen.result, chosen.used.tolist(), \
             f"{draws.source}, new cages"
         rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out_theta,
@@ -462,7 +464,7 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
             "nominal_schedule": rival.summary(ocp)}
         if settings.gap_replications:
             extra["optimality_gap"] = optimality_gap(pool, ocp, chosen,
-                                                     settings.gap_replications, bounds)
+                                                     settings.gap_replications, box)
         for warning in chosen.warnings:
             _say(progress, f"warning: {warning}")
     summary = result.summary(used, source) | extra | {
