@@ -23,6 +23,7 @@ from .io import atomic_write_text, read_text
 from .parameters import ParameterSet, paper_parameters
 from .pipeline import PipelineSettings, run_pipeline
 from .priors import CalibrationSettings
+from .replan import ReplanSettings
 from .report import ReportSettings, RunArtefacts, render
 from .schedule import Schedule
 from .settings import add_options, from_args
@@ -45,6 +46,8 @@ INPUTS: dict[str, tuple[str, str, str]] = {
     "posterior": ("--posterior", "PATH", "posterior.nc or its folder (without it, draws from "
                   f"the prior: lognormal, sigma_log {CalibrationSettings().prior_sigma_log:g})"),
     "schedule": ("--schedule", "CSV", "schedule CSV: day,temperature_c,light_h"),
+    "census": ("--census", "CSV", "census of the running cage, days 0..d observed (SPEC "
+               "section 3; the climate of the last row is ignored)"),
     "world": ("--world", "TOML", "the world to draw from: parameters, cage-to-cage sd, noise "
               "and experiments (data/worlds/reference.toml made the shipped census); "
               "without it the parameter set, no cage effects, the default design"),
@@ -270,6 +273,24 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
               f" up to {ext['max_excess_c']:.1f} C beyond")
 
 
+def _replan(settings: ReplanSettings, args, say) -> None:
+    from .data import CensusData
+    from .replan import replan
+
+    clock = time.perf_counter()
+    census = CensusData.load(args.census)
+    artefact = replan(settings, census, Path(args.posterior), _params(args),
+                      _provenance(args, "params", "census", "posterior"), progress=say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    s = artefact.summary
+    now, before = s["predicted_egg_mass_mg"], s["prior_predicted_egg_mass_mg"]
+    print(f"replanned days {s['replanned_from_day']}..{settings.ocp.n_days - 1} of "
+          f"'{s['experiment']}' ({s['update']['method']} update, effective sample size "
+          f"{s['update']['effective_sample_size']:.0f}): {s['mode']} {s['solver_status']}; "
+          f"predicted egg mass {now['mean']:.1f} mg (p05 {now['p05']:.1f}, p95 "
+          f"{now['p95']:.1f}); before the update {before['mean']:.1f} mg; wrote {args.out}/")
+
+
 def _evaluate(settings: EvaluateSettings, args, say) -> None:
     from .evaluate import NamedSchedule
     from .stages import run_evaluate
@@ -371,6 +392,17 @@ COMMANDS: tuple[Command, ...] = (
             "Examples:\n  bsf-robust optimize --mode nominal --out runs/nominal\n"
             "  bsf-robust optimize --mode cvar --alpha 0.1 --posterior runs/posterior "
             "--scenarios 100 --out runs/cvar"),
+    Command("replan", "replan the remaining days of a running cage from its census",
+            "Update the posterior of earlier cages with the census of one running cage "
+            "(days 0..d; its own cage effect): importance reweighting of the posterior draws, "
+            "or, when their effective sample size is below --min-ess, the calibration rerun "
+            "with this cage. Then re-optimise days d..N-1 (the observed days fixed as "
+            "applied, each scenario's state at day d from the updated predictive). Writes "
+            "schedule.csv (all N days) and summary.json with replanned_from_day, "
+            "predicted_egg_mass_mg and prior_predicted_egg_mass_mg (SPEC section 9).",
+            ReplanSettings, {"census": True, "posterior": True, "params": False}, _replan,
+            "Example:\n  bsf-robust replan --census running.csv --experiment cage_7 "
+            "--posterior runs/posterior --days 14 --mode cvar --out runs/replan"),
     Command("evaluate", "compare schedules out of sample on held-out posterior draws",
             "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
             "the optimisations (read from the summary.json beside each schedule.csv): mean, "

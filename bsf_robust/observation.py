@@ -204,6 +204,22 @@ class ObservationPairs:
         pm.Normal("egg_log_increment", mu=self.log_increment(levels, lambda v: pt.maximum(v, 0)),
                   sigma=egg_sigma_log, observed=self.egg_obs, dims="egg_pair")
 
+    def log_likelihood(self, levels: np.ndarray, egg_sigma_log) -> np.ndarray:
+        """The census log-likelihood of the PyMC model (:meth:`likelihood`) in numpy, for a
+        batch of stacked measurements ``levels`` (..., K) and ``egg_sigma_log`` (...,)."""
+        from scipy import stats
+
+        levels = np.asarray(levels, dtype=float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = levels[..., self.count_now] / levels[..., self.count_prev]
+        survival = np.clip(np.nan_to_num(ratio, nan=0.0), 1e-12, 1 - 1e-12)
+        counts = stats.binom.logpmf(self.count_obs, self.count_n, survival).sum(axis=-1)
+        increment = levels[..., self.egg_now] - levels[..., self.egg_prev]
+        log_inc = np.log(np.maximum(increment, 0.0) + self.egg_offset)
+        sigma = np.asarray(egg_sigma_log, dtype=float)[..., None]
+        eggs = stats.norm.logpdf(self.egg_obs, log_inc, sigma).sum(axis=-1)
+        return counts + eggs
+
     def first_impossible(self, levels: np.ndarray) -> str | None:
         """Where the model cannot produce the data (survival 0 with survivors counted)."""
         survival = self.survival(levels)

@@ -69,8 +69,15 @@ class ParameterDraws:
         if self.cage_sd is None:
             return self
         z = np.random.default_rng([seed, 3, stream]).standard_normal(len(self))
-        return self._scaled(np.exp(self.cage_sd * z),
-                            f"{self.source}, new cages (seed {seed}, stream {stream})")
+        return self.with_cage_effects(z, f"{self.source}, new cages (seed {seed}, stream "
+                                         f"{stream})")
+
+    def with_cage_effects(self, z: np.ndarray, source: str) -> ParameterDraws:
+        """Draw i as the cage whose effect is ``exp(cage_sd[i] z[i])`` (z standard normal);
+        draws without cage effects are returned as they are."""
+        if self.cage_sd is None:
+            return self
+        return self._scaled(np.exp(self.cage_sd * np.asarray(z, dtype=float)), source)
 
     def for_experiment(self, name: str) -> ParameterDraws:
         """The draws for one calibrated cage, its own effect applied."""

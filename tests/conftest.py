@@ -13,8 +13,23 @@ settings.register_profile("bsf", max_examples=25, deadline=None, derandomize=Tru
 settings.load_profile("bsf")
 
 REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "data" / "synthetic" / "census.csv"
 
 
 @pytest.fixture(scope="session")
 def paper():
     return paper_parameters()
+
+
+@pytest.fixture(scope="session")
+def quick_run(tmp_path_factory):
+    """The one end-to-end run, ``all --quick`` on the shipped census (shared by the pipeline
+    and replanning tests)."""
+    from bsf_robust.cli import main
+
+    root = tmp_path_factory.mktemp("all")
+    run, reports = root / "run", root / "reports"
+    args = ["all", "--quick", "--quiet", "--data", str(DATA), "--out", str(run), "--reports",
+            str(reports)]
+    assert main(args) == 0
+    return run, reports, args

@@ -19,9 +19,8 @@ from bsf_robust.cli import main
 from bsf_robust.errors import InputError, NumericalError
 from bsf_robust.pipeline import PipelineSettings, pipeline_steps, run_pipeline
 from bsf_robust.settings import to_dict
-from tests.conftest import REPO
+from tests.conftest import DATA, REPO
 
-DATA = REPO / "data" / "synthetic" / "census.csv"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
@@ -196,16 +195,6 @@ def test_quick_and_full_steps_share_names_and_differ_in_size():
 
 
 # -- one end-to-end run ---------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("all")
-    run, reports = root / "run", root / "reports"
-    args = ["all", "--quick", "--quiet", "--data", str(DATA), "--out", str(run), "--reports",
-            str(reports)]
-    assert main(args) == 0
-    return run, reports, args
 
 
 def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):

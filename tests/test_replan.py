@@ -1,0 +1,151 @@
+"""Replanning a running cage from its census (SPEC section 9): the numpy likelihood against
+PyMC's, the update against a cage whose truth is known, the observed days fixed, bad input."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bsf_robust import replan as replan_module
+from bsf_robust.cli import main
+from bsf_robust.data import CensusData, Experiment, ExperimentDesign, World, synthesize
+from bsf_robust.model import THETA_INDEX
+from bsf_robust.observation import ObservationPairs, measure
+from bsf_robust.parameters import Cage, paper_parameters
+from bsf_robust.posterior import ParameterDraws
+from bsf_robust.schedule import Schedule
+from bsf_robust.simulate import Simulator
+from tests.conftest import DATA, REPO
+
+WORLD = REPO / "data" / "worlds" / "reference.toml"
+LOW = 0.5  # the running cage's fecundity effect (about -3 cage sd of the shipped world)
+
+
+def running_census(path, days: int, effect: float = LOW, name: str = "running_cage"):
+    """Days 0..days of a cage of the shipped census's world at the benchmark climate."""
+    world = World.load(WORLD)
+    design = ExperimentDesign(name, Cage("water", 500, 500), Schedule.benchmark(14))
+    full = synthesize((design,), world.params, seed=7, observation=world.noise,
+                      cage_effects=np.array([effect])).experiments[0]
+    cut = Experiment(name, full.cage, Schedule(full.schedule.temperature_c[:days],
+                                                full.schedule.light_h[:days]),
+                     full.females_alive[:days + 1], full.males_alive[:days + 1],
+                     full.egg_mass_mg[:days + 1])
+    CensusData((cut,), source=str(path)).save(path)
+    return world
+
+
+def test_numpy_likelihood_equals_the_pymc_model():
+    """The fast update's log-likelihood is the calibration's: PyMC's own Binomial and Normal
+    terms of ObservationPairs.likelihood, evaluated on the same model levels."""
+    import pymc as pm
+
+    census = CensusData.load(DATA)
+    pairs = ObservationPairs.of(census)
+    world = World.load(WORLD)
+    levels = np.concatenate([measure(Simulator().run(e.schedule, world.params.theta(e.cage))
+                                     .states).ravel() for e in census])
+    with pm.Model() as model:
+        pairs.likelihood(levels, 0.13)
+    expected = model.compile_logp()({})
+    assert pairs.log_likelihood(levels[None, :], np.array([0.13]))[0] == pytest.approx(
+        float(expected), rel=1e-9)
+
+
+def test_replan_of_a_low_fecundity_cage_predicts_it_and_keeps_the_observed_days(
+        quick_run, tmp_path, capsys):
+    """Known truth: a cage laying at half the usual rate, observed for 6 days. The update
+    moves the predicted final egg mass much closer to the truth (under the replanned
+    schedule, simulated with the world's parameters); days 0-5 are the census climate; the
+    plan's own scenarios start from the updated predictive (their egg mass is the updated
+    prediction's, not the prior's)."""
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    world = running_census(census, 6)
+    out = tmp_path / "replan"
+    assert main(["replan", "--quiet", "--census", str(census), "--posterior",
+                 str(run / "calibrate"), "--days", "14", "--mode", "mean", "--scenarios", "20",
+                 "--held-out", "60", "--min-ess", "5", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    schedule = Schedule.load(out / "schedule.csv")
+    theta = world.params.theta()
+    theta[THETA_INDEX["k_ovi"]] *= LOW
+    truth = Simulator().run(schedule, theta).egg_mass_mg[-1]
+    now, before = s["predicted_egg_mass_mg"], s["prior_predicted_egg_mass_mg"]
+    assert s["replanned_from_day"] == 6 and s["update"]["method"] == "importance"
+    assert 5 <= s["update"]["effective_sample_size"] <= s["update"]["posterior_draws"]
+    assert abs(now["mean"] - truth) < 0.5 * abs(before["mean"] - truth)
+    assert now["p05"] < now["mean"] < now["p95"]
+    np.testing.assert_array_equal(schedule.temperature_c[:6], 25.0)
+    np.testing.assert_array_equal(schedule.light_h[:6], 16.0)
+    assert abs(s["egg_mass_mg"] - now["mean"]) < 0.25 * abs(before["mean"] - now["mean"])
+    assert "replanned days 6..13" in capsys.readouterr().out
+
+
+def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp_path,
+                                                                  monkeypatch):
+    """Below --min-ess the calibration reruns on the census posterior.nc carries (equal to
+    the shipped file) plus the running cage, with the earlier settings; its cage's own
+    posterior is the update (the sampler is faked: orchestration only)."""
+    import arviz as az
+
+    from bsf_robust import stages
+
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    running_census(census, 4)
+    idata = az.from_netcdf(run / "calibrate" / "posterior.nc")
+    shipped = CensusData.load(DATA)
+    for mine, theirs in zip(replan_module.census_of(idata), shipped, strict=True):
+        assert mine.name == theirs.name and mine.cage == theirs.cage
+        np.testing.assert_array_equal(mine.observations(), theirs.observations())
+        np.testing.assert_array_equal(mine.schedule.controls(), theirs.schedule.controls())
+    seen = {}
+    earlier = ParameterDraws.from_idata(idata, "earlier")
+
+    class Fake:  # what run_calibrate returns: a posterior that has the running cage too
+        def draws(self):
+            effects = np.c_[earlier.cage_effects, np.full(len(earlier), 0.5)]
+            return replace(earlier, cage_effects=effects,
+                           experiments=(*earlier.experiments, "running_cage"))
+
+    def fake_calibrate(settings, combined, params, provenance, **kwargs):
+        seen["settings"], seen["names"] = settings, [e.name for e in combined]
+        return Fake()
+
+    monkeypatch.setattr(stages, "run_calibrate", fake_calibrate)
+    running = CensusData.load(census)
+    fast = replan_module.Update(earlier, "importance", 1.0, len(earlier))
+    update = replan_module._recalibrate(running.experiments[0], running, idata,
+                                        run / "calibrate", paper_parameters(),
+                                        replan_module.ReplanSettings(), fast, None)
+    k_ovi = earlier.names.index("k_ovi")
+    np.testing.assert_allclose(update.draws.values[:, k_ovi], 0.5 * earlier.values[:, k_ovi])
+    assert seen["names"] == [*(e.name for e in shipped), "running_cage"]
+    assert seen["settings"].draws == json.loads(
+        (run / "calibrate" / "manifest.json").read_text())["settings"]["draws"]
+    assert update.method == "calibration"
+
+
+def test_replan_bad_input_is_one_line_exit_2(quick_run, tmp_path, capsys):
+    run, _, _ = quick_run
+    posterior = str(run / "calibrate")
+    several = tmp_path / "several.csv"
+    one, two = (tmp_path / f"{k}.csv" for k in ("one", "two"))
+    running_census(one, 4, name="cage_a")
+    running_census(two, 4, name="cage_b")
+    CensusData((*CensusData.load(one), *CensusData.load(two))).save(several)
+    cases = [
+        (["--census", str(several)], "choose the running cage with --experiment"),
+        (["--census", str(several), "--experiment", "cage_c"], "'cage_c' is not in the census"),
+        (["--census", str(one), "--days", "4"], "nothing is left to plan"),
+    ]
+    for extra, message in cases:
+        assert main(["replan", "--quiet", "--posterior", posterior, "--out",
+                     str(tmp_path / "x"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "x").exists()
