@@ -9,33 +9,24 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from benchmarks.replan_speed import WORLD
+from benchmarks.replan_speed import running_census as benchmark_census
 from bsf_robust import replan as replan_module
 from bsf_robust.cli import main
-from bsf_robust.data import CensusData, Experiment, ExperimentDesign, World, synthesize
+from bsf_robust.data import CensusData, World
 from bsf_robust.model import THETA_INDEX
 from bsf_robust.observation import ObservationPairs, measure
-from bsf_robust.parameters import Cage, paper_parameters
+from bsf_robust.parameters import paper_parameters
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.schedule import Schedule
 from bsf_robust.simulate import Simulator
-from tests.conftest import DATA, REPO
+from tests.conftest import DATA
 
-WORLD = REPO / "data" / "worlds" / "reference.toml"
 LOW = 0.5  # the running cage's fecundity effect (about -3 cage sd of the shipped world)
 
 
 def running_census(path, days: int, effect: float = LOW, name: str = "running_cage"):
-    """Days 0..days of a cage of the shipped census's world at the benchmark climate."""
-    world = World.load(WORLD)
-    design = ExperimentDesign(name, Cage("water", 500, 500), Schedule.benchmark(14))
-    full = synthesize((design,), world.params, seed=7, observation=world.noise,
-                      cage_effects=np.array([effect])).experiments[0]
-    cut = Experiment(name, full.cage, Schedule(full.schedule.temperature_c[:days],
-                                                full.schedule.light_h[:days]),
-                     full.females_alive[:days + 1], full.males_alive[:days + 1],
-                     full.egg_mass_mg[:days + 1])
-    CensusData((cut,), source=str(path)).save(path)
-    return world
+    return benchmark_census(path, days, effect, name)
 
 
 def test_numpy_likelihood_equals_the_pymc_model():
