@@ -39,7 +39,8 @@ def test_layers_point_one_way():
     for module, deps in graph.items():
         if module not in shells:
             assert not deps & {"cli"}, module
-        if module not in shells | {"report", "stages"}:
+        # replan is a stage (update, then the optimize stage): it may call stages.
+        if module not in shells | {"report", "stages", "replan"}:
             assert not deps & {"stages", "pipeline", "report"}, (module, deps)
     assert "cli" not in graph["pipeline"]
     assert not graph["observation"] - {"errors", "model", "settings"}
