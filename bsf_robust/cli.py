@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .artefacts import input_hash
+from .closedloop import ClosedLoopSettings
 from .errors import InputError, NumericalError
 from .io import atomic_write_text, read_text
 from .parameters import ParameterSet, paper_parameters
@@ -291,6 +292,33 @@ def _replan(settings: ReplanSettings, args, say) -> None:
           f"{now['p95']:.1f}); before the update {before['mean']:.1f} mg; wrote {args.out}/")
 
 
+def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
+    from .closedloop import Truths, closed_loop, discard, partial_store
+    from .data import World
+    from .replan import load_posterior
+
+    clock = time.perf_counter()
+    params = _params(args)
+    draws, sigma, _ = load_posterior(Path(args.posterior))
+    cage = settings.cage.cage()
+    truths = (Truths.of_world(World.load(args.world), settings.cages, settings.seed, cage)
+              if args.world else
+              Truths.of_posterior(draws, params, settings.cages, settings.seed, cage))
+    store = partial_store(Path(args.out), settings)
+    artefact = closed_loop(settings, draws, sigma, params, truths,
+                           _provenance(args, "params", "posterior",
+                                       *(["world"] if args.world else [])), store, say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    discard(store)
+    s, eggs = artefact.summary, artefact.summary["final_egg_mass_mg"]
+    value = s["value_of_replanning"]
+    ci = "" if value["ci"] is None else f" (95 % CI {value['ci'][0]:.4g} .. {value['ci'][1]:.4g})"
+    print(f"{s['cages']} cages of {s['truth']}: final egg mass benchmark "
+          f"{eggs['benchmark']['mean']:.1f} mg, open loop {eggs['open_loop']['mean']:.1f}, "
+          f"replanned {eggs['replanned']['mean']:.1f}; value of replanning "
+          f"{value['mean']:.4g}{ci} (paper objective); wrote {args.out}/")
+
+
 def _evaluate(settings: EvaluateSettings, args, say) -> None:
     from .evaluate import NamedSchedule
     from .stages import run_evaluate
@@ -403,6 +431,20 @@ COMMANDS: tuple[Command, ...] = (
             ReplanSettings, {"census": True, "posterior": True, "params": False}, _replan,
             "Example:\n  bsf-robust replan --census running.csv --experiment cage_7 "
             "--posterior runs/posterior --days 14 --mode cvar --out runs/replan"),
+    Command("closed-loop", "closed-loop study: virtual cages counted and replanned",
+            "K virtual cages drawn from --world (or the posterior's new-cage predictive), "
+            "each run day by day under the benchmark climate, the open-loop robust plan and "
+            "replanning: every R days the census the cage would produce (the observation "
+            "model) updates the posterior and the remaining days are re-optimised. Writes "
+            "closed_loop.json (distributions per policy, the value of replanning with a 95 % "
+            "CI), cages.csv and closed_loop.png. Cages run serially, on --workers local "
+            "processes or on a Dask cluster (--scheduler); finished cages are kept in "
+            "<out>.partial/ so an interrupted study resumes.",
+            ClosedLoopSettings, {"posterior": True, "world": False, "params": False},
+            _closed_loop,
+            "Example:\n  bsf-robust closed-loop --posterior runs/posterior --world "
+            "data/worlds/reference.toml --cages 20 --replan-every 1 --workers 2 --out "
+            "runs/closed-loop"),
     Command("evaluate", "compare schedules out of sample on held-out posterior draws",
             "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
             "the optimisations (read from the summary.json beside each schedule.csv): mean, "

@@ -109,6 +109,27 @@ class ObservationNoise(Settings):
         return out
 
 
+    def extend(self, observed: np.ndarray, levels: np.ndarray, rng: np.random.Generator,
+               egg_sigma_log: float | None = None) -> np.ndarray:
+        """The census of one cage grown day by day (no blanks): ``observed`` (d + 1, 3) for
+        days 0..d (d = -1: empty) and model ``levels`` (d' + 1, 3) for days 0..d' give the
+        observations of days 0..d'. The same distribution as :meth:`sample`, drawn one day at
+        a time, so the days already observed never change when later ones are added (a
+        running cage in a closed-loop study)."""
+        levels = np.asarray(levels, dtype=float)
+        sigma = self.egg_sigma_log if egg_sigma_log is None else egg_sigma_log
+        rows = [np.asarray(r, dtype=float) for r in np.atleast_2d(observed)] if len(
+            observed) else [np.r_[np.round(levels[0, :2]), 0.0]]
+        for day in range(len(rows), levels.shape[0]):
+            prev, now = levels[day - 1], levels[day]
+            survival = np.clip(np.divide(now[:2], prev[:2], out=np.zeros(2),
+                                         where=prev[:2] > 0), 0.0, 1.0)
+            counts = rng.binomial(rows[-1][:2].astype(np.int64), survival)
+            increment = max(now[2] - prev[2], 0.0) * np.exp(sigma * rng.standard_normal())
+            rows.append(np.r_[counts, round(rows[-1][2] + increment, 3)])
+        return np.vstack(rows)
+
+
 @dataclass(frozen=True)
 class ObservationPairs:
     """Consecutive observed days of every census column, as index arrays into the stacked

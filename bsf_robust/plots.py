@@ -375,3 +375,25 @@ def plot_schedule_drivers(grid_c: np.ndarray, curves: dict[str, np.ndarray],
     ax_days.set(xlabel="temperature (C)", ylabel="days")
     ax_days.legend(fontsize=7)
     _save(fig, path)
+
+
+def plot_closed_loop(cages: list[dict], policies: tuple[str, ...], path: str | Path) -> None:
+    """Closed-loop study: final egg mass per cage under each policy (a line per cage joins
+    its policies) and the value of replanning per cage against the cage's fecundity."""
+    fig, (ax_eggs, ax_value) = plt.subplots(1, 2, figsize=(11, 4.2))
+    x = np.arange(len(policies))
+    eggs = np.array([[c[p]["egg_mass_mg"] for p in policies] for c in cages])
+    for row in eggs:
+        ax_eggs.plot(x, row, color="0.7", lw=0.8, zorder=1)
+    ax_eggs.boxplot(eggs, positions=x, widths=0.4, showfliers=False, zorder=2)
+    ax_eggs.set(xticks=x, xticklabels=[p.replace("_", " ") for p in policies],
+                ylabel="final egg mass (mg)", title=f"{len(cages)} virtual cages, same truth")
+    k_ovi = [c["k_ovi"] for c in cages]
+    value = [c["open_loop"]["objective"] - c["replanned"]["objective"] for c in cages]
+    ax_value.axhline(0, color="0.5", lw=0.8)
+    ax_value.scatter(k_ovi, value, s=18)
+    ax_value.set(xlabel="the cage's k_ovi (fecundity)", ylabel="open loop - replanned objective",
+                 title="Value of replanning per cage (> 0: replanning better)")
+    for ax in (ax_eggs, ax_value):
+        ax.grid(alpha=0.3)
+    _save(fig, path)

@@ -143,7 +143,7 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
         raise InputError(f"experiment '{exp.name}' starts with {exp.cage.n_female_0:g} "
                          f"females and {exp.cage.n_male_0:g} males: replanning needs equal "
                          "numbers (the plan's --n0)", census.source)
-    draws, sigma, idata = _posterior(posterior)
+    draws, sigma, idata = load_posterior(posterior)
     valid = np.flatnonzero(draws.valid(params))
     draws, sigma = draws.subset(valid), sigma[valid]
     _say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
@@ -173,7 +173,7 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     return PlanArtefact(manifest, artefact.figures, summary, schedule)
 
 
-def _posterior(path: Path):
+def load_posterior(path: Path):
     """Draws, their egg noise scale and the InferenceData of a ``posterior.nc``."""
     import arviz as az
 

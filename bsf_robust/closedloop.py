@@ -1,0 +1,221 @@
+"""Closed-loop studies: virtual cages run day by day, counted, and replanned (issue 13).
+
+K virtual cages are drawn from a truth (a world TOML, or the posterior's own new-cage
+predictive). Each is run under three policies on the same truth: the benchmark climate, the
+open-loop robust plan (optimised once over new cages of the posterior) and replanning: every
+R days the census the cage would have produced so far (the observation model, drawn day by
+day: :meth:`bsf_robust.observation.ObservationNoise.extend`) updates the posterior
+(:func:`bsf_robust.replan.importance_update`) and the remaining days are re-optimised with
+the days run so far fixed (:class:`bsf_robust.control.ControlBox`). The value of replanning
+is the paired difference of the truth's paper objective, open loop minus replanned (positive:
+replanning is better), with a 95 % CI over the cages.
+
+Cages are independent units (:func:`bsf_robust.parallel.run_units`): serial, ``--workers N``
+local processes or ``--scheduler ADDRESS`` (Dask); each finished cage is kept in
+``<out>.partial/`` until the study is written, so an interrupted study resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .artefacts import Artefact, Manifest
+from .control import EGG, MODES, ControlBox, OCPSettings, optimize
+from .data import Experiment, World
+from .model import THETA_INDEX
+from .observation import ObservationNoise, measure
+from .parallel import run_units
+from .parameters import Cage, CageOptions, ParameterSet
+from .planning import mean_estimate
+from .plots import plot_closed_loop, png
+from .posterior import ParameterDraws
+from .priors import CAGE_EFFECT_ON
+from .replan import importance_update
+from .schedule import Schedule
+from .settings import Settings, group, option, to_dict
+from .simulate import Simulator
+
+POLICIES: tuple[str, ...] = ("benchmark", "open_loop", "replanned")
+#: Settings that choose where the work runs, not what it computes (not part of unit keys).
+EXECUTION = ("workers", "scheduler")
+
+
+@dataclass(frozen=True)
+class StudyOCPSettings(OCPSettings):
+    """The OCP of a closed-loop study: a scenario mode (the open-loop plan and every replan
+    are scenario plans)."""
+
+    mode: str = option("mean", "mean, cvar or worst: one schedule over S scenarios",
+                       choices=MODES[1:])
+
+
+@dataclass(frozen=True)
+class ClosedLoopSettings(Settings):
+    """A closed-loop study of K virtual cages (benchmark / open-loop plan / replanning)."""
+
+    ocp: StudyOCPSettings = group(StudyOCPSettings, "problem")
+    cages: int = option(20, "virtual cages in the study", minimum=1, metavar="K")
+    replan_every: int = option(1, "days between replans (the first after R days)",
+                               minimum=1, metavar="R")
+    scenarios: int = option(50, "new cages the open-loop plan and every replan optimise over",
+                            minimum=1, metavar="S")
+    draws: int = option(1000, "posterior draws the updates weigh (a seeded subset)",
+                        minimum=10, metavar="D")
+    cage_effect_samples: int = option(16, "cage effects per draw in each update",
+                                      minimum=1, metavar="M")
+    seed: int = option(0, "seed of the cages, their censuses and the updates")
+    workers: int = option(1, "local processes for the cages (results do not depend on it)",
+                          minimum=1, metavar="N")
+    scheduler: str | None = option(None, "Dask scheduler address: run the cages on that "
+                                   "cluster (results do not depend on it)",
+                                   metavar="ADDRESS")
+    cage: CageOptions = group(CageOptions, "cage")
+
+    def unit_key(self) -> str:
+        """Hash of what a cage's result depends on (not where it runs)."""
+        doc = {k: v for k, v in to_dict(self).items() if k not in EXECUTION}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Truths:
+    """The virtual cages: theta per cage, their observation noise and where they came from."""
+
+    theta: np.ndarray
+    noise: ObservationNoise
+    label: str
+
+    @classmethod
+    def of_world(cls, world: World, n: int, seed: int, cage: Cage) -> Truths:
+        z = np.random.default_rng([seed, 12]).standard_normal(n)
+        theta = np.tile(world.params.theta(cage), (n, 1))
+        theta[:, THETA_INDEX[CAGE_EFFECT_ON]] *= np.exp(world.cage_sd * z)
+        return cls(theta, world.noise, f"world {world.label} (cage sd {world.cage_sd:g})")
+
+    @classmethod
+    def of_posterior(cls, draws: ParameterDraws, params: ParameterSet, n: int, seed: int,
+                     cage: Cage) -> Truths:
+        pick = np.random.default_rng([seed, 13]).choice(np.flatnonzero(draws.valid(params)), n)
+        cages = draws.new_cages(seed, stream=7).theta(params, cage, pick)
+        return cls(cages, ObservationNoise(), f"new cages of {draws.source}")
+
+
+def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: ClosedLoopSettings,
+             open_loop: Schedule, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+             params: ParameterSet) -> dict:
+    """One virtual cage under the three policies; the replanned one day by day."""
+    ocp, n, cage = settings.ocp, settings.ocp.n_days, settings.cage.cage()
+    sim = Simulator()
+    rng = np.random.default_rng([settings.seed, 11, k])
+    schedule, observed, ess = open_loop, np.zeros((0, 3)), []
+    for day in range(settings.replan_every, n, settings.replan_every):
+        applied = Schedule(schedule.temperature_c[:day], schedule.light_h[:day])
+        observed = noise.extend(observed, measure(sim.run(applied, truth).states), rng)
+        exp = Experiment(f"cage_{k}", cage, applied, *observed.T)
+        update = importance_update(exp, draws, egg_sigma_log, params,
+                                   settings.cage_effect_samples, settings.seed * 1009 + k)
+        ess.append(update.effective_sample_size)
+        theta = update.draws.theta(params, cage)[: settings.scenarios]
+        schedule = optimize(theta, ocp, (schedule, Schedule.benchmark(n)),
+                            box=ControlBox(applied=applied)).schedule
+    out = {"cage": k, "k_ovi": float(truth[THETA_INDEX[CAGE_EFFECT_ON]]),
+           "replans": len(ess), "effective_sample_sizes": ess,
+           "replanned_schedule": {"temperature_c": schedule.temperature_c.tolist(),
+                                  "light_h": schedule.light_h.tolist()}}
+    for policy, plan in zip(POLICIES, (Schedule.benchmark(n), open_loop, schedule),
+                            strict=True):
+        eggs = sim.run(plan, truth).states[:, EGG]
+        out[policy] = {"egg_mass_mg": float(eggs[-1]),
+                       "objective": float(ocp.objectives(plan, eggs[None, :])[0])}
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ClosedLoopArtefact(Artefact):
+    """``closed_loop.json`` (summary), ``cages.csv`` (one row per cage) and a figure."""
+
+    STAGE = "closed-loop"
+    FILES = (("summary", "closed_loop.json"),)
+    summary: dict
+    cages: list = field(repr=False)
+
+    def write_files(self, out: Path) -> None:
+        super().write_files(out)
+        header = ["cage", "k_ovi", "replans", *(f"{p}_{q}" for p in POLICIES
+                                                for q in ("egg_mass_mg", "objective"))]
+        lines = [",".join(header)] + [",".join(
+            [str(c["cage"]), f"{c['k_ovi']:.6g}", str(c["replans"]),
+             *(f"{c[p][q]:.6g}" for p in POLICIES for q in ("egg_mass_mg", "objective"))])
+            for c in self.cages]
+        (out / "cages.csv").write_text("\n".join(lines) + "\n")
+
+
+def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
+                egg_sigma_log: np.ndarray, params: ParameterSet, truths: Truths,
+                provenance: dict[str, str], store: Path | None = None,
+                progress=None) -> ClosedLoopArtefact:
+    """Run the study (see the module docstring); ``store`` keeps finished cages."""
+    cage = settings.cage.cage()
+    valid = np.flatnonzero(draws.valid(params))
+    rng = np.random.default_rng([settings.seed, 14])
+    keep = np.sort(rng.choice(valid, min(settings.draws, valid.size), replace=False))
+    draws, egg_sigma_log = draws.subset(keep), egg_sigma_log[keep]
+    scenarios = draws.new_cages(settings.seed, stream=1).theta(params, cage)
+    if progress:
+        progress(f"open-loop {settings.ocp.mode} plan over {settings.scenarios} new cages")
+    open_loop = optimize(scenarios[: settings.scenarios], settings.ocp).schedule
+    units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, settings, open_loop, draws,
+                                egg_sigma_log, params)) for k in range(settings.cages)]
+    results = list(run_units(run_cage, units, workers=settings.workers,
+                             scheduler=settings.scheduler, store=store,
+                             progress=progress).values())
+    value = np.array([c["open_loop"]["objective"] - c["replanned"]["objective"]
+                      for c in results])
+    gain = np.array([c["replanned"]["egg_mass_mg"] - c["open_loop"]["egg_mass_mg"]
+                     for c in results])
+    summary = {
+        "truth": truths.label, "posterior": draws.source, "cages": len(results),
+        "replan_every_days": settings.replan_every, "mode": settings.ocp.mode,
+        "open_loop_schedule": {"temperature_c": open_loop.temperature_c.tolist(),
+                               "light_h": open_loop.light_h.tolist()},
+        "final_egg_mass_mg": {p: _distribution([c[p]["egg_mass_mg"] for c in results])
+                              for p in POLICIES},
+        "objective": {p: _distribution([c[p]["objective"] for c in results])
+                      for p in POLICIES},
+        "value_of_replanning": _paired(value),
+        "egg_mass_gain_of_replanning_mg": _paired(gain),
+        "effective_sample_size_min": float(min((e for c in results
+                                                for e in c["effective_sample_sizes"]),
+                                               default=float("nan"))),
+    }
+    figure = png(plot_closed_loop, results, POLICIES)
+    return ClosedLoopArtefact(Manifest("closed-loop", to_dict(settings), provenance),
+                              {"closed_loop.png": figure}, summary, results)
+
+
+def _distribution(values) -> dict:
+    v = np.asarray(values, dtype=float)
+    return {"mean": float(v.mean()), "p05": float(np.quantile(v, 0.05)),
+            "p50": float(np.median(v)), "p95": float(np.quantile(v, 0.95))}
+
+
+def _paired(values: np.ndarray) -> dict:
+    if values.size < 2:
+        return {"mean": float(values.mean()), "ci": None, "n": int(values.size)}
+    est = mean_estimate(values)
+    return {"mean": est.value, "ci": list(est.ci), "n": int(values.size)}
+
+
+def partial_store(out: Path, settings: ClosedLoopSettings) -> Path:
+    """Where a study's finished cages wait for the study to be written."""
+    return out.with_name(out.name + ".partial") / settings.unit_key()
+
+
+def discard(store: Path) -> None:
+    shutil.rmtree(store.parent, ignore_errors=True)

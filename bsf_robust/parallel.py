@@ -1,0 +1,85 @@
+"""Independent units of a study (closed-loop cages, ...) run serially, on local processes or
+on a Dask cluster, through joblib; finished units are kept on disk so an interrupted study
+resumes where it stopped.
+
+``workers=1`` runs in this process; ``workers=N`` uses joblib's process pool (loky);
+``scheduler=ADDRESS`` connects a ``dask.distributed.Client`` and runs the same calls through
+joblib's ``dask`` backend (``pip install 'bsf-robust[cluster]'``). Every unit's result depends
+only on its arguments (each carries its own seed), so all three give the same results.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from .errors import InputError
+from .io import atomic_write_text
+
+
+def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]], *,
+              workers: int = 1, scheduler: str | None = None, store: Path | None = None,
+              progress: Callable[[str], None] | None = None) -> dict[str, dict]:
+    """``{key: fn(*args)}`` for every ``(key, args)`` unit, JSON-serialisable results.
+
+    With ``store`` each result is written to ``store/<key>.json`` as it arrives and units
+    already there are not run again (resume after an interruption).
+    """
+    done: dict[str, dict] = {}
+    if store is not None:
+        store.mkdir(parents=True, exist_ok=True)
+        for key, _ in units:
+            path = store / f"{key}.json"
+            if path.exists():
+                done[key] = json.loads(path.read_text())
+    todo = [(key, args) for key, args in units if key not in done]
+    if progress and done:
+        progress(f"resuming: {len(done)} of {len(units)} units already done")
+    for key, result in _results(fn, todo, workers, scheduler):
+        done[key] = result
+        if store is not None:
+            atomic_write_text(store / f"{key}.json", json.dumps(result))
+        if progress:
+            progress(f"{len(done)}/{len(units)} units done ({key})")
+    return {key: done[key] for key, _ in units}
+
+
+def _keyed(fn: Callable[..., dict], key: str, args: tuple) -> tuple[str, dict]:
+    return key, fn(*args)
+
+
+def _results(fn, todo, workers: int, scheduler: str | None):
+    if not todo:
+        return
+    if scheduler is None and workers <= 1:
+        for key, args in todo:
+            yield key, fn(*args)
+        return
+    from joblib import Parallel, delayed, parallel_config
+
+    with _backend(scheduler) as backend:
+        with parallel_config(**backend):
+            jobs = Parallel(n_jobs=-1 if scheduler else workers,
+                            return_as="generator_unordered")
+            yield from jobs(delayed(_keyed)(fn, key, args) for key, args in todo)
+
+
+@contextlib.contextmanager
+def _backend(scheduler: str | None):
+    """joblib's backend settings: local processes, or a Dask client for ``scheduler``."""
+    if scheduler is None:
+        yield {"backend": "loky"}
+        return
+    try:
+        from dask.distributed import Client
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed: pip install "
+                         "'bsf-robust[cluster]'") from None
+    try:
+        client = Client(scheduler, timeout="10s")
+    except OSError as err:
+        raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {err}") from None
+    with client:
+        yield {"backend": "dask"}
