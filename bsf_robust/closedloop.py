@@ -30,7 +30,7 @@ from .control import EGG, MODES, ControlBox, OCPSettings, optimize
 from .data import Experiment, World
 from .model import THETA_INDEX
 from .observation import ObservationNoise, measure
-from .parallel import run_units
+from .parallel import Execution, run_units
 from .parameters import Cage, CageOptions, ParameterSet
 from .planning import mean_estimate
 from .plots import plot_closed_loop, png
@@ -42,8 +42,6 @@ from .settings import Settings, group, option, to_dict
 from .simulate import Simulator
 
 POLICIES: tuple[str, ...] = ("benchmark", "open_loop", "replanned")
-#: Settings that choose where the work runs, not what it computes (not part of unit keys).
-EXECUTION = ("workers", "scheduler")
 
 
 @dataclass(frozen=True)
@@ -70,16 +68,12 @@ class ClosedLoopSettings(Settings):
     cage_effect_samples: int = option(16, "cage effects per draw in each update",
                                       minimum=1, metavar="M")
     seed: int = option(0, "seed of the cages, their censuses and the updates")
-    workers: int = option(1, "local processes for the cages (results do not depend on it)",
-                          minimum=1, metavar="N")
-    scheduler: str | None = option(None, "Dask scheduler address: run the cages on that "
-                                   "cluster (results do not depend on it)",
-                                   metavar="ADDRESS")
     cage: CageOptions = group(CageOptions, "cage")
+    execution: Execution = group(Execution, "execution")
 
     def unit_key(self) -> str:
         """Hash of what a cage's result depends on (not where it runs)."""
-        doc = {k: v for k, v in to_dict(self).items() if k not in EXECUTION}
+        doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -101,7 +95,8 @@ class Truths:
     @classmethod
     def of_posterior(cls, draws: ParameterDraws, params: ParameterSet, n: int, seed: int,
                      cage: Cage) -> Truths:
-        pick = np.random.default_rng([seed, 13]).choice(np.flatnonzero(draws.valid(params)), n)
+        valid = np.flatnonzero(draws.valid(params))
+        pick = np.random.default_rng([seed, 13]).choice(valid, n, replace=n > valid.size)
         cages = draws.new_cages(seed, stream=7).theta(params, cage, pick)
         return cls(cages, ObservationNoise(), f"new cages of {draws.source}")
 
@@ -172,9 +167,8 @@ def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
     open_loop = optimize(scenarios[: settings.scenarios], settings.ocp).schedule
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, settings, open_loop, draws,
                                 egg_sigma_log, params)) for k in range(settings.cages)]
-    results = list(run_units(run_cage, units, workers=settings.workers,
-                             scheduler=settings.scheduler, store=store,
-                             progress=progress).values())
+    results = list(run_units(run_cage, units, settings.execution, store,
+                             progress).values())
     value = np.array([c["open_loop"]["objective"] - c["replanned"]["objective"]
                       for c in results])
     gain = np.array([c["replanned"]["egg_mass_mg"] - c["open_loop"]["egg_mass_mg"]

@@ -18,6 +18,7 @@ import numpy as np
 from .control import EGG, ObjectiveWeights, OCPSettings, ScheduleOptimizer, paper_objective
 from .errors import InputError
 from .io import read_text
+from .parallel import SERIAL, Execution, run_units
 from .parameters import Cage, ParameterSet
 from .posterior import ParameterDraws
 from .schedule import Schedule
@@ -148,11 +149,19 @@ def held_out_indices(n_draws: int, used: set[int], limit: int | None = None,
     return free
 
 
+def perfect_information_optimum(theta: np.ndarray, ocp: OCPSettings,
+                                starts: tuple[Schedule, ...]) -> dict:
+    """The nominal optimum of one draw (the best of ``starts``): one unit of the EVPI."""
+    optimizer = ScheduleOptimizer(ocp, 1)
+    return {"objective": min(optimizer.solve(theta, start).objective for start in starts)}
+
+
 def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: ParameterSet,
              cage: Cage = Cage(), limit: int | None = None, seed: int = 0,
              evpi_draws: int = 20, weights: ObjectiveWeights = ObjectiveWeights(),
-             progress=None) -> Evaluation:
-    """Simulate the benchmark and each schedule on held-out draws; VSS and EVPI."""
+             progress=None, execution: Execution = SERIAL) -> Evaluation:
+    """Simulate the benchmark and each schedule on held-out draws; VSS and EVPI (the
+    per-draw optima as independent units, :func:`bsf_robust.parallel.run_units`)."""
     if not schedules:
         raise InputError("give at least one --schedule to evaluate")
     n_days = schedules[0].schedule.n_days
@@ -192,15 +201,13 @@ def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: Parame
             held_out.size, size=min(evpi_draws, held_out.size), replace=False))
         subset = held_out[positions]
         result.evpi_draws = subset
-        optimizer = ScheduleOptimizer(OCPSettings(n_days=n_days, weights=weights), 1)
-        perfect = []
-        for k, idx in enumerate(subset):
-            th = draws.theta(base, cage, [idx])
-            perfect.append(min(optimizer.solve(th, start).objective for start in (
-                everything[robust[0].name], Schedule.benchmark(n_days))))
-            if progress:
-                progress(f"EVPI: per-draw optimum {k + 1}/{subset.size}")
-        perfect = np.array(perfect)
+        ocp = OCPSettings(n_days=n_days, weights=weights)
+        starts = (everything[robust[0].name], Schedule.benchmark(n_days))
+        units = [(f"draw_{idx}", (draws.theta(base, cage, [idx]), ocp, starts))
+                 for idx in subset]
+        optima = run_units(perfect_information_optimum, units, execution,
+                           progress=progress and (lambda m: progress(f"EVPI: {m}")))
+        perfect = np.array([optima[key]["objective"] for key, _ in units])
         for r in robust:
             result.evpi[r.name] = PairedDifference.of(objective[r.name][positions] - perfect)
     return result

@@ -13,14 +13,30 @@ from __future__ import annotations
 import contextlib
 import json
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError
 from .io import atomic_write_text
+from .settings import Settings, option
 
 
-def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]], *,
-              workers: int = 1, scheduler: str | None = None, store: Path | None = None,
+@dataclass(frozen=True)
+class Execution(Settings):
+    """Where a study's independent units run (their results do not depend on it)."""
+
+    workers: int = option(1, "local processes for the independent units", minimum=1,
+                          metavar="N")
+    scheduler: str | None = option(None, "Dask scheduler address: run the units on that "
+                                   "cluster", metavar="ADDRESS")
+
+
+#: Serial, in this process.
+SERIAL = Execution()
+
+
+def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]],
+              execution: Execution = SERIAL, store: Path | None = None,
               progress: Callable[[str], None] | None = None) -> dict[str, dict]:
     """``{key: fn(*args)}`` for every ``(key, args)`` unit, JSON-serialisable results.
 
@@ -37,7 +53,7 @@ def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]], *,
     todo = [(key, args) for key, args in units if key not in done]
     if progress and done:
         progress(f"resuming: {len(done)} of {len(units)} units already done")
-    for key, result in _results(fn, todo, workers, scheduler):
+    for key, result in _results(fn, todo, execution.workers, execution.scheduler):
         done[key] = result
         if store is not None:
             atomic_write_text(store / f"{key}.json", json.dumps(result))

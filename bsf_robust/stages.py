@@ -25,6 +25,7 @@ from .evaluate import NamedSchedule, evaluate, plan_label
 from .io import read_text
 from .model import CURVE_GRID_C, DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .observation import OBSERVED_COLUMNS, ObservationNoise
+from .parallel import Execution
 from .parameters import CageOptions, ParameterSet
 from .plots import (
     most_correlated,
@@ -495,6 +496,7 @@ class EvaluateSettings(Settings):
                              minimum=0, metavar="K")
     seed: int = option(0, "seed of the held-out subset and of the EVPI draws")
     cage: CageOptions = group(CageOptions, "cage")
+    execution: Execution = group(Execution, "execution (EVPI optima)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -512,7 +514,8 @@ def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
                  progress: Progress = None) -> EvaluationArtefact:
     draws = draws.new_cages(settings.seed, stream=2)  # held out: other draws, other cages
     result = evaluate(schedules, draws, params, settings.cage.cage(), settings.draws,
-                      settings.seed, settings.evpi_draws, progress=progress)
+                      settings.seed, settings.evpi_draws, progress=progress,
+                      execution=settings.execution)
     figures = {"egg_mass_distributions.png": png(plot_egg_distributions, result),
                "egg_mass_fan.png": png(plot_fan, result),
                "schedules.png": png(plot_schedules, result.schedules)}

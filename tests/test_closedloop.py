@@ -1,0 +1,100 @@
+"""Closed-loop studies: no value of replanning without uncertainty, positive value with strong
+cage effects, the same results serially, on local processes and on a Dask cluster, resume."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from bsf_robust.cli import main
+from bsf_robust.closedloop import ClosedLoopSettings, StudyOCPSettings, Truths, closed_loop
+from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from bsf_robust.observation import ObservationNoise
+from bsf_robust.parallel import Execution, run_units
+from bsf_robust.posterior import ParameterDraws
+
+DAYS, DRAWS = 8, 60  # a short season keeps the studies quick
+
+
+def study(paper, cages: int, cage_sd: float, **options):
+    """Planner and truth share the paper's parameters; cages differ by exp(cage_sd z) in
+    k_ovi (the truth), which the planner knows only as a spread (cage_sd), or not at all."""
+    values = np.tile([paper.theta()[THETA_INDEX[k]] for k in DYNAMIC_PARAMETER_NAMES],
+                     (DRAWS, 1))
+    draws = ParameterDraws(DYNAMIC_PARAMETER_NAMES, values, "the truth's parameters",
+                           cage_sd=np.full(DRAWS, cage_sd) if cage_sd else None)
+    theta = np.tile(paper.theta(), (cages, 1))
+    theta[:, THETA_INDEX["k_ovi"]] *= np.exp(
+        cage_sd * np.random.default_rng(5).standard_normal(cages))
+    settings = ClosedLoopSettings(ocp=StudyOCPSettings(n_days=DAYS), cages=cages,
+                                  replan_every=2, scenarios=20, draws=DRAWS,
+                                  cage_effect_samples=8, **options)
+    return settings, draws, Truths(theta, ObservationNoise(), "test world")
+
+
+def test_perfect_information_leaves_nothing_to_replan(paper):
+    """No parameter uncertainty and identical cages: the update changes nothing, so the
+    replanned schedule is the open-loop one and the value of replanning is zero."""
+    settings, draws, truths = study(paper, 3, 0.0)
+    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    scale = abs(s["objective"]["open_loop"]["mean"])
+    assert abs(s["value_of_replanning"]["mean"]) < 1e-6 * scale
+    assert s["effective_sample_size_min"] == pytest.approx(DRAWS)
+
+
+def test_strong_cage_effects_make_replanning_pay(paper):
+    """Cages whose fecundity differs by a factor exp(0.5 z): what a cage's first days show
+    changes what is worth spending on its remaining days; the value of replanning is
+    positive with its 95 % CI above 0."""
+    settings, draws, truths = study(paper, 6, 0.5)
+    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    assert s["value_of_replanning"]["ci"][0] > 0, s["value_of_replanning"]
+
+
+def test_serial_local_processes_and_dask_give_the_same_study(paper, tmp_path):
+    """The same seeds give the same cages whether they run here, on 2 local processes or on
+    a Dask LocalCluster of 2 workers."""
+    from dask.distributed import LocalCluster
+
+    settings, draws, truths = study(paper, 2, 0.5)
+    runs = {"serial": settings}
+    runs["workers"] = replace(settings, execution=Execution(workers=2))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        runs["dask"] = replace(settings,
+                               execution=Execution(scheduler=cluster.scheduler_address))
+        cages = {name: closed_loop(s, draws, np.full(DRAWS, 0.1), paper, truths, {}).cages
+                 for name, s in runs.items()}
+    assert cages["workers"] == cages["serial"] == cages["dask"]
+    assert runs["dask"].unit_key() == runs["serial"].unit_key()
+
+
+def test_an_interrupted_study_keeps_its_finished_units(tmp_path):
+    """Units finished before a failure are on disk; the rerun runs only the others."""
+    calls, failed = [], []
+
+    def flaky(k):
+        calls.append(k)
+        if k == 3 and not failed:
+            failed.append(k)
+            raise RuntimeError("interrupted")
+        return {"k": k, "square": k * k}
+
+    units = [(f"u{k}", (k,)) for k in range(5)]
+    with pytest.raises(RuntimeError):
+        run_units(flaky, units, store=tmp_path)
+    assert sorted(p.stem for p in tmp_path.glob("*.json")) == ["u0", "u1", "u2"]
+    calls.clear()
+    out = run_units(flaky, units, store=tmp_path)
+    assert calls == [3, 4]
+    assert [out[f"u{k}"]["square"] for k in range(5)] == [0, 1, 4, 9, 16]
+    assert json.loads((tmp_path / "u4.json").read_text()) == {"k": 4, "square": 16}
+
+
+def test_closed_loop_cli_rejects_a_nominal_study(tmp_path, capsys):
+    assert main(["closed-loop", "--posterior", str(tmp_path), "--mode", "nominal", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "--mode" in capsys.readouterr().err
