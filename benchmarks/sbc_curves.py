@@ -7,13 +7,16 @@ half-normal and one fecundity effect per cage), simulates the shipped census des
 with the observation model, calibrates the section 7 model (the default calibration, 2
 chains, quick) and records the rank of the truth among the posterior draws and whether the
 central 50 % and 90 % intervals hold it. A calibrated posterior covers 50 % and 90 % of the
-time and gives uniform ranks.
+time and gives uniform ranks. Replicates are independent units: `--workers N` local
+processes, `--scheduler ADDRESS` a Dask cluster, `--store DIR` keeps finished ones (resume).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pymc as pm
@@ -21,6 +24,7 @@ import pymc as pm
 from bsf_robust.calibrate import Calibration, calibrate
 from bsf_robust.data import default_designs, synthesize
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.parallel import Execution, run_units
 from bsf_robust.parameters import paper_parameters
 from bsf_robust.posterior import ParameterDraws
 from bsf_robust.priors import LIMB_NAMES, CalibrationSettings
@@ -28,53 +32,62 @@ from bsf_robust.priors import LIMB_NAMES, CalibrationSettings
 WATCHED = (*LIMB_NAMES, "cage_sd", "k_ovi")
 
 
+def replicate(r: int, truth: dict, effects: np.ndarray, settings: CalibrationSettings) -> dict:
+    """One SBC replicate: census from the truth, calibration, rank and coverage per watched
+    parameter (a unit of :func:`bsf_robust.parallel.run_units`)."""
+    paper, designs = paper_parameters(), default_designs()
+    world = paper.with_values({n: truth[n] for n in (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES)})
+    census = synthesize(designs, world, 1000 + r, cage_effects=effects)
+    idata, diag, _, _ = calibrate(census, replace(settings, seed=r), paper, progressbar=False)
+    post = ParameterDraws.from_idata(idata)
+    out = {"in50": [], "in90": [], "rank": [], "max_r_hat": diag.max_r_hat,
+           "divergences": diag.divergences, "seconds": diag.sampling_seconds}
+    for name in WATCHED:
+        values = (post.cage_sd if name == "cage_sd"
+                  else post.values[:, post.names.index(name)])
+        q = np.quantile(values, [0.05, 0.25, 0.75, 0.95])
+        out["in50"].append(bool(q[1] <= truth[name] <= q[2]))
+        out["in90"].append(bool(q[0] <= truth[name] <= q[3]))
+        out["rank"].append(float(np.mean(values < truth[name])))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--replicates", type=int, default=20)
     parser.add_argument("--draws", type=int, default=150)
     parser.add_argument("--init", default=CalibrationSettings().init)
+    parser.add_argument("--workers", type=int, default=1,
+                        help="replicates on N local processes (chains then run one by one)")
+    parser.add_argument("--scheduler", help="Dask scheduler address for the replicates")
+    parser.add_argument("--store", help="keep finished replicates here (a rerun resumes)")
     args = parser.parse_args()
     paper = paper_parameters()
-    designs = default_designs()
-    settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2, cores=2,
-                                   init=args.init)
-    with Calibration(synthesize(designs, paper, 0), settings, paper).model:
+    spread = args.workers > 1 or args.scheduler
+    settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2,
+                                   cores=1 if spread else 2, init=args.init)
+    with Calibration(synthesize(default_designs(), paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,
                                                       "cage_sd", "cage_z"]).prior
-    in50, in90, ranks = [], [], []
+    names = (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES, "cage_sd")
+    truths = [{n: float(prior[n].values.ravel()[r]) for n in names}
+              for r in range(args.replicates)]
+    z = prior["cage_z"].values.reshape(args.replicates, -1)
+    units = [(f"replicate_{r:03d}", (r, truths[r], np.exp(truths[r]["cage_sd"] * z[r]),
+                                     settings)) for r in range(args.replicates)]
     start = time.perf_counter()
-    for r in range(args.replicates):
-        truth = {n: float(prior[n].values.ravel()[r]) for n in (*DYNAMIC_PARAMETER_NAMES,
-                                                                 *LIMB_NAMES, "cage_sd")}
-        effects = np.exp(truth["cage_sd"] * prior["cage_z"].values.reshape(
-            args.replicates, -1)[r])
-        world = paper.with_values({n: truth[n] for n in (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES)})
-        census = synthesize(designs, world, 1000 + r, cage_effects=effects)
-        idata, diag, _, _ = calibrate(census, CalibrationSettings(
-            **{**settings.__dict__, "seed": r}), paper, progressbar=False)
-        post = ParameterDraws.from_idata(idata)
-        row50, row90, row_rank = [], [], []
-        for name in WATCHED:
-            values = (post.cage_sd if name == "cage_sd"
-                      else post.values[:, post.names.index(name)])
-            q = np.quantile(values, [0.05, 0.25, 0.75, 0.95])
-            row50.append(q[1] <= truth[name] <= q[2])
-            row90.append(q[0] <= truth[name] <= q[3])
-            row_rank.append(float(np.mean(values < truth[name])))
-        in50.append(row50)
-        in90.append(row90)
-        ranks.append(row_rank)
+    done = run_units(replicate, units, Execution(args.workers, args.scheduler),
+                     Path(args.store) if args.store else None, print)
+    rows = list(done.values())
+    for r, row in enumerate(rows):
         print(f"replicate {r + 1}: truth (rank among the draws) "
-              + ", ".join(f"{n} {truth[n]:.3g} ({q:.2f})" for n, q in zip(WATCHED, row_rank,
-                                                                      strict=True)))
-        print(f"replicate {r + 1}: 90 % intervals hold {sum(row90)}/{len(WATCHED)}, worst R-hat "
-              f"{diag.max_r_hat:.3f}, {diag.divergences} divergences, "
-              f"{diag.sampling_seconds:.0f} s; so far 50 % / 90 % coverage "
-              + ", ".join(f"{n} {np.mean(np.array(in50)[:, j]):.0%}/"
-                          f"{np.mean(np.array(in90)[:, j]):.0%}"
-                          for j, n in enumerate(WATCHED)), flush=True)
-    in50, in90, ranks = np.array(in50), np.array(in90), np.array(ranks)
+              + ", ".join(f"{n} {truths[r][n]:.3g} ({q:.2f})"
+                          for n, q in zip(WATCHED, row["rank"], strict=True)))
+        print(f"replicate {r + 1}: 90 % intervals hold {sum(row['in90'])}/{len(WATCHED)}, "
+              f"worst R-hat {row['max_r_hat']:.3f}, {row['divergences']} divergences, "
+              f"{row['seconds']:.0f} s")
+    in50, in90, ranks = (np.array([row[k] for row in rows]) for k in ("in50", "in90", "rank"))
     print(f"\n{args.replicates} replicates in {time.perf_counter() - start:.0f} s")
     print(f"{'parameter':>14} {'50 % cover':>10} {'90 % cover':>10} {'rank mean':>9}")
     for j, name in enumerate(WATCHED):
