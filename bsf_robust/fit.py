@@ -14,6 +14,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
 from pathlib import Path
 
 import casadi as ca
@@ -32,6 +33,7 @@ from .model import (
     logan10,
 )
 from .observation import ObservationPairs, measure
+from .parallel import SERIAL, Execution, run_units
 from .parameters import LightCurve, LoganCurve, ParameterSet, paper_parameters
 from .simulate import day_step, horizon_function
 
@@ -136,17 +138,83 @@ class CensusFit:
         }
 
 
+@dataclass(frozen=True, eq=False)
+class LeastSquares:
+    """The census least-squares problem in ``z = log(value / initial)``: picklable, its
+    CasADi functions built on first use in each process (multistarts are independent units
+    of :func:`bsf_robust.parallel.run_units`)."""
+
+    census: CensusData
+    names: tuple[str, ...]
+    base: ParameterSet
+
+    @property
+    def initial(self) -> np.ndarray:
+        return np.array([self.base.dynamic()[n] for n in self.names])
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return (-LOG_BOUND * np.ones(len(self.names)), LOG_BOUND * np.ones(len(self.names)))
+
+    @cached_property
+    def _functions(self):
+        predictor = CensusPredictor(self.census, self.names, self.base)
+        sigma = ca.MX.sym("egg_sigma_log")
+        expr, is_egg = predictor.residuals(sigma)
+        residuals = ca.Function("residuals", [predictor.values, sigma], [expr])
+        jacobian = ca.Function("residuals_jac", [predictor.values, sigma],
+                               [ca.jacobian(expr, predictor.values)])
+        return predictor, is_egg, residuals, jacobian
+
+    @property
+    def predictor(self) -> CensusPredictor:
+        return self._functions[0]
+
+    @property
+    def is_egg(self) -> np.ndarray:
+        return self._functions[1]
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_functions"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+
+    def residuals(self, z: np.ndarray, egg_sigma: float) -> np.ndarray:
+        return np.array(self._functions[2](self.initial * np.exp(z), egg_sigma),
+                        dtype=float).ravel()
+
+    def jacobian(self, z: np.ndarray, egg_sigma: float) -> np.ndarray:
+        """d residuals / d z (exact, CasADi)."""
+        values = self.initial * np.exp(z)
+        return np.array(self._functions[3](values, egg_sigma), dtype=float) * values[None, :]
+
+    def solve(self, z0: np.ndarray, egg_sigma: float):
+        """scipy's trust-region least squares from ``z0``, with the exact Jacobian."""
+        return least_squares(self.residuals, z0, jac=self.jacobian, bounds=self.bounds,
+                             args=(egg_sigma,), method="trf", xtol=1e-10, ftol=1e-10,
+                             gtol=1e-10, max_nfev=200)
+
+
+def fit_start(problem: LeastSquares, z0: np.ndarray, egg_sigma: float) -> dict:
+    """One multistart: the solution's ``x``, cost and evaluations."""
+    result = problem.solve(z0, egg_sigma)
+    return {"x": result.x.tolist(), "cost": float(result.cost), "nfev": int(result.nfev)}
+
+
 def fit_census(census: CensusData, names: Sequence[str] = DYNAMIC_PARAMETER_NAMES,
                base: ParameterSet | None = None, starts: int = 4, seed: int = 0,
                start_spread: float = 0.5,
-               progress: Callable[[str], None] | None = None) -> CensusFit:
+               progress: Callable[[str], None] | None = None,
+               execution: Execution = SERIAL) -> CensusFit:
     """Least-squares fit of ``names`` to a census file (SPEC section 3, paper section IV-A).
 
     Variables are ``z = log(value / initial)``, bounded to a factor of 10 around ``base``, with
     the exact Jacobian from CasADi. Residuals are the conditional ones of
     :meth:`ObservationPairs.residuals`; the egg noise scale is estimated from the
     residuals and the fit repeated once with it. Start 0 is ``base`` itself, further starts are
-    lognormal around it (``seed``); the best is kept.
+    lognormal around it (``seed``); the best is kept. The starts are independent units
+    (``execution``: serial, local processes or Dask).
     """
     base = base or paper_parameters()
     bad = [n for n in names if n not in DYNAMIC_PARAMETER_NAMES]
@@ -154,48 +222,28 @@ def fit_census(census: CensusData, names: Sequence[str] = DYNAMIC_PARAMETER_NAME
         raise InputError(f"only the dynamic parameters ({', '.join(DYNAMIC_PARAMETER_NAMES)}) "
                          f"can be fitted to census data, not {', '.join(bad)}")
     clock = time.perf_counter()
-    predictor = CensusPredictor(census, names, base)
-    sigma = ca.MX.sym("egg_sigma_log")
-    expr, is_egg = predictor.residuals(sigma)
-    res_fn = ca.Function("residuals", [predictor.values, sigma], [expr])
-    jac_fn = ca.Function("residuals_jac", [predictor.values, sigma],
-                         [ca.jacobian(expr, predictor.values)])
-    p0 = np.array([base.dynamic()[n] for n in names])
-    if np.any(p0 <= 0):
+    problem = LeastSquares(census, tuple(names), base)
+    if np.any(problem.initial <= 0):
         raise InputError("initial values of fitted parameters must be positive (log scaling)")
-
-    def solve(z0, egg_sigma):
-        def residuals(z):
-            return np.array(res_fn(p0 * np.exp(z), egg_sigma), dtype=float).ravel()
-
-        def jacobian(z):
-            values = p0 * np.exp(z)
-            return np.array(jac_fn(values, egg_sigma), dtype=float) * values[None, :]
-
-        return least_squares(residuals, z0, jac=jacobian, bounds=bounds, method="trf",
-                             xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200), jacobian
-
     rng = np.random.default_rng(seed)
-    bounds = (-LOG_BOUND * np.ones(len(names)), LOG_BOUND * np.ones(len(names)))
     candidates = [np.zeros(len(names))] + [
-        np.clip(start_spread * rng.standard_normal(len(names)), *bounds) * 0.999
+        np.clip(start_spread * rng.standard_normal(len(names)), *problem.bounds) * 0.999
         for _ in range(max(starts, 1) - 1)]
-    best, start_costs, egg_sigma = None, [], 0.1
-    for k, z0 in enumerate(candidates):
-        result, _ = solve(z0, egg_sigma)
-        start_costs.append(float(result.cost))
-        if progress:
-            progress(f"start {k + 1}/{len(candidates)}: cost {result.cost:.6g} "
-                     f"({result.nfev} evaluations)")
-        if best is None or result.cost < best.cost:
-            best = result
-    if best is None or not np.all(np.isfinite(best.x)):
+    egg_sigma = 0.1
+    units = [(f"start_{k:03d}", (problem, z0, egg_sigma)) for k, z0 in enumerate(candidates)]
+    done = run_units(fit_start, units, execution, progress=progress)
+    start_costs = [done[key]["cost"] for key, _ in units]
+    if progress:
+        progress("start costs: " + ", ".join(f"{c:.6g}" for c in start_costs))
+    x = np.array(min(done.values(), key=lambda r: r["cost"])["x"])
+    if not np.all(np.isfinite(x)):
         raise NumericalError("least squares did not return finite estimates")
+    predictor, is_egg, p0 = problem.predictor, problem.is_egg, problem.initial
     # Re-weight with the egg noise the residuals show, then polish from the best start.
-    egg_sigma *= float(np.sqrt(np.mean(best.fun[is_egg] ** 2)))
-    best, jacobian = solve(best.x, egg_sigma)
+    egg_sigma *= float(np.sqrt(np.mean(problem.residuals(x, egg_sigma)[is_egg] ** 2)))
+    best = problem.solve(x, egg_sigma)
     values = p0 * np.exp(best.x)
-    jac = jacobian(best.x)
+    jac = problem.jacobian(best.x, egg_sigma)
     dispersion = float(np.mean(best.fun[~is_egg] ** 2))  # 1 if the Binomial model holds
     weights = np.where(is_egg, 1.0, 1.0 / np.sqrt(max(dispersion, 1e-12)))
     jac_w = weights[:, None] * jac

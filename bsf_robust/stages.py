@@ -74,6 +74,7 @@ class FitSettings(Settings):
     curve: str | None = option(None, "which Logan-10 curve temperature response data "
                                "describe (needed for temperature_c,response data)",
                                choices=LOGAN_CURVES)
+    execution: Execution = group(Execution, "execution (multistarts)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,7 +99,7 @@ def run_fit(settings: FitSettings, census: CensusData, params: ParameterSet,
     from .fit import fit_census
 
     fit = fit_census(census, settings.parameters, params, starts=settings.starts,
-                     seed=settings.seed, progress=progress)
+                     seed=settings.seed, progress=progress, execution=settings.execution)
     report = fit.to_dict() | {"data": census.source, "seed": settings.seed,
                               "starts": settings.starts}
     title = f"least-squares fit to {Path(census.source or 'census').name}"

@@ -16,7 +16,7 @@ from bsf_robust.observation import ObservationNoise
 from bsf_robust.parallel import Execution, run_units
 from bsf_robust.posterior import ParameterDraws
 
-DAYS, DRAWS = 8, 60  # a short season keeps the studies quick
+DAYS, DRAWS = 6, 60  # a short season (as test_planning's) keeps the studies quick
 
 
 def study(paper, cages: int, cage_sd: float, **options):

@@ -27,6 +27,7 @@ from bsf_robust.fit import (
 )
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
 from bsf_robust.observation import ObservationNoise
+from bsf_robust.parallel import Execution
 from bsf_robust.parameters import Cage, LoganCurve, ParameterSet
 
 FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
@@ -64,6 +65,16 @@ def test_noise_free_subset_fit_is_exact(paper):
     fit = fit_census(census, ["k_ovi", "gamma_f"], paper, starts=1)
     assert fit.estimate("k_ovi") == pytest.approx(0.79 * 1.3, rel=2e-3)
     assert fit.estimate("gamma_f") == pytest.approx(0.3513 * 0.8, rel=2e-3)
+
+
+def test_multistarts_on_local_processes_equal_the_serial_fit(paper):
+    """The starts are independent units: two local processes give the serial fit."""
+    truth = paper.with_dynamic(k_ovi=0.79 * 1.3, gamma_f=0.3513 * 0.8)
+    census = synthesize(default_designs()[:2], truth, seed=0)
+    serial, spread = (fit_census(census, ["k_ovi", "gamma_f"], paper, starts=3,
+                                 execution=Execution(workers=w)) for w in (1, 2))
+    assert spread.start_costs == serial.start_costs
+    np.testing.assert_array_equal(spread.estimates, serial.estimates)
 
 
 def test_prediction_jacobian_matches_finite_differences(paper):

@@ -140,3 +140,24 @@ def test_replan_bad_input_is_one_line_exit_2(quick_run, tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_census_no_model_can_produce_is_refused_in_one_line(quick_run, tmp_path, capsys):
+    """Survivors more than were alive the day before (every draw's likelihood would be
+    zero): the census check refuses it before any update (exit 2, one line)."""
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    running_census(census, 4)
+    rows = census.read_text().splitlines()
+    for row, females in ((-3, 450), (-2, 460)):  # days 2 and 3: 460 survivors of 450
+        cells = rows[row].split(",")
+        cells[7] = str(females)
+        rows[row] = ",".join(cells)
+    census.write_text("\n".join(rows) + "\n")
+    code = main(["replan", "--quiet", "--census", str(census), "--posterior",
+                 str(run / "calibrate"), "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert "count rises from 450 to 460" in err
+    assert not (tmp_path / "x").exists()
+
