@@ -245,6 +245,9 @@ predictive with observation noise (the noise-free model band holds
             ("pair.png", "Pair plot of the most correlated parameters.")):
         doc.figure(f"calibrate_{name}", post.figures[name], caption)
 
+    if "plausibility" in diag:  # runs calibrated before it was recorded have none
+        _plausibility(doc, diag["plausibility"])
+
     key = "ST" if sens.method == "sobol" else "mu_star"
     space = (f"each of the 12 dynamic parameters uniform on &plusmn;{sens_settings.spread:.0%} "
              "of its value" if sens_settings.space == "parameters" else
@@ -357,6 +360,36 @@ def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
                      f"{values.std():.3g}", f"{lo:.3g} .. {hi:.3g}",
                      f"{values.std() / prior['sd']:.2f}"])
     return rows
+
+
+def _plausibility(doc: _Doc, found: dict) -> None:
+    """The model's adult-fly figures next to the published ranges (from diagnostics.json)."""
+    paper, median = found["parameter set"], found["posterior median"]
+    feeds = list(paper["model"])
+    water, none = paper["model"]["water"], paper["model"]["none"]
+    eggs = paper["published"][0]
+    doc.section("plausibility", "Plausibility against the literature", f"""
+The model's adult-fly figures at {paper['climate']['temperature_c']:g} C and
+{paper['climate']['light_h']:g} h light over a lifetime ({paper['lifetime_days']} days), per
+feed, with the parameter set and with the posterior median, next to published figures (eggs
+per female: m_e / N_f0; longevity: the mean female lifespan; pre-oviposition: the first day by
+which 1 % of the lifetime's eggs are laid). The parameter set lays
+{water['eggs_per_female_cycle_mg']:.2f} mg per female with water in a 14-day cycle, where
+{html.escape(eggs['source'])} found {eggs['low']:g}-{eggs['high']:g} mg: absolute yields, and the
+money of the profit objective and of the daily table, are off by that factor; comparisons
+between plans scale with the same fecundity. A census of your own cages recalibrates it
+(bsf-robust calibrate). Table II makes a cage without feed ("none") lay more than one with
+water ({none['eggs_per_female_mg']:.3f} against {water['eggs_per_female_mg']:.3f} mg per
+female): its egg production multiplier k_fed2 is the larger, as printed in the paper.""")
+    rows = []
+    for pub in paper["published"]:
+        key = pub["key"]
+        rows.append([f"{pub['label']} ({pub['unit']})",
+                     f"{pub['low']:g}-{pub['high']:g} ({pub['conditions']}; {pub['source']})",
+                     *(f"{paper['model'][f][key]:.2f}" for f in feeds),
+                     f"{median['model']['water'][key]:.2f}"])
+    doc.table(["figure", "published", *(f"model, {f}" for f in feeds),
+               "posterior median, water"], rows)
 
 
 def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:

@@ -27,6 +27,7 @@ from .model import CURVE_GRID_C, DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERAT
 from .observation import OBSERVED_COLUMNS, ObservationNoise
 from .parallel import Execution
 from .parameters import CageOptions, ParameterSet
+from .plausibility import plausibility
 from .plots import (
     most_correlated,
     plot_census_fit,
@@ -196,7 +197,10 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
         "data": census.source, "provenance": list(census.provenance),
         "experiments": [e.name for e in census],
         "parameter_names": list(names),
-        "predictive_coverage_90": coverage, "model_band_coverage_90": coverage_model}
+        "predictive_coverage_90": coverage, "model_band_coverage_90": coverage_model,
+        "plausibility": {"parameter set": plausibility(params), "posterior median":
+                         plausibility(params.with_values(dict(zip(
+                             names, np.median(draws.values, axis=0).tolist(), strict=True))))}}
     figures = {
         "trace_rank.png": png(plot_rank, idata, [*names, *cal.hyper_names()]),
         "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),

@@ -205,6 +205,9 @@ def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
         manifest = json.loads((run / stage / "manifest.json").read_text())
         assert set(files) <= set(manifest["files"])
     assert (reports / "report.html").exists() and (reports / "report.md").exists()
+    md = (reports / "report.md").read_text()
+    assert "## Plausibility against the literature" in md and "Macavei et al. 2020" in md
+    assert 'a cage without feed ("none") lay more than one with water' in md
     capsys.readouterr()
     assert main(args) == 0
     assert "ran: none" in capsys.readouterr().out
