@@ -329,7 +329,7 @@ def test_report_renders_in_headless_chromium(quick_run, tmp_path):
     raw = proc.stdout.split(marker, 1)[1].split('"', 1)[0]
     result = json.loads(raw.replace("&quot;", '"'))
     assert result["title"] == "bsf-robust report"
-    assert result["sections"] == 8 and result["tables"] >= 8
+    assert result["sections"] == 9 and result["tables"] >= 9
     assert result["images"] >= 11 and result["unloaded"] == 0
     assert result["links"] >= 8 and result["broken"] == 0
 
