@@ -40,7 +40,13 @@ from .model import (
     logan_denominator,
     logan_t_let_max,
 )
-from .observation import OBSERVED_COLUMNS, ObservationNoise, ObservationPairs, measure
+from .observation import (
+    OBSERVED_COLUMNS,
+    ObservationNoise,
+    ObservationPairs,
+    cell_quantiles,
+    measure,
+)
 from .parameters import ParameterSet, paper_parameters
 from .posterior import ParameterDraws
 from .priors import (
@@ -534,7 +540,7 @@ def band_coverage(observed: np.ndarray, predicted: np.ndarray,
                   level: float = 0.9) -> float:
     """Share of observed cells inside the central ``level`` band of the predictive draws
     (observed: (experiment, day, 3), predicted: (draws, experiment, day, 3))."""
-    lo, hi = np.nanquantile(predicted, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    lo, hi = cell_quantiles(predicted, [(1 - level) / 2, (1 + level) / 2])
     seen = np.isfinite(observed) & np.isfinite(lo)
     seen[:, 0, :] = False  # day 0 is the set-up, not an observation
     inside = (observed >= lo) & (observed <= hi)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from dataclasses import dataclass
 
 import casadi as ca
@@ -51,6 +52,15 @@ def measure(states):
     import pytensor.tensor as pt
 
     return pt.stack(columns, axis=-1)
+
+
+def cell_quantiles(predicted: np.ndarray, q) -> np.ndarray:
+    """Quantiles over draws (axis 0) of predicted census cells. Cells past an experiment's
+    last day (a census of unequal horizons, e.g. a running cage among finished ones) are NaN
+    in every draw and stay NaN, without numpy's all-NaN warning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
+        return np.nanquantile(predicted, q, axis=0)
 
 
 def live_flies(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

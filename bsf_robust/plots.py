@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 from .io import atomic_path
+from .observation import cell_quantiles
 from .simulate import Trajectory
 
 
@@ -178,7 +179,7 @@ def plot_predictive_bands(census, predicted: np.ndarray, path: str | Path, title
     predicted: (draws, experiment, day, 3) as :func:`bsf_robust.calibrate.census_predictive`
     gives it, with or without observation noise: ``title`` must say which.
     """
-    quantiles = np.nanquantile(predicted, [0.05, 0.5, 0.95], axis=0)
+    quantiles = cell_quantiles(predicted, [0.05, 0.5, 0.95])
     fig, axes = _grid(len(census))
     for e, (ax, exp) in enumerate(zip(axes, census, strict=True)):
         days = np.arange(exp.n_days + 1)
