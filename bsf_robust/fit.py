@@ -148,8 +148,10 @@ class LeastSquares:
     names: tuple[str, ...]
     base: ParameterSet
 
-    @property
+    @cached_property
     def initial(self) -> np.ndarray:
+        """The base values of the fitted parameters (computed once: every residual and
+        Jacobian evaluation scales by them)."""
         return np.array([self.base.dynamic()[n] for n in self.names])
 
     @property

@@ -140,11 +140,16 @@ class ParameterDraws:
     @classmethod
     def load(cls, path: str | Path) -> ParameterDraws:
         """Read ``posterior.nc`` (ArviZ InferenceData netCDF)."""
-        import arviz as az
-
         path = Path(path)
         if path.is_dir():
             path = path / "posterior.nc"
+        return cls.from_idata(cls.read_idata(path), str(path))
+
+    @staticmethod
+    def read_idata(path: Path):
+        """The InferenceData of a ``posterior.nc``, with one-line errors."""
+        import arviz as az
+
         try:
             idata = az.from_netcdf(path)
         except FileNotFoundError:
@@ -154,4 +159,4 @@ class ParameterDraws:
                              str(path)) from None
         if "posterior" not in idata.groups():
             raise InputError("no posterior group", str(path))
-        return cls.from_idata(idata, str(path))
+        return idata

@@ -23,14 +23,14 @@ simulation through the observed days, i.e. the updated predictive, not a reset.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.special import logsumexp
 
-from .artefacts import Manifest
+from .artefacts import MANIFEST, Manifest
+from .control import EGG
 from .data import CensusData, Experiment
 from .errors import InputError, NumericalError
 from .observation import OBSERVED_COLUMNS, ObservationPairs, measure
@@ -104,14 +104,15 @@ def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.
     effect integrated over ``samples`` standard-normal effects per draw."""
     n = len(draws)
     rng = np.random.default_rng([seed, 9])
-    repeated = draws.subset(np.repeat(np.arange(n), samples))
-    sigma = np.repeat(egg_sigma_log, samples)
+    each = np.repeat(np.arange(n), samples)
 
-    def loglik(z: np.ndarray) -> np.ndarray:
-        cages = repeated.with_cage_effects(z.ravel(), draws.source)
-        return cage_log_likelihood(exp, cages, params, sigma).reshape(n, samples)
+    def loglik(rows: ParameterDraws, sigma: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """log L of draw i of ``rows`` as the cage with effect z[i, m]: (n, samples)."""
+        cages = rows.subset(each).with_cage_effects(z.ravel(), draws.source)
+        return cage_log_likelihood(exp, cages, params, sigma[each]).reshape(n, samples)
 
-    log_w = logsumexp(loglik(rng.standard_normal((n, samples))), axis=1) - np.log(samples)
+    log_w = logsumexp(loglik(draws, egg_sigma_log, rng.standard_normal((n, samples))),
+                      axis=1) - np.log(samples)
     if not np.isfinite(log_w).any():
         raise NumericalError(f"no posterior draw can produce the census of '{exp.name}' "
                              "(every weight is zero): check the census, or recalibrate")
@@ -122,9 +123,7 @@ def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.
     chosen = rng.choice(n, size=n, p=weights / weights.sum())
     z = rng.standard_normal((n, samples))
     fresh = draws.subset(chosen)
-    sub = fresh.subset(np.repeat(np.arange(n), samples))
-    ll = cage_log_likelihood(exp, sub.with_cage_effects(z.ravel(), draws.source), params,
-                             np.repeat(egg_sigma_log[chosen], samples)).reshape(n, samples)
+    ll = loglik(fresh, egg_sigma_log[chosen], z)
     p = np.exp(ll - ll.max(axis=1, keepdims=True))
     pick = np.array([rng.choice(samples, p=row / row.sum()) for row in p])
     updated = fresh.with_cage_effects(
@@ -175,11 +174,9 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
 
 def load_posterior(path: Path):
     """Draws, their egg noise scale and the InferenceData of a ``posterior.nc``."""
-    import arviz as az
-
     path = path / "posterior.nc" if path.is_dir() else path
-    draws = ParameterDraws.load(path)
-    idata = az.from_netcdf(path)
+    idata = ParameterDraws.read_idata(path)
+    draws = ParameterDraws.from_idata(idata, str(path))
     if EGG_SIGMA_NAME not in idata.posterior:
         raise InputError(f"the posterior has no {EGG_SIGMA_NAME}: replanning needs a "
                          "calibrated posterior (bsf-robust calibrate)", str(path))
@@ -189,7 +186,7 @@ def load_posterior(path: Path):
 def _final_egg_mass(draws: ParameterDraws, params: ParameterSet, cage: Cage,
                     schedule: Schedule) -> np.ndarray:
     states = BatchSimulator(schedule.n_days).run(draws.theta(params, cage), schedule)
-    return states[:, -1, -1]
+    return states[:, -1, EGG]
 
 
 def _band(values: np.ndarray) -> dict:
@@ -221,10 +218,9 @@ def _recalibrate(exp: Experiment, census: CensusData, idata, posterior: Path,
     from .stages import run_calibrate
 
     folder = posterior if posterior.is_dir() else posterior.parent
-    manifest = folder / "manifest.json"
     earlier = CalibrationSettings()
-    if manifest.exists():
-        earlier = from_dict(CalibrationSettings, json.loads(manifest.read_text())["settings"])
+    if (folder / MANIFEST).exists():
+        earlier = from_dict(CalibrationSettings, Manifest.read(folder).settings)
     history = census_of(idata)
     if exp.name in [e.name for e in history]:
         raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
