@@ -109,7 +109,7 @@ def main() -> None:
     horizon = ScheduleOptimizer(OCPSettings(), 1)
     print(f"\nPart 2: {len(theta)} new cages from the section 7 prior, constant climate, 8 h")
     for temperature_c in (30.0, 33.0, 35.0, 37.0, 40.0):
-        states = horizon._simulate(Schedule.constant(temperature_c, 8.0, 14), theta)
+        states = horizon._simulate(theta, Schedule.constant(temperature_c, 8.0, 14))
         broken = ~np.isfinite(states).all(axis=(1, 2))
         reserve = states[:, :, STATE_INDEX["E_f"]].min(axis=1) / theta[:, THETA_INDEX[
             "n_female_0"]]

@@ -43,6 +43,10 @@ MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
 #: run away; a solution on this box is reported as a failure.
 AUX_BOUND = 50.0
 EGG = STATE_INDEX["egg_mass_mg"]
+#: Climate of the days past a cage's own horizon in the compiled scenario function (a cycle
+#: shorter than the function, a room's later-stocked cages): their eggs weigh nothing, and
+#: the benchmark climate keeps their states, and so the gradient's zeros, finite.
+PAD_CLIMATE = (25.0, 16.0)
 #: Status of a warm start under which some scenario's states are not finite: cages whose
 #: energy curve falls off below the climate lose their reserves faster than the fixed-step
 #: integrator can follow (the exact solution has the flies dead within hours).
@@ -68,6 +72,24 @@ class ObjectiveWeights(Settings):
         """Input cost ``sum_k R11 (T_k - T_amb)^2 + R22 tau_k^2`` (numpy or CasADi rows)."""
         terms = self.R11 * (temperature_c - self.T_amb) ** 2 + self.R22 * light_h ** 2
         return ca.sum2(terms) if isinstance(terms, (ca.SX, ca.MX)) else np.sum(terms, axis=-1)
+
+
+def day_weights(n_days: int, q: float, s: float, horizon: int | None = None) -> np.ndarray:
+    """The weights of :func:`egg_loss` on the egg mass of days 0..horizon: Q on the days
+    before ``n_days``, S on day ``n_days`` and none after (``horizon`` >= ``n_days``)."""
+    weights = np.zeros((horizon or n_days) + 1)
+    weights[:n_days] = q
+    weights[n_days] = s
+    return weights
+
+
+def cage_schedule(schedule: Schedule, start: int) -> Schedule:
+    """The climate a cage stocked on day ``start`` of a room's schedule lives under, from
+    its own day 0, padded to the room's length with :data:`PAD_CLIMATE` (days it does not
+    live)."""
+    pad = np.ones(start)
+    return Schedule(np.r_[schedule.temperature_c[start:], PAD_CLIMATE[0] * pad],
+                    np.r_[schedule.light_h[start:], PAD_CLIMATE[1] * pad])
 
 
 def egg_loss(eggs_mg, q: float, s: float):
@@ -161,6 +183,10 @@ class OCPSettings(Settings):
     hessian_memory: int = option(60, "IPOPT's limited-memory Hessian: number of gradient "
                                  "pairs kept (IPOPT's default 6 stalls on heavy-tailed "
                                  "scenario sets)", minimum=1, metavar="K")
+    cage_starts: tuple[int, ...] = option((0,), "a room: one climate for cages stocked on "
+                                          "these days of the horizon, each laying until "
+                                          "its end; the objective sums the cages' eggs",
+                                          flag="--cage-starts", metavar="DAYS")
     tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
     max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
@@ -168,6 +194,18 @@ class OCPSettings(Settings):
     integrator: Integrator = DEFAULT_INTEGRATOR
     threads: int = 2
 
+    def __post_init__(self):
+        super().__post_init__()
+        try:
+            starts = tuple(int(day) for day in self.cage_starts)
+        except (TypeError, ValueError):
+            raise InputError(f"--cage-starts must be whole days, got "
+                             f"{','.join(map(str, self.cage_starts))}") from None
+        bad = [day for day in starts if not 0 <= day < self.n_days]
+        if not starts or bad or len(set(starts)) < len(starts):
+            raise InputError(f"--cage-starts must be distinct days 0..{self.n_days - 1} of "
+                             f"the {self.n_days}-day horizon, got {','.join(map(str, starts))}")
+        object.__setattr__(self, "cage_starts", starts)
 
     def egg_weights(self) -> tuple[float, float]:
         """(Q, S) of :func:`egg_loss`: the paper's weights, or (0, value per g) for profit."""
@@ -189,6 +227,26 @@ class OCPSettings(Settings):
         schedule: egg loss plus input cost, as the NLP computes it."""
         return (egg_loss(eggs_mg, *self.egg_weights())
                 + self.input_cost(schedule.temperature_c, schedule.light_h))
+
+    def egg_outcomes(self, schedule: Schedule, theta: np.ndarray, run
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Per scenario (row of ``theta``): the egg part of the objective and the final egg
+        mass, each summed over the room's cages (``cage_starts``; one cage by default).
+        ``run(theta, schedule)`` simulates: states (scenarios, n_days + 1, 11)."""
+        q, s = self.egg_weights()
+        loss, final = 0.0, 0.0
+        for start in self.cage_starts:
+            eggs = run(theta, cage_schedule(schedule, start))[:, :schedule.n_days - start + 1,
+                                                              EGG]
+            loss, final = loss + egg_loss(eggs, q, s), final + eggs[:, -1]
+        return loss, final
+
+    def judge(self, schedule: Schedule, theta: np.ndarray, run
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Per scenario: the OCP objective (the room's eggs plus the one climate's input
+        cost) and the room's final egg mass, as the NLP computes them."""
+        loss, final = self.egg_outcomes(schedule, theta, run)
+        return loss + self.input_cost(schedule.temperature_c, schedule.light_h), final
 
 
 @dataclass(frozen=True)
@@ -265,12 +323,23 @@ class ScheduleOptimizer:
     """Builds and solves the OCP for a set of scenarios (parameter vectors theta).
 
     The NLP is built once per (settings, number of scenarios); scenario parameters are NLP
-    parameters, so new draws re-use the same solver.
+    parameters, so new draws re-use the same solver. ``horizon`` (>= the settings' days):
+    the compiled scenario function to use, so a search over cycle lengths compiles one
+    function (the days past a cycle are padded and weigh nothing).
     """
 
-    def __init__(self, settings: OCPSettings = OCPSettings(), n_scenarios: int = 1):
+    def __init__(self, settings: OCPSettings = OCPSettings(), n_scenarios: int = 1,
+                 horizon: int | None = None):
         self.settings = settings
         self.n_scenarios = n_scenarios
+        self.horizon = horizon or settings.n_days
+        if self.horizon < settings.n_days:
+            raise InputError(f"a {self.horizon}-day scenario function cannot plan "
+                             f"{settings.n_days} days")
+        if settings.transcription == "multiple" and (self.horizon != settings.n_days
+                                                     or len(settings.cage_starts) > 1):
+            raise InputError("multiple shooting plans one cage over its own horizon: use "
+                             "--transcription single for rooms and cycle searches")
         self._build()
 
     # Scaled controls in [0, 1]: T = T_lo + 25 v, tau = tau_lo + 22 w.
@@ -286,18 +355,13 @@ class ScheduleOptimizer:
         scale = ca.MX.sym("loss_scale")
         temperature_c, light_h = self._unscale(v)
         controls = ca.vertcat(temperature_c, light_h)
-        egg_weights = ca.DM(s.egg_weights())
         effort = s.input_cost(temperature_c, light_h)
         g_parts, lbg, ubg, extra = [], [], [], []
         if s.transcription == "single":
-            fn = scenario_function(n, s.integrator)
-            mapped = fn.map(m, "thread", s.threads) if m > 1 else fn
-            loss, final_mg = mapped(ca.repmat(controls, 1, m), theta,
-                                    ca.repmat(egg_weights, 1, m))
+            loss, final_mg = self._single_shooting(controls, theta)
             loss = loss / scale
         else:
-            loss, final_mg, states_var, g, bounds = self._multiple_shooting(controls, theta,
-                                                                            egg_weights)
+            loss, final_mg, states_var, g, bounds = self._multiple_shooting(controls, theta)
             loss = loss / scale
             extra.append(("states", states_var, 0.0, np.inf))
             g_parts.append(g)
@@ -344,6 +408,32 @@ class ScheduleOptimizer:
         self._extra = [(role, int(var.numel()), lo, hi) for role, var, lo, hi in extra]
         self._horizon = horizon_function(day_step(integrator=s.integrator), n)
 
+    def _single_shooting(self, controls, theta):
+        """Egg loss and final egg mass per scenario (1 x m rows), summed over the room's
+        cages: one mapped call of the compiled scenario function over cages x scenarios,
+        each cage under the room's climate from its stocking day, padded to the function's
+        horizon with :data:`PAD_CLIMATE` and weighed only over its own days (Eq. 21's egg
+        mass)."""
+        s, n, m, h = self.settings, self.settings.n_days, self.n_scenarios, self.horizon
+        starts = s.cage_starts
+        q, s_w = s.egg_weights()
+        fn = scenario_function(h, s.integrator)
+        columns, weights, picks = [], [], []
+        for start in starts:
+            days = n - start
+            pad = ca.repmat(ca.DM(PAD_CLIMATE), 1, h - days)
+            columns.append(ca.repmat(ca.horzcat(controls[:, start:], pad), 1, m))
+            weights.append(np.tile(day_weights(days, q, s_w, h), m))
+            picks.append(np.tile(np.eye(h + 1)[days], m))
+        width = m * len(starts)
+        mapped = fn.map(width, "thread", s.threads) if width > 1 else fn
+        loss, final_mg = mapped(ca.horzcat(*columns), ca.repmat(theta, 1, len(starts)),
+                                ca.DM(np.concatenate(weights)).T,
+                                ca.DM(np.concatenate(picks)).T)
+        cages = range(len(starts))
+        return (sum(loss[:, j * m:(j + 1) * m] for j in cages),
+                sum(final_mg[:, j * m:(j + 1) * m] for j in cages))
+
     def _cvar(self, losses, alpha: float, suffix: str, extra, g_parts, lbg, ubg):
         """Rockafellar-Uryasev CVaR of a row of losses in the chosen form, its variables
         (``eta``, and for the epigraph ``z``, with ``suffix``) added to ``extra`` and the
@@ -361,7 +451,7 @@ class ScheduleOptimizer:
         ubg.append(np.full(m, np.inf))
         return eta + ca.sum2(z) / (alpha * m)
 
-    def _multiple_shooting(self, controls, theta, egg_weights):
+    def _multiple_shooting(self, controls, theta):
         """States of every scenario and day as variables, continuity as constraints."""
         n, m = self.settings.n_days, self.n_scenarios
         step = day_step(integrator=self.settings.integrator).map(n * m, "thread",
@@ -375,7 +465,7 @@ class ScheduleOptimizer:
         n0 = theta[THETA_INDEX["n_female_0"], per_day]
         gap = (nxt - states) / ca.repmat(n0, N_STATES, 1)  # scaled by the cage size
         eggs = ca.vertcat(ca.MX.zeros(1, m), ca.reshape(states[EGG, :], n, m))  # day 0..n
-        loss = egg_loss(eggs.T, egg_weights[0], egg_weights[1]).T
+        loss = egg_loss(eggs.T, *self.settings.egg_weights()).T
         return loss, eggs[n, :], ca.vec(states), ca.vec(gap), np.zeros(N_STATES * n * m)
 
     def warm_start(self, theta: np.ndarray, start: Schedule, box: ControlBox = MODEL_BOX
@@ -387,21 +477,21 @@ class ScheduleOptimizer:
         s, n = self.settings, self.settings.n_days
         start = box.with_applied(start)
         v0 = self._scale(start)
-        states0 = self._simulate(start, theta)  # m x (n+1) x 11
-        mean_loss = float(np.abs(self._losses(states0[:, :, EGG])).mean())
+        losses0, final0 = s.egg_outcomes(start, theta, self._simulate)
+        mean_loss = float(np.abs(losses0).mean())
         loss_scale = max(mean_loss, 1e-9) if np.isfinite(mean_loss) else float("nan")
-        loss0 = self._losses(states0[:, :, EGG]) / loss_scale
+        loss0 = losses0 / loss_scale
         var = np.quantile(loss0, 1 - s.alpha)
         short0 = np.zeros(len(theta))
         if s.min_egg_mass_mg is not None:
-            short0 = ((s.min_egg_mass_mg - states0[:, -1, EGG])
-                      / max(s.min_egg_mass_mg, 1.0))
+            short0 = (s.min_egg_mass_mg - final0) / max(s.min_egg_mass_mg, 1.0)
         var_c = np.quantile(short0, s.confidence)
-        warm = {"states": states0[:, 1:, :].reshape(-1),  # the warm start's trajectories
-                "eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
+        warm = {"eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
                 "z": np.maximum(loss0 - var, 0.0),  # excess over VaR: the tightest feasible z
                 "t": np.full(1, loss0.max()),  # epigraph at the worst loss
                 "eta_c": np.full(1, var_c), "z_c": np.maximum(short0 - var_c, 0.0)}
+        if s.transcription == "multiple":  # the warm start's trajectories
+            warm["states"] = self._simulate(theta, start)[:, 1:, :].reshape(-1)
         lower, upper = np.zeros((2, n)), np.ones((2, n))
         if box.temperature_c is not None:
             (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, box.temperature_c
@@ -453,14 +543,13 @@ class ScheduleOptimizer:
         schedule = box.with_applied(Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
                                              np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo,
                                                      l_hi)))
-        states = self._simulate(schedule, theta)
-        per_scenario = s.objectives(schedule, states[:, :, EGG])
+        per_scenario, final_mg = s.judge(schedule, theta, self._simulate)
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
         return OCPResult(schedule, s, status,
                          bool(stats.get("success", False)),
                          risk_measure(per_scenario, s.mode, s.alpha),
-                         int(stats.get("iter_count", -1)), seconds, states[:, -1, EGG],
+                         int(stats.get("iter_count", -1)), seconds, final_mg,
                          per_scenario, kkt, v_opt)
 
     def _scale(self, schedule: Schedule) -> np.ndarray:
@@ -468,30 +557,29 @@ class ScheduleOptimizer:
         return np.vstack([(schedule.temperature_c - t_lo) / (t_hi - t_lo),
                           (schedule.light_h - l_lo) / (l_hi - l_lo)])
 
-    def _losses(self, eggs_mg: np.ndarray) -> np.ndarray:
-        """Egg-related loss per scenario from egg trajectories (m x n+1), as in the NLP."""
-        return egg_loss(eggs_mg, *self.settings.egg_weights())
-
-    def _simulate(self, schedule: Schedule, theta: np.ndarray) -> np.ndarray:
+    def _simulate(self, theta: np.ndarray, schedule: Schedule) -> np.ndarray:
         controls = schedule.controls()
         return np.stack([np.array(self._horizon(controls, th), dtype=float).T for th in theta])
 
 
 @lru_cache(maxsize=4)
 def scenario_function(n_days: int, integrator: Integrator = DEFAULT_INTEGRATOR) -> ca.Function:
-    """Egg-related loss of one scenario and its final egg mass, ``(U, theta, (Q, S)) ->
-    (-(S m_e(t_f) + Q sum_{k<N} m_e(t_k)) / 1000, m_e(t_f) in mg)``, compiled to C with its
-    Jacobian (cached per machine).
+    """Egg-related loss of one scenario and one day's egg mass, ``(U, theta, w, pick) ->
+    (-w . m_e / 1000, pick . m_e in mg)`` over the egg mass m_e of days 0..n_days (Eq. 21),
+    compiled to C with its Jacobian (cached per machine). With ``w`` from
+    :func:`day_weights` the loss is :func:`egg_loss` of any horizon up to ``n_days``, so one
+    compiled function serves every cycle length and every cage of a room.
 
     Mapped over scenarios in the NLP; its first derivatives come from the compiled Jacobian,
     so IPOPT runs with a limited-memory Hessian.
     """
     controls = ca.MX.sym("U", 2, n_days)
     theta = ca.MX.sym("theta", N_THETA)
-    weights = ca.MX.sym("egg_weights", 2)
+    weights = ca.MX.sym("day_weights", 1, n_days + 1)
+    pick = ca.MX.sym("pick", 1, n_days + 1)
     eggs = horizon_function(day_step(integrator=integrator), n_days)(controls, theta)[EGG, :]
-    loss = egg_loss(eggs, weights[0], weights[1])
-    fn = ca.Function(f"scenario_{n_days}d", [controls, theta, weights], [loss, eggs[n_days]])
+    fn = ca.Function(f"scenario_{n_days}d", [controls, theta, weights, pick],
+                     [-ca.dot(weights, eggs) / 1000, ca.dot(pick, eggs)])
     return compiled(fn, ("-O1",), with_jacobian=True)
 
 
@@ -543,20 +631,21 @@ def default_starts(n_days: int) -> tuple[Schedule, ...]:
 
 def optimize(theta: np.ndarray, settings: OCPSettings = OCPSettings(),
              starts: tuple[Schedule, ...] | None = None, progress=None,
-             box: ControlBox = MODEL_BOX) -> OCPResult:
+             box: ControlBox = MODEL_BOX, horizon: int | None = None) -> OCPResult:
     """Solve the OCP for scenarios ``theta`` from each warm start; keep the best.
 
     ``cvar`` and ``worst`` continue from the ``mean`` solution over the same scenarios
     (solved first from the same starts): the risk-neutral optimum is where a risk-averse
     one usually lies close to, and the tail objectives are flatter far from it.
+    ``horizon``: the compiled scenario function's (:class:`ScheduleOptimizer`).
     Raises :class:`NumericalError` with IPOPT's status if no start converges.
     """
     theta = np.atleast_2d(theta)
     starts = tuple(starts or default_starts(settings.n_days))
     if settings.mode in ("cvar", "worst"):
-        mean = optimize(theta, replace(settings, mode="mean"), starts, progress, box)
+        mean = optimize(theta, replace(settings, mode="mean"), starts, progress, box, horizon)
         starts = (*starts, mean.schedule)
-    optimizer = ScheduleOptimizer(settings, theta.shape[0])
+    optimizer = ScheduleOptimizer(settings, theta.shape[0], horizon)
     best, statuses = None, []
     for k, start in enumerate(starts):
         result = optimizer.solve(theta, start, box)

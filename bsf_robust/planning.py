@@ -26,7 +26,6 @@ import numpy as np
 from scipy import stats
 
 from .control import (
-    EGG,
     MODEL_BOX,
     ControlBox,
     OCPResult,
@@ -168,12 +167,9 @@ class Validation:
 def validate(schedule: Schedule, in_sample: np.ndarray, held_out: np.ndarray,
              settings: OCPSettings, seed: int) -> Validation:
     """In-sample and held-out risk measure and egg mass of ``schedule`` (theta arrays)."""
-    sim = BatchSimulator(settings.n_days)
-    judged = []
-    for theta in (in_sample, held_out):
-        eggs = sim.run(theta, schedule)[:, :, EGG]
-        judged.append((settings.objectives(schedule, eggs), eggs[:, -1]))
-    (obj_in, eggs_in), (obj_out, eggs_out) = judged
+    run = BatchSimulator(settings.n_days).run
+    (obj_in, eggs_in), (obj_out, eggs_out) = (settings.judge(schedule, theta, run)
+                                              for theta in (in_sample, held_out))
     chance_in = chance_out = None
     if settings.min_egg_mass_mg is not None:
         chance_in = float(np.mean(eggs_in >= settings.min_egg_mass_mg))
@@ -260,12 +256,11 @@ def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Plan,
     if k < 2:
         return None
     optimizer = ScheduleOptimizer(settings, size)
-    sim = BatchSimulator(settings.n_days)
+    run = BatchSimulator(settings.n_days).run
     gaps = []
     for r in range(k):
         theta = pool.scenarios(pool.scenario_index(size, size * (r + 1)))
-        eggs = sim.run(theta, candidate.result.schedule)[:, :, EGG]
-        value = risk_measure(settings.objectives(candidate.result.schedule, eggs),
+        value = risk_measure(settings.judge(candidate.result.schedule, theta, run)[0],
                              settings.mode, settings.alpha)
         best = optimizer.solve(theta, candidate.result.schedule, box)
         gaps.append(value - min(best.objective, value))

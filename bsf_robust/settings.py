@@ -107,7 +107,7 @@ def add_options(parser, cls: type, prefix: str = "", root=None) -> None:
         default = f.default if f.default is not MISSING else None
         kind = hints[f.name]
         base = _not_none(kind)
-        shown = ",".join(default) if isinstance(default, tuple) else default
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
         if isinstance(default, bool):
             shown = "on" if default else "off"
         unit = f" {meta['unit']}" if meta["unit"] else ""
