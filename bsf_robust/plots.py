@@ -261,6 +261,39 @@ def plot_schedules(schedules: dict, path: str | Path, title: str = "") -> None:
     _save(fig, path)
 
 
+def plot_cycle_search(rows: list[dict], turnaround_days: int, path: str | Path,
+                      title: str = "") -> None:
+    """Eggs per cage-day against the cycle length N (``summary.json``'s ``cycle_search``):
+    the plans on their own scenarios, on held-out new cages (mean and 5-95 % band) and the
+    benchmark climate cleared after N days; the best N marked."""
+    n = np.array([r["cycle_days"] for r in rows])
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    ax.plot(n, [r["egg_mass_per_cage_day"] for r in rows], "o-", color="C0",
+            label="plan, own scenarios")
+    held = [r.get("held_out") for r in rows]
+    if all(held):
+        band = np.array([h["egg_mass_per_cage_day_band"] for h in held])
+        ax.fill_between(n, band[:, 0], band[:, 1], color="C0", alpha=0.2,
+                        label="plan, held-out new cages: 5-95 %")
+        ax.plot(n, [h["egg_mass_per_cage_day"] for h in held], "--", color="C0",
+                label="plan, held-out mean")
+        ax.plot(n, [h["benchmark_egg_mass_per_cage_day"] for h in held], "--", color="C1",
+                label="25 C / 16 h, held-out mean")
+    ax.plot(n, [r["benchmark_egg_mass_per_cage_day"] for r in rows], "s-", color="C1",
+            label="25 C / 16 h benchmark climate")
+    best = next(r for r in rows if r["best"])
+    ax.axvline(best["cycle_days"], color="0.4", lw=0.8)
+    ax.annotate(f"best: {best['cycle_days']} d, {best['egg_mass_per_cage_day']:.1f} mg per "
+                "cage-day", (best["cycle_days"], best["egg_mass_per_cage_day"]),
+                textcoords="offset points", xytext=(8, -14), fontsize=8)
+    ax.set(xlabel="cycle length N (days stocked)",
+           ylabel=f"egg mass per cage-day, m_e(N) / (N + {turnaround_days}) (mg)",
+           title=title or "throughput against cycle length")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    _save(fig, path)
+
+
 def plot_egg_distributions(evaluation, path: str | Path) -> None:
     """Final egg mass on held-out draws per schedule: violins with p05/p50/p95 marks."""
     names = list(evaluation.stats)

@@ -18,21 +18,23 @@ from pathlib import Path
 import numpy as np
 
 from .artefacts import Artefact, Manifest
-from .control import ControlBox, Economics, OCPSettings, optimize
+from .control import EGG, ControlBox, Economics, OCPSettings, cage_schedule, optimize
 from .data import CensusData
 from .errors import InputError
 from .evaluate import NamedSchedule, evaluate, plan_label
 from .io import read_text
 from .model import CURVE_GRID_C, DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES, TEMPERATURE_BOUNDS_C
 from .observation import OBSERVED_COLUMNS, ObservationNoise
+from .operations import FeedCosts, parse_cycle
 from .parallel import Execution
-from .parameters import CageOptions, ParameterSet
+from .parameters import FEEDS, Cage, CageOptions, ParameterSet
 from .plausibility import plausibility
 from .plots import (
     most_correlated,
     plot_census_fit,
     plot_curve_bands,
     plot_curve_fit,
+    plot_cycle_search,
     plot_egg_distributions,
     plot_fan,
     plot_fit_residuals,
@@ -51,7 +53,7 @@ from .priors import CAGE_SD_NAME, LIMB_NAMES
 from .schedule import Schedule
 from .sensitivity import PARAMETER_SPREAD
 from .settings import Settings, group, option, to_dict
-from .simulate import Integrator, Simulator
+from .simulate import BatchSimulator, Integrator, Simulator
 
 Progress = Callable[[str], None] | None
 
@@ -331,6 +333,20 @@ def run_sensitivity_stage(settings: SensitivitySettings, params: ParameterSet,
 
 
 @dataclass(frozen=True)
+class PlanCageOptions(CageOptions):
+    """The planned cage, whose feed may be chosen: ``--feed auto`` plans every feed."""
+
+    feed: str = option("water", "liquid offered in the cage (water as in the benchmark), or "
+                       "auto: plan each feed and keep the best by the objective with its "
+                       "feed cost", choices=(*FEEDS, "auto"))
+
+    def cage(self) -> Cage:
+        if self.feed == "auto":
+            raise InputError("--feed auto plans each feed in turn: no single cage")
+        return super().cage()
+
+
+@dataclass(frozen=True)
 class OptimizeSettings(Settings):
     """One schedule: the paper's OCP (nominal) or a scenario OCP over new cages, with its
     out-of-sample validation (SPEC sections 4, 7, 8)."""
@@ -351,7 +367,15 @@ class OptimizeSettings(Settings):
                                                unit="C", flag="--max-extrapolation",
                                                metavar="C")
     seed: int = option(0, "seed for choosing the scenarios, their cages and the held-out set")
-    cage: CageOptions = group(CageOptions, "cage")
+    cycle: str | None = option(None, "cycle length as a decision: plan every N = MIN..MAX "
+                               "days and keep the most egg mass per cage-day, m_e(t_N) / "
+                               "(N + D) with the input and feed costs per cage-day (off: "
+                               "--days)", metavar="MIN:MAX")
+    turnaround_days: int = option(1, "days a cage stands empty between cycles (cleaning and "
+                                  "restocking): the D of --cycle", minimum=0, maximum=60,
+                                  flag="--turnaround", metavar="D")
+    cage: PlanCageOptions = group(PlanCageOptions, "cage")
+    feed_costs: FeedCosts = group(FeedCosts, "feed costs (--feed auto)")
 
     def __post_init__(self):
         object.__setattr__(self, "scenarios", str(self.scenarios))
@@ -360,6 +384,12 @@ class OptimizeSettings(Settings):
                                              and int(self.scenarios) >= 1):
             raise InputError(f"--scenarios must be a positive number or auto, got "
                              f"{self.scenarios!r}")
+        if self.cycle is not None:
+            parse_cycle(self.cycle)
+            if self.ocp.cage_starts != (0,):
+                raise InputError("--cycle plans one cage: leave out --cage-starts")
+            if self.scenarios == "auto" and self.ocp.mode != "nominal":
+                raise InputError("--cycle needs a number of --scenarios, not auto")
 
     @property
     def scenario_count(self) -> int | None:
@@ -427,11 +457,67 @@ class PlanArtefact(Artefact):
 def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                  draws: ParameterDraws | None, provenance: dict[str, str],
                  progress: Progress = None, applied: Schedule | None = None) -> PlanArtefact:
+    """A plan for one feed, or with ``--feed auto`` for each feed in turn, keeping the one
+    of the best objective with its feed cost (the summary lists every feed's result).
+    ``applied``: the first days, already run (replanning), fixed in every plan."""
+    if settings.cage.feed != "auto":
+        summary, schedule, figures = _plan_for_feed(settings, params, draws, progress, applied)
+    else:
+        if applied is not None:
+            raise InputError("--feed auto plans a new cage: a running cage's feed is its own")
+        plans = {}
+        for feed in FEEDS:
+            _say(progress, f"feed {feed}:")
+            plans[feed] = _plan_for_feed(replace(settings, cage=replace(settings.cage,
+                                                                        feed=feed)),
+                                         params, draws, progress, None)
+        best = min(FEEDS, key=lambda f: plans[f][0]["objective_with_feed_cost"]
+                   if plans[f][0]["success"] else np.inf)
+        summary, schedule, figures = plans[best]
+        summary = summary | {"feed_choice": "auto",
+                             "feeds": {f: _feed_row(plans[f][0]) for f in FEEDS}}
+    return PlanArtefact(Manifest("optimize", to_dict(settings), provenance), figures, summary,
+                        schedule)
+
+
+def _feed_row(summary: dict) -> dict:
+    """One feed's line of ``--feed auto``'s table."""
+    row = {key: summary.get(key) for key in (
+        "success", "objective", "objective_with_feed_cost", "egg_mass_mg", "cycle_days",
+        "egg_mass_per_cage_day", "objective_per_cage_day")}
+    row["feed_cost_eur"] = summary["feed_cost"]["eur"]
+    if "held_out" in summary:
+        row["held_out_egg_mass_mg"] = summary["held_out"]["egg_mass_mg"]
+    return row
+
+
+def _plan_for_feed(settings: OptimizeSettings, params: ParameterSet,
+                   draws: ParameterDraws | None, progress: Progress,
+                   applied: Schedule | None) -> tuple[dict, Schedule, dict[str, bytes]]:
+    if settings.cycle is not None:
+        if applied is not None:
+            raise InputError("a cycle search plans whole cycles: replan with a fixed --days")
+        return _cycle_plan(settings, params, draws, progress)
+    return _plan(settings, params, draws, progress, applied)
+
+
+def _feed_cost(settings: OptimizeSettings, cage_days: float, objective: float) -> dict:
+    """The feed's cost over ``cage_days`` stocked cage-days and the objective with it."""
+    per_day = getattr(settings.feed_costs, settings.cage.feed)
+    units = settings.feed_costs.objective_units(settings.cage.feed, settings.ocp)
+    return {"feed_cost": {"eur_per_cage_day": per_day, "cage_days": cage_days,
+                          "eur": per_day * cage_days},
+            "objective_with_feed_cost": objective + units * cage_days}
+
+
+def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraws | None,
+          progress: Progress, applied: Schedule | None
+          ) -> tuple[dict, Schedule, dict[str, bytes]]:
     """The nominal optimum always (a warm start of every scenario plan); for a scenario
     mode the plan over new cages, validated on held-out new cages (in sample vs held out,
     with CIs; ``--scenarios auto`` grows S until they agree), optionally its optimality gap,
-    and in every summary how far it extrapolates beyond the data's temperatures.
-    ``applied``: the first days, already run (replanning), fixed in every plan."""
+    and in every summary how far it extrapolates beyond the data's temperatures. For a room
+    (``--cage-starts``) also each cage's eggs and the room's under the benchmark climate."""
     from .planning import (
         ScenarioPool,
         auto_sizes,
@@ -445,15 +531,16 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     data_range = draws.data_temperature_range_c if draws is not None else None
     bounds = trust_region(settings, data_range)
     box = ControlBox(bounds, applied)
-    nominal = optimize(params.theta(cage)[None, :], replace(ocp, mode="nominal"),
-                       progress=progress, box=box)
+    theta_in = params.theta(cage)[None, :]
+    nominal = optimize(theta_in, replace(ocp, mode="nominal"), progress=progress, box=box)
     extra: dict = {}
+    pool = None
     if ocp.mode == "nominal":
         result, used, source = nominal, None, "parameter set"
         if draws is not None:  # in sample: the parameter set; held out: new cages
             pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out)
-            extra = validate(nominal.schedule, params.theta(cage)[None, :],
-                             pool.held_out_theta, ocp, settings.seed).summary(ocp)
+            extra = validate(nominal.schedule, theta_in, pool.held_out_theta, ocp,
+                             settings.seed).summary(ocp)
     else:
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
@@ -463,8 +550,8 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                       nominal_starts(ocp.n_days, nominal.schedule), box, progress)
         result, used, source = chosen.result, chosen.used.tolist(), \
             f"{draws.source}, new cages"
-        rival = validate(nominal.schedule, pool.scenarios(chosen.used), pool.held_out_theta,
-                         ocp, settings.seed)
+        theta_in = pool.scenarios(chosen.used)
+        rival = validate(nominal.schedule, theta_in, pool.held_out_theta, ocp, settings.seed)
         extra = chosen.validation.summary(ocp) | {
             "scenario_growth": list(chosen.growth), "warnings": list(chosen.warnings),
             "nominal_schedule": rival.summary(ocp)}
@@ -473,19 +560,136 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                                                      settings.gap_replications, box)
         for warning in chosen.warnings:
             _say(progress, f"warning: {warning}")
-    summary = result.summary(used, source) | extra | {
-        "extrapolation": extrapolation(result.schedule, data_range),
-        "temperature_bounds_c": list(bounds or TEMPERATURE_BOUNDS_C),
-        "max_ramp_c": ocp.max_ramp_c,
-        "economics_report": Economics().report(result.schedule, float(np.mean(
-            result.egg_mass_mg))), "feed": settings.cage.feed, "n0": settings.cage.n0}
+    if len(ocp.cage_starts) > 1:
+        extra["room"] = _room(ocp, result.schedule, theta_in, pool)
+    summary = result.summary(used, source) | extra | _common(settings, result, data_range,
+                                                             bounds) | _feed_cost(
+        settings, float(sum(ocp.n_days - day for day in ocp.cage_starts)), result.objective)
     sim = Simulator()
     figure = png(plot_trajectories, {
         "benchmark": sim.simulate(Schedule.benchmark(ocp.n_days), params, cage),
         ocp.mode: sim.simulate(result.schedule, params, cage)},
         title=f"{ocp.mode} schedule vs benchmark (simulated with the parameter set)")
-    return PlanArtefact(Manifest("optimize", to_dict(settings), provenance),
-                        {"schedule.png": figure}, summary, result.schedule)
+    return summary, result.schedule, {"schedule.png": figure}
+
+
+def _common(settings: OptimizeSettings, result, data_range, bounds) -> dict:
+    """The summary entries of every plan: extrapolation, bounds, economics, the cage."""
+    return {"extrapolation": extrapolation(result.schedule, data_range),
+            "temperature_bounds_c": list(bounds or TEMPERATURE_BOUNDS_C),
+            "max_ramp_c": settings.ocp.max_ramp_c, "cage_starts": list(settings.ocp.cage_starts),
+            "economics_report": Economics().report(result.schedule, float(np.mean(
+                result.egg_mass_mg))), "feed": settings.cage.feed, "n0": settings.cage.n0}
+
+
+def _room(ocp: OCPSettings, schedule: Schedule, theta_in: np.ndarray, pool) -> dict:
+    """A room's eggs per cage under its plan, and the room's under the benchmark climate,
+    on the plan's own scenarios and (with a posterior) on the held-out new cages."""
+    run = BatchSimulator(ocp.n_days).run
+    bench = Schedule.benchmark(ocp.n_days)
+    per_cage = [float(run(theta_in, cage_schedule(schedule, day))[:, ocp.n_days - day,
+                                                                   EGG].mean())
+                for day in ocp.cage_starts]
+    out = {"cages": len(ocp.cage_starts), "egg_mass_mg_per_cage": per_cage,
+           "benchmark_egg_mass_mg": float(ocp.judge(bench, theta_in, run)[1].mean())}
+    if pool is not None:
+        held = pool.held_out_theta
+        out["held_out_egg_mass_mg"] = float(ocp.judge(schedule, held, run)[1].mean())
+        out["held_out_benchmark_egg_mass_mg"] = float(ocp.judge(bench, held, run)[1].mean())
+    return out
+
+
+def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
+                draws: ParameterDraws | None, progress: Progress
+                ) -> tuple[dict, Schedule, dict[str, bytes]]:
+    """The cycle length as a decision (:mod:`bsf_robust.operations`): the nominal search
+    always, for a scenario mode the search over S new cages warm-started from it too; every
+    N's plan and the benchmark climate's judged in eggs per cage-day (with a posterior also
+    on the held-out new cages: mean, 95 % CI, 5-95 % band), the best N validated."""
+    from .operations import cycle_settings, search_cycles
+    from .planning import ScenarioPool, mean_estimate, validate
+
+    ocp, cage, d = settings.ocp, settings.cage.cage(), settings.turnaround_days
+    low, high = parse_cycle(settings.cycle)
+    data_range = draws.data_temperature_range_c if draws is not None else None
+    bounds = trust_region(settings, data_range)
+    box = ControlBox(bounds)
+    feed_cost = settings.feed_costs.objective_units(cage.feed, ocp)
+    theta_in = params.theta(cage)[None, :]
+    search = nominal = search_cycles(theta_in, replace(ocp, mode="nominal"), (low, high),
+                                     feed_cost=feed_cost, box=box, progress=progress)
+    pool, used, source = None, None, "parameter set"
+    if draws is not None:
+        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out,
+                            settings.scenario_count if ocp.mode != "nominal" else 0)
+    if ocp.mode != "nominal":
+        if pool is None:
+            raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
+        used = pool.scenario_index(settings.scenario_count)
+        theta_in, source = pool.scenarios(used), f"{draws.source}, new cages"
+        at = {r.settings.n_days: r.schedule for r in nominal.results}
+        search = search_cycles(theta_in, ocp, (low, high), lambda n: (at[n],), feed_cost, box,
+                               progress)
+    best = search.best(d)
+    result = search.results[best]
+    n_best = int(search.cycle_days[best])
+    rows = []
+    for k, (r, per_day, eggs_day) in enumerate(zip(
+            search.results, search.objective_per_cage_day(d), search.egg_mass_per_cage_day(d),
+            strict=True)):
+        n = r.settings.n_days
+        run = BatchSimulator(n).run
+        bench = Schedule.benchmark(n)
+        row = {"cycle_days": n, "solver_status": r.status, "objective": r.objective,
+               "objective_per_cage_day": float(per_day), "egg_mass_mg": float(
+                   r.egg_mass_mg.mean()), "egg_mass_per_cage_day": float(eggs_day),
+               "benchmark_egg_mass_per_cage_day": float(
+                   ocp.judge(bench, theta_in, run)[1].mean() / (n + d)),
+               "iterations": r.iterations, "solve_seconds": r.solve_seconds, "best": k == best}
+        if pool is not None:
+            held = pool.held_out_theta
+            plan_days = ocp.judge(r.schedule, held, run)[1] / (n + d)
+            estimate = mean_estimate(plan_days)
+            row["held_out"] = {
+                "egg_mass_per_cage_day": estimate.value,
+                "egg_mass_per_cage_day_ci": list(estimate.ci),
+                "egg_mass_per_cage_day_band": [float(q) for q in np.percentile(plan_days,
+                                                                               [5, 95])],
+                "benchmark_egg_mass_per_cage_day": float(
+                    ocp.judge(bench, held, run)[1].mean() / (n + d))}
+        rows.append(row)
+    bench_key = "benchmark_egg_mass_per_cage_day"
+    best_bench = max(rows, key=lambda row: row[bench_key])
+    benchmark = {"cycle_days": best_bench["cycle_days"],
+                 "egg_mass_per_cage_day": best_bench[bench_key]}
+    warnings = []
+    if n_best in (low, high) and low < high:
+        warnings.append(f"the best cycle, {n_best} days, is at the end of --cycle {low}:{high}: "
+                        "widen the range to see whether a "
+                        f"{'shorter' if n_best == low else 'longer'} one is better")
+    extra: dict = {"warnings": warnings}
+    if pool is not None:
+        extra = validate(result.schedule, theta_in, pool.held_out_theta,
+                         cycle_settings(ocp, n_best), settings.seed).summary(ocp)
+        extra["held_out_egg_mass_per_cage_day"] = rows[best]["held_out"][
+            "egg_mass_per_cage_day"]
+        held_bench = max(rows, key=lambda row: row["held_out"][bench_key])
+        benchmark["held_out"] = {"cycle_days": held_bench["cycle_days"],
+                                 "egg_mass_per_cage_day": held_bench["held_out"][bench_key]}
+    summary = result.summary(None if used is None else used.tolist(), source) | extra | {
+        "cycle_days": n_best, "turnaround_days": d,
+        "egg_mass_per_cage_day": rows[best]["egg_mass_per_cage_day"],
+        "objective_per_cage_day": rows[best]["objective_per_cage_day"],
+        "cycle_search": rows,
+        "benchmark_cycle": benchmark} | _common(
+        settings, result, data_range, bounds) | _feed_cost(settings, float(n_best),
+                                                            result.objective)
+    summary["objective_with_feed_cost"] = rows[best]["objective_per_cage_day"]
+    for warning in warnings:
+        _say(progress, f"warning: {warning}")
+    figure = png(plot_cycle_search, rows, d, title=f"{ocp.mode} plans, {cage.feed}: eggs per "
+                 "cage-day against cycle length")
+    return summary, result.schedule, {"cycle.png": figure}
 
 
 # -- out-of-sample evaluation ---------------------------------------------------------------
