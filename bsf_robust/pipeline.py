@@ -24,7 +24,13 @@ from .errors import InputError, NumericalError
 from .priors import CalibrationSettings
 from .report import ReportSettings
 from .settings import Settings, option, to_dict
-from .stages import EvaluateSettings, FitSettings, OptimizeSettings, SensitivitySettings
+from .stages import (
+    EvaluateSettings,
+    FitSettings,
+    OptimizeSettings,
+    PlanCageOptions,
+    SensitivitySettings,
+)
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,8 @@ class PipelineSettings(Settings):
 
 #: The scenario plans of ``all`` besides the nominal one.
 PLANS = ("mean", "cvar", "chance")
+#: The operations decisions of ``all`` (SPEC section 8): cycle length, a room, the feed.
+OPERATIONS = ("cycle", "room", "feeds")
 
 
 @dataclass(frozen=True)
@@ -93,8 +101,23 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
                                                       evpi_draws=5 if quick else 20, seed=seed),
              params, ("calibrate", "nominal", *PLANS)),
+        # Quick: the nominal plan of each N (judged on held-out new cages); default: the
+        # mean over the new cages, N up to three weeks.
+        Step("cycle", "optimize", OptimizeSettings(
+            OCPSettings(mode="nominal" if quick else "mean"), scenarios,
+            cycle="6:14" if quick else "6:21", seed=seed + 3,
+            held_out=validation["held_out"]), params, ("calibrate",)),
+        Step("room", "optimize", OptimizeSettings(OCPSettings(cage_starts=(0, 4, 8)),
+                                                  seed=seed + 4,
+                                                  held_out=validation["held_out"]),
+             params, ("calibrate",)),
+        Step("feeds", "optimize", OptimizeSettings(cage=PlanCageOptions(feed="auto"),
+                                                   seed=seed + 5,
+                                                   held_out=validation["held_out"]),
+             params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
-             ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate")),
+             ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate",
+              *OPERATIONS)),
     ]
 
 

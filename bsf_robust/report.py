@@ -60,6 +60,7 @@ class RunArtefacts:
     sensitivity: SensitivityArtefact
     plans: dict[str, PlanArtefact]  # by mode label: nominal, mean, cvar0.1, ...
     evaluation: EvaluationArtefact
+    operations: dict[str, PlanArtefact] = field(default_factory=dict)  # by PlanArtefact.kind
 
     @classmethod
     def load(cls, run: str | Path) -> RunArtefacts:
@@ -75,12 +76,13 @@ class RunArtefacts:
                                  "(run 'bsf-robust all' first)", str(run))
             return kind.load(folders[0])
 
-        plans = [PlanArtefact.load(f) for f in found.get("optimize", [])]
+        every = [PlanArtefact.load(f) for f in found.get("optimize", [])]
+        plans = [p for p in every if p.kind == "plan"]
         if not any(p.mode == "nominal" for p in plans):
             raise InputError("no nominal plan among the artefacts", str(run))
         return cls(str(run), one(FitArtefact), one(PosteriorArtefact), one(SensitivityArtefact),
                    {p.label: p for p in sorted(plans, key=lambda p: p.label != "nominal")},
-                   one(EvaluationArtefact))
+                   one(EvaluationArtefact), {p.kind: p for p in every if p.kind != "plan"})
 
 
 @dataclass(frozen=True, eq=False)
@@ -331,6 +333,8 @@ the robust schedule, with 95 % confidence intervals.""")
     doc.figure("evaluate_egg_mass_fan.png", evaluation.figures["egg_mass_fan.png"],
                "Egg mass over time on held-out draws (median, 25-75 % and 5-95 % bands).")
 
+    _operations(doc, run)
+
     versions = {p: version(p) for p in ("bsf-robust", "casadi", "numpy", "scipy", "pymc",
                                         "arviz", "SALib", "matplotlib")}
     doc.section("settings", "Settings and versions", f"""
@@ -338,7 +342,8 @@ Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v i
                                                       versions.items()))}; source hash
 <code>{post.manifest.source[:12]}</code>. Every setting of every step:""")
     steps = [("data check", run.data_check), ("calibrate", post), ("sensitivity", sens),
-             *((f"optimize {k}", p) for k, p in run.plans.items()), ("evaluate", evaluation)]
+             *((f"optimize {k}", p) for k, p in run.plans.items()), ("evaluate", evaluation),
+             *((f"optimize {k}", p) for k, p in run.operations.items())]
     doc.table(["step", "setting", "value", "meaning"], [
         [step, name, value, meaning] for step, artefact in steps
         for name, value, meaning in describe(from_dict(SETTINGS_OF[artefact.manifest.stage],
@@ -390,6 +395,88 @@ female): its egg production multiplier k_fed2 is the larger, as printed in the p
                      f"{median['model']['water'][key]:.2f}"])
     doc.table(["figure", "published", *(f"model, {f}" for f in feeds),
                "posterior median, water"], rows)
+
+
+def _operations(doc: _Doc, run: RunArtefacts) -> None:
+    """What a producer runs (SPEC section 8): the cycle length, a room, the feed."""
+    ops = run.operations
+    if not ops:
+        return
+    doc.section("operations", "Operations: cycle length, a room of cages, the feed", """
+A producer clears a cage after N days and needs D days to clean and restock it, so a cage
+lays m_e(t_N) every N + D days; a room holds several cages under one climate; the feed is
+bought. Each is a decision below, planned as the other plans and judged on held-out new cages
+where a posterior is at hand.""")
+    cycle = ops.get("cycle")
+    if cycle is not None:
+        s, d = cycle.summary, cycle.summary["turnaround_days"]
+        best = next(r for r in s["cycle_search"] if r["best"])
+        bench, held = s["benchmark_cycle"], best.get("held_out")
+        on = (f"{s['n_scenarios']} new cages" if s["mode"] != "nominal" else
+              "the parameter set")
+        held_text = "" if held is None else (
+            f"; on {s['held_out']['draws']} held-out new cages {held['egg_mass_per_cage_day']:.1f}"
+            f" (95 % CI {held['egg_mass_per_cage_day_ci'][0]:.1f} .. "
+            f"{held['egg_mass_per_cage_day_ci'][1]:.1f}; 5-95 % of cages "
+            f"{held['egg_mass_per_cage_day_band'][0]:.1f} .. "
+            f"{held['egg_mass_per_cage_day_band'][1]:.1f}) against the benchmark climate's best "
+            f"cycle ({bench['held_out']['cycle_days']} days) "
+            f"{bench['held_out']['egg_mass_per_cage_day']:.1f}")
+        doc.paragraph(
+            f"Cycle length: {s['mode']} plans for N = {s['cycle_search'][0]['cycle_days']}.."
+            f"{s['cycle_search'][-1]['cycle_days']} days with a turnaround of {d} day(s), each "
+            f"N warm-started from its neighbour; the objective per cage-day is the N-day "
+            f"objective without the running egg term (Q = 0: it rewards eggs kept in the cage) "
+            f"divided by N + D. Best: {s['cycle_days']} days, "
+            f"{s['egg_mass_per_cage_day']:.1f} mg eggs per cage-day on {on} against "
+            f"{bench['egg_mass_per_cage_day']:.1f} for the 25 C / 16 h benchmark climate "
+            f"cleared at its best, {bench['cycle_days']} days "
+            f"(x{s['egg_mass_per_cage_day'] / bench['egg_mass_per_cage_day']:.2f})"
+            f"{held_text}.")
+        for warning in s.get("warnings", []):
+            doc.paragraph(f"Note: {warning}.")
+        doc.figure("operations_cycle.png", cycle.figures["cycle.png"],
+                   f"Eggs per cage-day against the cycle length N, m_e(N) / (N + {d}).")
+        doc.table(["N (days)", "egg mass (mg)", "per cage-day, plan", "held out (5-95 %)",
+                   "per cage-day, 25 C / 16 h", "IPOPT", "solve s"], [
+            [r["cycle_days"], _f(r["egg_mass_mg"]), _f(r["egg_mass_per_cage_day"], 2),
+             "-" if "held_out" not in r else
+             f"{r['held_out']['egg_mass_per_cage_day']:.2f} "
+             f"({r['held_out']['egg_mass_per_cage_day_band'][0]:.1f} .. "
+             f"{r['held_out']['egg_mass_per_cage_day_band'][1]:.1f})",
+             _f(r["benchmark_egg_mass_per_cage_day"], 2), r["solver_status"],
+             _f(r["solve_seconds"], 2)] for r in s["cycle_search"]])
+    room = ops.get("room")
+    if room is not None:
+        s, r = room.summary, room.summary["room"]
+        held = "" if "held_out_egg_mass_mg" not in r else (
+            f"; on held-out new cages {r['held_out_egg_mass_mg']:.0f} against "
+            f"{r['held_out_benchmark_egg_mass_mg']:.0f} mg")
+        doc.paragraph(
+            f"A room of {r['cages']} cages stocked on days "
+            f"{', '.join(map(str, s['cage_starts']))} of a {room.schedule.n_days}-day horizon "
+            f"under one climate ({s['mode']} plan), each laying until the horizon's end: "
+            f"{s['egg_mass_mg']:.0f} mg in all (per cage "
+            f"{', '.join(f'{e:.0f}' for e in r['egg_mass_mg_per_cage'])}) against "
+            f"{r['benchmark_egg_mass_mg']:.0f} mg under the 25 C / 16 h benchmark climate "
+            f"(x{s['egg_mass_mg'] / r['benchmark_egg_mass_mg']:.2f}){held}.")
+    feeds = ops.get("feeds")
+    if feeds is not None:
+        s = feeds.summary
+        doc.paragraph(
+            f"Feed as a decision: each feed planned ({s['mode']}), each feed's cost per "
+            f"stocked cage-day added to its objective (EUR, converted to the paper objective at "
+            f"the egg value); chosen: {html.escape(s['feed'])}. Table II's feed factors decide "
+            "this ranking, and plainly: they make a cage without feed lay more eggs than one "
+            "with water at the benchmark climate (k_fed2; see the plausibility section), "
+            "where starved adults live 5 days against 11-14 with water (Chia et al. 2018).")
+        doc.table(["feed", "egg mass (mg)", "held-out egg mass (mg)", "feed cost (EUR)",
+                   "objective", "with feed cost"], [
+            [f + (" (chosen)" if f == s["feed"] else ""), _f(row["egg_mass_mg"]),
+             _f(row["held_out_egg_mass_mg"]) if "held_out_egg_mass_mg" in row else "-",
+             _f(row["feed_cost_eur"], 3),
+             f"{row['objective']:.6g}", f"{row['objective_with_feed_cost']:.6g}"]
+            for f, row in s["feeds"].items()])
 
 
 def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:

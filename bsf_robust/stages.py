@@ -436,6 +436,17 @@ class PlanArtefact(Artefact):
         return self.summary["mode"]
 
     @property
+    def kind(self) -> str:
+        """``plan`` (one cage, given days and feed) or the operations decision it answers:
+        ``cycle`` (--cycle), ``feeds`` (--feed auto) or ``room`` (--cage-starts)."""
+        s = self.summary
+        if "cycle_days" in s:
+            return "cycle"
+        if s.get("feed_choice") == "auto":
+            return "feeds"
+        return "room" if len(s.get("cage_starts", [0])) > 1 else "plan"
+
+    @property
     def label(self) -> str:
         """The name evaluation gives this plan (:func:`bsf_robust.evaluate.plan_label`)."""
         return plan_label(self.summary)

@@ -69,7 +69,8 @@ def fake_run(tmp_path):
 
 
 ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "chance", "evaluate",
-       "report"]
+       "cycle", "room", "feeds", "report"]
+OPERATIONS = ["cycle", "room", "feeds"]
 
 
 def test_every_step_runs_once_then_is_reused(fake_run):
@@ -108,17 +109,18 @@ def test_changed_input_file_reruns_what_reads_it(fake_run):
     runner = FakeRunner()
     run_pipeline(settings, runner)
     # data and calibrate read the census; everything downstream of calibrate follows.
-    assert runner.ran == ["data", "calibrate", "mean", "cvar", "chance", "evaluate", "report"]
+    assert runner.ran == ["data", "calibrate", "mean", "cvar", "chance", "evaluate",
+                          *OPERATIONS, "report"]
 
 
 def test_changed_setting_reruns_only_the_steps_it_enters(fake_run):
     settings, _ = fake_run
     runner = FakeRunner()
     run_pipeline(PipelineSettings(**{**settings.__dict__, "seed": 5}), runner)
-    # The seed enters calibration, sensitivity, the robust plans and evaluation, not the data
+    # The seed enters calibration, sensitivity, the scenario plans and evaluation, not the data
     # check or the nominal plan.
     assert runner.ran == ["calibrate", "sensitivity", "mean", "cvar", "chance", "evaluate",
-                          "report"]
+                          *OPERATIONS, "report"]
 
 
 def test_changed_source_code_reruns_everything(fake_run, monkeypatch):
@@ -208,6 +210,12 @@ def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
     md = (reports / "report.md").read_text()
     assert "## Plausibility against the literature" in md and "Macavei et al. 2020" in md
     assert 'a cage without feed ("none") lay more than one with water' in md
+    assert "## Operations: cycle length, a room of cages, the feed" in md
+    cycle = json.loads((run / "cycle" / "summary.json").read_text())
+    assert [r["cycle_days"] for r in cycle["cycle_search"]] == list(range(6, 15))
+    assert all("held_out" in r for r in cycle["cycle_search"])
+    assert set(json.loads((run / "feeds" / "summary.json").read_text())["feeds"]) == {
+        "none", "water", "agar", "milk"}
     capsys.readouterr()
     assert main(args) == 0
     assert "ran: none" in capsys.readouterr().out
@@ -329,8 +337,8 @@ def test_report_renders_in_headless_chromium(quick_run, tmp_path):
     raw = proc.stdout.split(marker, 1)[1].split('"', 1)[0]
     result = json.loads(raw.replace("&quot;", '"'))
     assert result["title"] == "bsf-robust report"
-    assert result["sections"] == 9 and result["tables"] >= 9
-    assert result["images"] >= 11 and result["unloaded"] == 0
+    assert result["sections"] == 10 and result["tables"] >= 11
+    assert result["images"] >= 12 and result["unloaded"] == 0
     assert result["links"] >= 8 and result["broken"] == 0
 
 
