@@ -28,6 +28,7 @@ import numpy as np
 from .artefacts import Artefact, Manifest
 from .control import EGG, MODES, ControlBox, OCPSettings, optimize
 from .data import Experiment, World
+from .errors import InputError
 from .model import THETA_INDEX
 from .observation import ObservationNoise, measure
 from .parallel import Execution, run_units
@@ -70,6 +71,11 @@ class ClosedLoopSettings(Settings):
     seed: int = option(0, "seed of the cages, their censuses and the updates")
     cage: CageOptions = group(CageOptions, "cage")
     execution: Execution = group(Execution, "execution")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.ocp.cage_starts != (0,):
+            raise InputError("a closed-loop study runs single cages: leave out --cage-starts")
 
     def unit_key(self) -> str:
         """Hash of what a cage's result depends on (not where it runs)."""

@@ -56,6 +56,12 @@ class ReplanSettings(OptimizeSettings):
                             "the posterior is recalibrated with this cage (NUTS)",
                             minimum=1.0, metavar="ESS")
 
+    def __post_init__(self):
+        super().__post_init__()
+        if self.cycle is not None or self.ocp.cage_starts != (0,):
+            raise InputError("replan plans the running cage's remaining days: --cycle and "
+                             "--cage-starts are for optimize")
+
 
 @dataclass(frozen=True)
 class Update:
