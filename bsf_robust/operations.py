@@ -13,8 +13,9 @@ would favour long cycles. For a fixed N the problem is the N-day OCP, and dividi
 ``N + D`` does not change its argmin; the risk measures (mean, CVaR, maximum) are positively
 homogeneous, so the risk of eggs per cage-day is the N-day risk divided by ``N + D``. The
 search solves N = MIN..MAX in order, each warm-started from its neighbour's optimum with the
-last day repeated (so ``m*(N)`` cannot fall short of ``m*(N-1)`` when only eggs count), all
-with ONE compiled scenario function of MAX days (:class:`control.ScheduleOptimizer`).
+last day repeated (so ``m*(N)`` cannot fall short of ``m*(N-1)`` when only eggs count) or a
+given start where that is better, all with ONE compiled scenario function of MAX days
+(:class:`control.ScheduleOptimizer`).
 """
 
 from __future__ import annotations
@@ -24,10 +25,19 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .control import MODEL_BOX, ControlBox, OCPResult, OCPSettings, default_starts, optimize
+from .control import (
+    MODEL_BOX,
+    ControlBox,
+    OCPResult,
+    OCPSettings,
+    default_starts,
+    optimize,
+    risk_measure,
+)
 from .errors import InputError
 from .schedule import Schedule
 from .settings import Settings, option
+from .simulate import BatchSimulator
 
 
 def parse_cycle(text: str) -> tuple[int, int]:
@@ -94,22 +104,36 @@ def search_cycles(theta: np.ndarray, settings: OCPSettings, cycle: tuple[int, in
                   feed_cost: float = 0.0, box: ControlBox = MODEL_BOX,
                   progress: Callable[[str], None] | None = None) -> CycleSearch:
     """The optimum of every cycle length in ``cycle`` for the scenarios ``theta``: N = MIN
-    from the default starts, each later N from its neighbour's optimum extended by a day
-    (plus ``starts(N)``, e.g. the nominal cycle's optimum at N)."""
+    from the default starts, each later N from the better (by its objective on ``theta``)
+    of its neighbour's optimum extended by a day and ``starts(N)`` (e.g. the nominal cycle's
+    optimum at N): one solve per N, and never worse than either start."""
     if box.applied is not None:
         raise InputError("a cycle search plans whole cycles: it cannot start from days "
                          "already applied (replan with a fixed --days instead)")
     low, high = cycle
     results: list[OCPResult] = []
     for n in range(low, high + 1):
-        tried = (extend(results[-1].schedule, n),) if results else default_starts(n)
-        tried = (*tried, *(starts(n) if starts else ()))
-        result = optimize(theta, cycle_settings(settings, n), tried, None, box, horizon=high)
+        problem = cycle_settings(settings, n)
+        extra = tuple(starts(n)) if starts else ()
+        if results:
+            tried = _best_start(problem, theta, (extend(results[-1].schedule, n), *extra))
+        else:
+            tried = (*default_starts(n), *extra)
+        result = optimize(theta, problem, tried, None, box, horizon=high)
         results.append(result)
         if progress:
             progress(f"cycle {n} d: {result.status}, {result.egg_mass_mg.mean():.1f} mg, "
                      f"objective {result.objective:.6g}, {result.solve_seconds:.1f} s")
     return CycleSearch(tuple(results), feed_cost)
+
+
+def _best_start(settings: OCPSettings, theta: np.ndarray, starts: tuple[Schedule, ...]
+                ) -> tuple[Schedule]:
+    """The start of the lowest risk measure on ``theta`` (simulated, no solve)."""
+    run = BatchSimulator(settings.n_days).run
+    values = [risk_measure(settings.judge(start, theta, run)[0], settings.mode, settings.alpha)
+              for start in starts]
+    return (starts[int(np.nanargmin(values))],)
 
 
 @dataclass(frozen=True)
