@@ -105,7 +105,7 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         # mean over the new cages, N up to three weeks.
         Step("cycle", "optimize", OptimizeSettings(
             OCPSettings(mode="nominal" if quick else "mean"), scenarios,
-            cycle="6:14" if quick else "6:21", seed=seed + 3,
+            cycle="4:14" if quick else "4:21", seed=seed + 3,
             held_out=validation["held_out"]), params, ("calibrate",)),
         Step("room", "optimize", OptimizeSettings(OCPSettings(cage_starts=(0, 4, 8)),
                                                   seed=seed + 4,

@@ -680,8 +680,8 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
                         f"{'shorter' if n_best == low else 'longer'} one is better")
     extra: dict = {"warnings": warnings}
     if pool is not None:
-        extra = validate(result.schedule, theta_in, pool.held_out_theta,
-                         cycle_settings(ocp, n_best), settings.seed).summary(ocp)
+        extra |= validate(result.schedule, theta_in, pool.held_out_theta,
+                          cycle_settings(ocp, n_best), settings.seed).summary(ocp)
         extra["held_out_egg_mass_per_cage_day"] = rows[best]["held_out"][
             "egg_mass_per_cage_day"]
         held_bench = max(rows, key=lambda row: row["held_out"][bench_key])

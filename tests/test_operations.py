@@ -155,6 +155,9 @@ def test_cycle_cli_writes_its_summary_rows_and_figure(tmp_path):
     assert len((out / "schedule.csv").read_text().splitlines()) == summary["cycle_days"] + 1
     assert (out / "cycle.png").stat().st_size > 10_000
     assert summary["weights"]["Q"] == 0.0  # the running egg term is off in a cycle
+    # The paper's parameters lay best over 7 days (D = 1): 6 is the end of the range.
+    assert summary["cycle_days"] == 6
+    assert "widen the range to see whether a longer one" in summary["warnings"][0]
 
 
 def test_a_scenario_cycle_search_is_validated_on_held_out_cages(paper):

@@ -212,7 +212,7 @@ def test_quick_pipeline_writes_every_artefact_then_reuses(quick_run, capsys):
     assert 'a cage without feed ("none") lay more than one with water' in md
     assert "## Operations: cycle length, a room of cages, the feed" in md
     cycle = json.loads((run / "cycle" / "summary.json").read_text())
-    assert [r["cycle_days"] for r in cycle["cycle_search"]] == list(range(6, 15))
+    assert [r["cycle_days"] for r in cycle["cycle_search"]] == list(range(4, 15))
     assert all("held_out" in r for r in cycle["cycle_search"])
     assert set(json.loads((run / "feeds" / "summary.json").read_text())["feeds"]) == {
         "none", "water", "agar", "milk"}
