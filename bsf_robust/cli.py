@@ -24,6 +24,7 @@ from .io import atomic_write_text, read_text
 from .parameters import ParameterSet, paper_parameters
 from .pipeline import PipelineSettings, run_pipeline
 from .priors import CalibrationSettings
+from .progress import Reporter
 from .replan import ReplanSettings
 from .report import ReportSettings, RunArtefacts, render
 from .schedule import Schedule
@@ -207,7 +208,7 @@ def _calibrate(settings: CalibrationSettings, args, say) -> None:
     census = CensusData.load(args.data)
     clock = time.perf_counter()
     artefact = run_calibrate(settings, census, _params(args), _provenance(args, "data", "params"),
-                             progressbar=args.progress and not args.quiet, progress=say)
+                             progressbar=args.progress and say.bars, progress=say)
     artefact.save(args.out, time.perf_counter() - clock)
     summary, diag = artefact.summary, artefact.diagnostics
     print(summary[["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]].to_string(
@@ -498,7 +499,8 @@ def _build_parser() -> argparse.ArgumentParser:
         if cmd.name == "calibrate":
             p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
                            help="show the sampler's progress bar")
-        p.add_argument("--quiet", action="store_true", help="no progress messages")
+        p.add_argument("--quiet", action="store_true", help="no progress messages or bars "
+                       "(bars are drawn only on a terminal)")
         if cmd.settings is not None:
             add_options(p, cmd.settings)
         p.set_defaults(command=cmd)
@@ -541,9 +543,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(done.code or 0)
     cmd: Command = args.command
 
-    def say(message: str) -> None:
-        if not args.quiet:
-            print(f"{cmd.name}: {message}", file=sys.stderr, flush=True)
+    # Messages as lines, and rich bars for long loops on a terminal (none when piped).
+    say = Reporter(prefix=f"{cmd.name}: ", quiet=args.quiet)
 
     try:
         settings = from_args(cmd.settings, args) if cmd.settings is not None else None

@@ -35,6 +35,7 @@ from .control import (
     risk_measure,
 )
 from .errors import InputError
+from .progress import steps
 from .schedule import Schedule
 from .settings import Settings, option
 from .simulate import BatchSimulator
@@ -112,18 +113,18 @@ def search_cycles(theta: np.ndarray, settings: OCPSettings, cycle: tuple[int, in
                          "already applied (replan with a fixed --days instead)")
     low, high = cycle
     results: list[OCPResult] = []
-    for n in range(low, high + 1):
-        problem = cycle_settings(settings, n)
-        extra = tuple(starts(n)) if starts else ()
-        if results:
-            tried = _best_start(problem, theta, (extend(results[-1].schedule, n), *extra))
-        else:
-            tried = (*default_starts(n), *extra)
-        result = optimize(theta, problem, tried, None, box, horizon=high)
-        results.append(result)
-        if progress:
-            progress(f"cycle {n} d: {result.status}, {result.egg_mass_mg.mean():.1f} mg, "
-                     f"objective {result.objective:.6g}, {result.solve_seconds:.1f} s")
+    with steps(progress, high - low + 1, f"{settings.mode} cycle lengths") as advance:
+        for n in range(low, high + 1):
+            problem = cycle_settings(settings, n)
+            extra = tuple(starts(n)) if starts else ()
+            if results:
+                tried = _best_start(problem, theta, (extend(results[-1].schedule, n), *extra))
+            else:
+                tried = (*default_starts(n), *extra)
+            result = optimize(theta, problem, tried, None, box, horizon=high)
+            results.append(result)
+            advance(f"cycle {n} d: {result.status}, {result.egg_mass_mg.mean():.1f} mg, "
+                    f"objective {result.objective:.6g}, {result.solve_seconds:.1f} s")
     return CycleSearch(tuple(results), feed_cost)
 
 

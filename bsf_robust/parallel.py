@@ -18,6 +18,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .io import atomic_write_text
+from .progress import steps
 from .settings import Settings, option
 
 
@@ -53,12 +54,12 @@ def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]],
     todo = [(key, args) for key, args in units if key not in done]
     if progress and done:
         progress(f"resuming: {len(done)} of {len(units)} units already done")
-    for key, result in _results(fn, todo, execution.workers, execution.scheduler):
-        done[key] = result
-        if store is not None:
-            atomic_write_text(store / f"{key}.json", json.dumps(result))
-        if progress:
-            progress(f"{len(done)}/{len(units)} units done ({key})")
+    with steps(progress, len(todo), "units") as advance:
+        for key, result in _results(fn, todo, execution.workers, execution.scheduler):
+            done[key] = result
+            if store is not None:
+                atomic_write_text(store / f"{key}.json", json.dumps(result))
+            advance(f"{len(done)}/{len(units)} units done ({key})")
     return {key: done[key] for key, _ in units}
 
 

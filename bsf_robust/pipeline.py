@@ -22,6 +22,7 @@ from .artefacts import Artefact, Manifest, freshness, input_hash
 from .control import OCPSettings
 from .errors import InputError, NumericalError
 from .priors import CalibrationSettings
+from .progress import steps as progress_steps
 from .report import ReportSettings
 from .settings import Settings, option, to_dict
 from .stages import (
@@ -182,29 +183,33 @@ def run_pipeline(settings: PipelineSettings = PipelineSettings(), runner: Runner
     log = log or (lambda msg: None)
     steps = steps if steps is not None else pipeline_steps(settings)
     outcome = {}
-    for number, step in enumerate(steps, start=1):
-        prefix = f"[{number}/{len(steps)}] {step.name}"
-        folder = step_folder(step, settings)
-        inputs = provenance(step, settings)
-        key = step_key(step, settings)
-        fresh, why = freshness(folder, key)
-        if fresh:
-            log(f"{prefix}: reused (fresh artefacts)")
-            outcome[step.name] = "reused"
-            continue
-        log(f"{prefix}: running ({why}) ...")
-        clock = time.perf_counter()
-        try:
-            artefact = runner(step, settings, inputs, lambda msg, p=prefix: log(f"{p}: {msg}"))
-        except InputError as err:
-            raise InputError(f"pipeline stopped at step '{step.name}': {err.one_line()}; "
-                             "earlier artefacts are intact") from None
-        except NumericalError as err:
-            raise NumericalError(f"pipeline stopped at step '{step.name}': {err}; earlier "
-                                 "artefacts are intact") from None
-        manifest = artefact.save(folder, time.perf_counter() - clock)
-        if manifest.key != key:
-            raise RuntimeError(f"step '{step.name}' wrote a manifest of other inputs or settings")
-        log(f"{prefix}: done in {time.perf_counter() - clock:.0f} s")
-        outcome[step.name] = "ran"
+    with progress_steps(log, len(steps), "pipeline steps") as advance:
+        for number, step in enumerate(steps, start=1):
+            prefix = f"[{number}/{len(steps)}] {step.name}"
+            folder = step_folder(step, settings)
+            inputs = provenance(step, settings)
+            key = step_key(step, settings)
+            fresh, why = freshness(folder, key)
+            if fresh:
+                log(f"{prefix}: reused (fresh artefacts)")
+                outcome[step.name] = "reused"
+                advance()  # the bar counts; the lines above say what happened
+                continue
+            log(f"{prefix}: running ({why}) ...")
+            clock = time.perf_counter()
+            try:
+                artefact = runner(step, settings, inputs, lambda msg, p=prefix: log(f"{p}: {msg}"))
+            except InputError as err:
+                raise InputError(f"pipeline stopped at step '{step.name}': {err.one_line()}; "
+                                 "earlier artefacts are intact") from None
+            except NumericalError as err:
+                raise NumericalError(f"pipeline stopped at step '{step.name}': {err}; earlier "
+                                     "artefacts are intact") from None
+            manifest = artefact.save(folder, time.perf_counter() - clock)
+            if manifest.key != key:
+                raise RuntimeError(f"step '{step.name}' wrote a manifest of other inputs or "
+                                   "settings")
+            log(f"{prefix}: done in {time.perf_counter() - clock:.0f} s")
+            outcome[step.name] = "ran"
+            advance()
     return outcome

@@ -50,6 +50,7 @@ from .plots import (
 )
 from .posterior import ParameterDraws
 from .priors import CAGE_SD_NAME, LIMB_NAMES
+from .progress import steps
 from .schedule import Schedule
 from .sensitivity import PARAMETER_SPREAD
 from .settings import Settings, group, option, to_dict
@@ -477,11 +478,13 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
         if applied is not None:
             raise InputError("--feed auto plans a new cage: a running cage's feed is its own")
         plans = {}
-        for feed in FEEDS:
-            _say(progress, f"feed {feed}:")
-            plans[feed] = _plan_for_feed(replace(settings, cage=replace(settings.cage,
-                                                                        feed=feed)),
-                                         params, draws, progress, None)
+        with steps(progress, len(FEEDS), "feeds") as advance:
+            for feed in FEEDS:
+                plans[feed] = _plan_for_feed(replace(settings, cage=replace(settings.cage,
+                                                                            feed=feed)),
+                                             params, draws, progress, None)
+                advance(f"feed {feed}: objective with its cost "
+                        f"{plans[feed][0]['objective_with_feed_cost']:.6g}")
         best = min(FEEDS, key=lambda f: plans[f][0]["objective_with_feed_cost"]
                    if plans[f][0]["success"] else np.inf)
         summary, schedule, figures = plans[best]
