@@ -77,6 +77,22 @@ def png(plot, *args, **kwargs) -> bytes:
     return buffer.getvalue()
 
 
+def show(plot, *args, **kwargs) -> None:
+    """Show ``plot(*args, target, **kwargs)`` inline in a notebook (the same PNG bytes the
+    artefacts and the report carry), a matplotlib figure or an artefact's PNG bytes."""
+    from IPython.display import Image, display
+
+    if isinstance(plot, bytes):
+        display(Image(plot))
+        return
+    if isinstance(plot, plt.Figure):
+        buffer = io.BytesIO()
+        _save(plot, buffer)
+        display(Image(buffer.getvalue()))
+        return
+    display(Image(png(plot, *args, **kwargs)))
+
+
 def _grid(n: int, width: float = 4.0, height: float = 3.0):
     cols = min(n, 4)
     rows = -(-n // cols)

@@ -353,8 +353,15 @@ def test_markdown_report_links_exist(quick_run):
 NOTEBOOKS = sorted((REPO / "notebooks").glob("0*.ipynb"))
 
 
+def test_the_seven_tutorials_are_there():
+    assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06", "07"]
+
+
 @pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs_top_to_bottom(notebook, tmp_path):
+def test_notebook_runs_top_to_bottom(notebook, tmp_path, quick_run, monkeypatch):
+    """Each tutorial, paired with its jupytext .py and stored without outputs, runs top to
+    bottom with its quick switch (the notebooks that need a posterior read the end-to-end
+    run's, as they would read ``runs/all/calibrate``) and shows its figures inline."""
     import jupytext
     import nbformat
     from nbclient import NotebookClient
@@ -363,13 +370,18 @@ def test_notebook_runs_top_to_bottom(notebook, tmp_path):
     stored = nbformat.read(notebook, as_version=4)
     assert [c.source for c in paired.cells] == [c.source for c in stored.cells], \
         "notebook and its .py pair differ: run jupytext --sync"
+    assert not any(c.get("outputs") for c in stored.cells if c.cell_type == "code"), \
+        "notebook stored with outputs: strip them (jupytext --to ipynb from the .py)"
+    assert any("QUICK = True" in c.source for c in stored.cells if c.cell_type == "code"), \
+        "no quick switch"
+    run, _, _ = quick_run
+    monkeypatch.setenv("BSF_POSTERIOR", str(run / "calibrate"))
     work = tmp_path / "notebooks"
     work.mkdir()
     (tmp_path / "data").symlink_to(REPO / "data")
     client = NotebookClient(stored, timeout=300, kernel_name="python3",
                             resources={"metadata": {"path": str(work)}})
     client.execute()
-    errors = [o for c in stored.cells if c.cell_type == "code" for o in c.get("outputs", [])
-              if o.get("output_type") == "error"]
-    assert not errors
-    assert any(Path(work).glob("*.png"))
+    outputs = [o for c in stored.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "no inline figure"
