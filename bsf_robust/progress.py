@@ -9,6 +9,7 @@ each step's message as a line otherwise, so logs and captured output stay plain 
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -17,12 +18,13 @@ from dataclasses import dataclass, field
 
 def interactive(stream=None) -> bool:
     """Whether bars can be drawn: ``stream`` (stderr) is a terminal, or this is a Jupyter
-    kernel (rich draws there as well)."""
+    kernel with ipywidgets (rich draws its live bars there as widgets; without them it only
+    warns, so messages stay lines)."""
     shell = sys.modules.get("IPython")
     if shell is not None:
         ipython = shell.get_ipython()
         if ipython is not None and type(ipython).__name__ == "ZMQInteractiveShell":
-            return True
+            return importlib.util.find_spec("ipywidgets") is not None
     stream = stream or sys.stderr
     return bool(getattr(stream, "isatty", lambda: False)())
 

@@ -27,7 +27,7 @@
 # cage under its own climate; PyMC's NUTS samples, and the gradient of the likelihood is
 # CasADi's exact adjoint through the ODE (compiled to C once per machine).
 #
-# Quick settings (the switch below) use three cages and 2 chains of 60 draws: enough to see
+# Quick settings (the switch below) use three cages and 2 chains of 50 draws: enough to see
 # the effect in a minute, not enough for R-hat <= 1.01. `bsf-robust calibrate` runs 4 chains
 # of 1000 on every cage in about 4 minutes.
 
@@ -59,10 +59,10 @@ for e in census:
 # (`data/worlds/reference.toml`), so we can tell whether the posterior holds the truth.
 
 # %%
-settings = (CalibrationSettings(draws=60, tune=60, chains=2, cores=2, seed=1) if QUICK
+settings = (CalibrationSettings(draws=50, tune=50, chains=2, cores=2, seed=1) if QUICK
             else CalibrationSettings(seed=1))
 idata, diagnostics, summary, model = calibrate(census, settings, paper_parameters(),
-                                               progressbar=False)
+                                               progressbar=True)  # PyMC's own bar
 print({k: diagnostics.to_dict()[k] for k in ("max_r_hat", "min_ess_bulk", "divergences")})
 summary.loc[["k_ovi", "k5", "gamma_f", *LIMB_NAMES, "cage_sd"],
             ["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]]

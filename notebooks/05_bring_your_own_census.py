@@ -100,9 +100,9 @@ print("exit code", code, "; folder written:", Path("fit_out").exists())
 # %%
 census = CensusData.load(CENSUS)
 paper = paper_parameters()
-settings = (CalibrationSettings(draws=50, tune=50, chains=2, seed=0) if QUICK
+settings = (CalibrationSettings(draws=40, tune=40, chains=2, seed=0) if QUICK
             else CalibrationSettings(seed=0))
-posterior = run_calibrate(settings, census, paper, {}, progressbar=False)
+posterior = run_calibrate(settings, census, paper, {}, progressbar=True)  # PyMC's bar
 posterior.save(Path("my_posterior"))
 d = posterior.diagnostics
 print(f"R-hat max {d['max_r_hat']:.3f}, bulk ESS min {d['min_ess_bulk']:.0f}, divergences "

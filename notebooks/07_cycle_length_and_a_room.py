@@ -37,6 +37,7 @@ import pandas as pd
 from bsf_robust.control import OCPSettings
 from bsf_robust.parameters import paper_parameters
 from bsf_robust.plots import show
+from bsf_robust.progress import Reporter
 from bsf_robust.stages import OptimizeSettings, PlanCageOptions, PosteriorArtefact, run_optimize
 
 QUICK = True  # N up to 14 days (the quick run compiles no 21-day function), fewer cages
@@ -56,7 +57,8 @@ print("posterior:", POSTERIOR if draws is not None else "none (run `make run` fo
 # %%
 CYCLE = "4:14" if QUICK else "4:21"
 cycle = run_optimize(OptimizeSettings(cycle=CYCLE, turnaround_days=1,
-                                      held_out=150 if QUICK else 1000), paper, draws, {})
+                                      held_out=150 if QUICK else 1000), paper, draws, {},
+                     progress=Reporter())  # a progress bar over the cycle lengths
 s = cycle.summary
 per_day = {r["cycle_days"]: r["egg_mass_per_cage_day"] for r in s["cycle_search"]}
 print(f"clearing after {s['cycle_days']} days gives {per_day[s['cycle_days']] / per_day[14]:.2f} "
@@ -77,7 +79,7 @@ show(cycle.figures["cycle.png"])
 # A longer turnaround makes each restock dearer, so the best cycle can only get longer:
 
 # %%
-for d in (0, 1, 3, 7):
+for d in (0, 3) if QUICK else (0, 1, 3, 7):
     best = run_optimize(OptimizeSettings(cycle=CYCLE, turnaround_days=d), paper, None, {})
     print(f"turnaround {d} d: best cycle {best.summary['cycle_days']} d, "
           f"{best.summary['egg_mass_per_cage_day']:.1f} mg per cage-day")
@@ -90,7 +92,7 @@ for d in (0, 1, 3, 7):
 if draws is not None:
     robust = run_optimize(OptimizeSettings(OCPSettings(mode="mean"), "10" if QUICK else "100",
                                            cycle=CYCLE, held_out=150 if QUICK else 1000),
-                          paper, draws, {})
+                          paper, draws, {}, progress=Reporter())
     r = robust.summary
     print(f"robust best cycle {r['cycle_days']} days: {r['egg_mass_per_cage_day']:.1f} mg per "
           f"cage-day in sample, {r['held_out_egg_mass_per_cage_day']:.1f} on held-out new "

@@ -5,9 +5,11 @@ and the notebooks."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -357,14 +359,54 @@ def test_the_seven_tutorials_are_there():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06", "07"]
 
 
-@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs_top_to_bottom(notebook, tmp_path, quick_run, monkeypatch):
-    """Each tutorial, paired with its jupytext .py and stored without outputs, runs top to
-    bottom with its quick switch (the notebooks that need a posterior read the end-to-end
-    run's, as they would read ``runs/all/calibrate``) and shows its figures inline."""
-    import jupytext
+def _execute(notebook: Path, root: Path) -> tuple[object, float]:
     import nbformat
     from nbclient import NotebookClient
+
+    stored = nbformat.read(notebook, as_version=4)
+    work = root / notebook.stem / "notebooks"
+    work.mkdir(parents=True)
+    (work.parent / "data").symlink_to(REPO / "data")
+    clock = time.perf_counter()
+    NotebookClient(stored, timeout=300, kernel_name="python3",
+                   resources={"metadata": {"path": str(work)}}).execute()
+    return stored, time.perf_counter() - clock
+
+
+@pytest.fixture(scope="session")
+def executed_notebooks(quick_run, tmp_path_factory):
+    """Every tutorial run top to bottom with its quick switch, two at a time (each kernel is
+    a process of its own; much of a notebook's time is imports and one-thread solves). The
+    notebooks that need a posterior read the end-to-end run's, as they would read
+    ``runs/all/calibrate``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    run, _, _ = quick_run
+    root = tmp_path_factory.mktemp("notebooks")
+    previous = os.environ.get("BSF_POSTERIOR")
+    os.environ["BSF_POSTERIOR"] = str(run / "calibrate")  # the kernels inherit it
+    try:
+        # Longest first (the calibrating ones), so the two queues end together.
+        order = sorted(NOTEBOOKS, key=lambda nb: nb.stem[:2] not in ("05", "02", "07"))
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            done = dict(zip(order, pool.map(lambda nb: _execute(nb, root), order),
+                            strict=True))
+    finally:
+        if previous is None:
+            os.environ.pop("BSF_POSTERIOR")
+        else:
+            os.environ["BSF_POSTERIOR"] = previous
+    for notebook, (_, seconds) in done.items():
+        print(f"{notebook.stem}: {seconds:.1f} s")
+    return done
+
+
+@pytest.mark.parametrize("notebook", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs_top_to_bottom(notebook, executed_notebooks):
+    """Each tutorial, paired with its jupytext .py and stored without outputs, ran without
+    an error and showed its figures inline."""
+    import jupytext
+    import nbformat
 
     paired = jupytext.read(notebook.with_suffix(".py"))
     stored = nbformat.read(notebook, as_version=4)
@@ -374,14 +416,7 @@ def test_notebook_runs_top_to_bottom(notebook, tmp_path, quick_run, monkeypatch)
         "notebook stored with outputs: strip them (jupytext --to ipynb from the .py)"
     assert any("QUICK = True" in c.source for c in stored.cells if c.cell_type == "code"), \
         "no quick switch"
-    run, _, _ = quick_run
-    monkeypatch.setenv("BSF_POSTERIOR", str(run / "calibrate"))
-    work = tmp_path / "notebooks"
-    work.mkdir()
-    (tmp_path / "data").symlink_to(REPO / "data")
-    client = NotebookClient(stored, timeout=300, kernel_name="python3",
-                            resources={"metadata": {"path": str(work)}})
-    client.execute()
-    outputs = [o for c in stored.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    executed, _ = executed_notebooks[notebook]
+    outputs = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     assert any("image/png" in o.get("data", {}) for o in outputs), "no inline figure"
