@@ -58,7 +58,7 @@ def test_bars_on_a_terminal_nest_in_one_display():
 
 
 def test_cli_progress_is_plain_text_when_piped(tmp_path, capsys):
-    assert main(["optimize", "--cycle", "4:5", "--out", str(tmp_path / "plan")]) == 0
+    assert main(["optimize", "--cycle", "4:6", "--out", str(tmp_path / "plan")]) == 0  # 6-day fn
     err = capsys.readouterr().err
     assert "optimize: cycle 4 d: Solve_Succeeded" in err
     assert "\x1b[" not in err  # no terminal control codes in logs
