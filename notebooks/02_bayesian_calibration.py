@@ -110,7 +110,8 @@ for name in LIMB_NAMES:
 # narrower than the prior's, and in the full calibration of `make run` its sd shrinks to less
 # than a fifth of the prior's. **What they do not.** The egg curve's fall-off acts only above
 # about 33 C, hotter than any cage in the census; the data cannot tell where it lies, and its
-# band stays about as wide as the prior (in the full run above 0.6 of the prior sd). That is
+# band stays wide: its sd shrinks far less than the energy curve's (the ratios printed above;
+# in the full calibration it keeps more than 0.6 of the prior's). That is
 # the honest answer: a plan at 34-36 C is a bet on the prior there. Notebook 04 plans with
 # this uncertainty instead of hiding it, and the `--max-extrapolation` option of `optimize`
 # keeps plans near the data.
