@@ -62,10 +62,13 @@ def test_best_egg_mass_never_falls_as_the_cycle_grows(paper):
 
 def test_a_longer_turnaround_never_shortens_the_best_cycle(paper):
     """m(N) / (N + D) has increasing differences in N and D, so the best N cannot fall as
-    the turnaround D grows; with these parameters it does move (the test can tell)."""
-    best = [cycle_plan(paper, d).summary["cycle_days"] for d in (0, 1, 3, 10)]
+    the turnaround D grows; with these parameters it does move (the test can tell). The
+    N-day optima do not depend on D: one search, judged for each D as the plan is."""
+    search = search_cycles(paper.theta()[None, :], OCPSettings(), (5, 14))
+    best = [int(search.cycle_days[search.best(d)]) for d in (0, 1, 3, 10)]
     assert best == sorted(best), best
     assert best[-1] > best[0], best
+    assert best[1] == cycle_plan(paper, 1).summary["cycle_days"]  # as optimize chooses
 
 
 def test_a_room_of_one_late_cage_is_the_single_cage_ocp(paper):
