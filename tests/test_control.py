@@ -93,7 +93,8 @@ def test_identical_scenarios_all_modes_agree(nominal, paper):
     """Same optimal value in every mode. (The optimum is flat in the late-day temperatures,
     so the schedules themselves may differ by a degree there at equal objective.)"""
     # Four, not three: with three identical scenarios the mean mode from the benchmark start
-    # ends at the iteration limit (the other start converges; see the closing note).
+    # reaches the optimum but its dual infeasibility stalls at 2.8e-8 (tolerance 1e-8) until
+    # the iteration limit, 3 s a solve; the other start converges, so the result is the same.
     theta = np.tile(paper.theta(), (4, 1))
     for mode in ("mean", "cvar", "worst"):
         result = optimize(theta, OCPSettings(mode=mode, alpha=0.3))
