@@ -416,11 +416,17 @@ COMMANDS: tuple[Command, ...] = (
             "Optimise ONE schedule with CasADi + IPOPT. 'nominal' is the paper's OCP for one "
             "parameter set; 'mean', 'cvar' and 'worst' optimise over S posterior draws "
             "(scenarios). Writes schedule.csv, summary.json (with the draws used, so "
-            "'evaluate' can hold them out) and schedule.png.",
+            "'evaluate' can hold them out) and schedule.png (cycle.png with --cycle). "
+            "Operations: --cycle plans the cycle length, --cage-starts a room of cages "
+            "under one climate, --feed auto the feed.",
             OptimizeSettings, {"posterior": False, "params": False}, _optimize,
             "Examples:\n  bsf-robust optimize --mode nominal --out runs/nominal\n"
             "  bsf-robust optimize --mode cvar --alpha 0.1 --posterior runs/posterior "
-            "--scenarios 100 --out runs/cvar"),
+            "--scenarios 100 --out runs/cvar\n"
+            "  bsf-robust optimize --cycle 4:21 --turnaround 1 --mode mean --posterior "
+            "runs/posterior --out runs/cycle\n"
+            "  bsf-robust optimize --cage-starts 0,4,8 --out runs/room\n"
+            "  bsf-robust optimize --feed auto --cost-milk 0.05 --out runs/feeds"),
     Command("replan", "replan the remaining days of a running cage from its census",
             "Update the posterior of earlier cages with the census of one running cage "
             "(days 0..d; its own cage effect): importance reweighting of the posterior draws, "
