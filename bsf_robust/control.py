@@ -228,18 +228,20 @@ class OCPSettings(Settings):
         return (egg_loss(eggs_mg, *self.egg_weights())
                 + self.input_cost(schedule.temperature_c, schedule.light_h))
 
+    def cage_eggs(self, schedule: Schedule, theta: np.ndarray, run) -> list[np.ndarray]:
+        """Egg mass of each of the room's cages (``cage_starts``; one cage by default) on
+        its own days 0..N - start, per scenario (row of ``theta``): (scenarios, days + 1)
+        each. ``run(theta, schedule)`` simulates: states (scenarios, n_days + 1, 11)."""
+        return [run(theta, cage_schedule(schedule, start))[:, :schedule.n_days - start + 1, EGG]
+                for start in self.cage_starts]
+
     def egg_outcomes(self, schedule: Schedule, theta: np.ndarray, run
                      ) -> tuple[np.ndarray, np.ndarray]:
-        """Per scenario (row of ``theta``): the egg part of the objective and the final egg
-        mass, each summed over the room's cages (``cage_starts``; one cage by default).
-        ``run(theta, schedule)`` simulates: states (scenarios, n_days + 1, 11)."""
-        q, s = self.egg_weights()
-        loss, final = 0.0, 0.0
-        for start in self.cage_starts:
-            eggs = run(theta, cage_schedule(schedule, start))[:, :schedule.n_days - start + 1,
-                                                              EGG]
-            loss, final = loss + egg_loss(eggs, q, s), final + eggs[:, -1]
-        return loss, final
+        """Per scenario: the egg part of the objective and the final egg mass, each summed
+        over the room's cages (:meth:`cage_eggs`)."""
+        eggs = self.cage_eggs(schedule, theta, run)
+        return (sum(egg_loss(e, *self.egg_weights()) for e in eggs),
+                sum(e[:, -1] for e in eggs))
 
     def judge(self, schedule: Schedule, theta: np.ndarray, run
               ) -> tuple[np.ndarray, np.ndarray]:

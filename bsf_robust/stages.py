@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .artefacts import Artefact, Manifest
-from .control import EGG, ControlBox, Economics, OCPSettings, cage_schedule, optimize
+from .control import ControlBox, Economics, OCPSettings, optimize
 from .data import CensusData
 from .errors import InputError
 from .evaluate import NamedSchedule, evaluate, plan_label
@@ -515,13 +515,10 @@ def _plan_for_feed(settings: OptimizeSettings, params: ParameterSet,
     return _plan(settings, params, draws, progress, applied)
 
 
-def _feed_cost(settings: OptimizeSettings, cage_days: float, objective: float) -> dict:
-    """The feed's cost over ``cage_days`` stocked cage-days and the objective with it."""
+def _feed_cost(settings: OptimizeSettings, cage_days: float) -> dict:
+    """``summary.json``'s record of the feed's cost over ``cage_days`` stocked cage-days."""
     per_day = getattr(settings.feed_costs, settings.cage.feed)
-    units = settings.feed_costs.objective_units(settings.cage.feed, settings.ocp)
-    return {"feed_cost": {"eur_per_cage_day": per_day, "cage_days": cage_days,
-                          "eur": per_day * cage_days},
-            "objective_with_feed_cost": objective + units * cage_days}
+    return {"eur_per_cage_day": per_day, "cage_days": cage_days, "eur": per_day * cage_days}
 
 
 def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraws | None,
@@ -576,9 +573,12 @@ def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraw
             _say(progress, f"warning: {warning}")
     if len(ocp.cage_starts) > 1:
         extra["room"] = _room(ocp, result.schedule, theta_in, pool)
-    summary = result.summary(used, source) | extra | _common(settings, result, data_range,
-                                                             bounds) | _feed_cost(
-        settings, float(sum(ocp.n_days - day for day in ocp.cage_starts)), result.objective)
+    cage_days = float(sum(ocp.n_days - day for day in ocp.cage_starts))
+    summary = result.summary(used, source) | extra | _common(
+        settings, result, data_range, bounds) | {
+        "feed_cost": _feed_cost(settings, cage_days),
+        "objective_with_feed_cost": result.objective + cage_days
+        * settings.feed_costs.objective_units(settings.cage.feed, ocp)}
     sim = Simulator()
     figure = png(plot_trajectories, {
         "benchmark": sim.simulate(Schedule.benchmark(ocp.n_days), params, cage),
@@ -601,9 +601,7 @@ def _room(ocp: OCPSettings, schedule: Schedule, theta_in: np.ndarray, pool) -> d
     on the plan's own scenarios and (with a posterior) on the held-out new cages."""
     run = BatchSimulator(ocp.n_days).run
     bench = Schedule.benchmark(ocp.n_days)
-    per_cage = [float(run(theta_in, cage_schedule(schedule, day))[:, ocp.n_days - day,
-                                                                   EGG].mean())
-                for day in ocp.cage_starts]
+    per_cage = [float(eggs[:, -1].mean()) for eggs in ocp.cage_eggs(schedule, theta_in, run)]
     out = {"cages": len(ocp.cage_starts), "egg_mass_mg_per_cage": per_cage,
            "benchmark_egg_mass_mg": float(ocp.judge(bench, theta_in, run)[1].mean())}
     if pool is not None:
@@ -695,10 +693,10 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
         "egg_mass_per_cage_day": rows[best]["egg_mass_per_cage_day"],
         "objective_per_cage_day": rows[best]["objective_per_cage_day"],
         "cycle_search": rows,
-        "benchmark_cycle": benchmark} | _common(
-        settings, result, data_range, bounds) | _feed_cost(settings, float(n_best),
-                                                            result.objective)
-    summary["objective_with_feed_cost"] = rows[best]["objective_per_cage_day"]
+        "benchmark_cycle": benchmark, "feed_cost": _feed_cost(settings, float(n_best)),
+        # J(N) of operations: the per-cage-day objective, feed cost included.
+        "objective_with_feed_cost": rows[best]["objective_per_cage_day"]} | _common(
+        settings, result, data_range, bounds)
     for warning in warnings:
         _say(progress, f"warning: {warning}")
     figure = png(plot_cycle_search, rows, d, title=f"{ocp.mode} plans, {cage.feed}: eggs per "
