@@ -240,6 +240,21 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
                              figures, diagnostics, idata, summary)
 
 
+def calibrated_folder(folder: Path, census: Path, params: ParameterSet,
+                      quick: Path = Path("quick_posterior")) -> Path:
+    """The folder of a calibration to plan with: ``folder`` (``make run``'s, say) if it
+    holds one, else ``quick``, calibrated there first if need be (the census, 2 chains of
+    100 draws: a minute) and reused after."""
+    from .priors import CalibrationSettings
+
+    for candidate in (folder, quick):
+        if (candidate / "posterior.nc").exists():
+            return candidate
+    run_calibrate(CalibrationSettings(draws=100, tune=100, chains=2, seed=0),
+                  CensusData.load(census), params, {}, progressbar=False).save(quick)
+    return quick
+
+
 # -- global sensitivity ---------------------------------------------------------------------
 
 

@@ -35,26 +35,25 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bsf_robust.control import EGG, OCPSettings
-from bsf_robust.data import CensusData
 from bsf_robust.model import CURVE_GRID_C, logan10_draws
 from bsf_robust.parameters import Cage, paper_parameters
 from bsf_robust.planning import ScenarioPool
 from bsf_robust.plots import plot_schedules, show
-from bsf_robust.priors import CalibrationSettings
 from bsf_robust.schedule import Schedule
 from bsf_robust.simulate import BatchSimulator
-from bsf_robust.stages import OptimizeSettings, PosteriorArtefact, run_calibrate, run_optimize
+from bsf_robust.stages import (
+    OptimizeSettings,
+    PosteriorArtefact,
+    calibrated_folder,
+    run_optimize,
+)
 
 QUICK = True
 
 paper = paper_parameters()
-POSTERIOR = Path(os.environ.get("BSF_POSTERIOR", "../runs/all/calibrate"))
-if not (POSTERIOR / "posterior.nc").exists():
-    # No calibration yet (`make run` makes one): a quick one on the shipped census.
-    POSTERIOR = Path("quick_posterior")
-    run_calibrate(CalibrationSettings(draws=100, tune=100, chains=2, seed=0),
-                  CensusData.load("../data/synthetic/census.csv"), paper, {},
-                  progressbar=False).save(POSTERIOR)
+# `make run`'s calibration (or $BSF_POSTERIOR); without one, a quick one of the shipped census.
+POSTERIOR = calibrated_folder(Path(os.environ.get("BSF_POSTERIOR", "../runs/all/calibrate")),
+                              Path("../data/synthetic/census.csv"), paper)
 draws = PosteriorArtefact.load(POSTERIOR).draws()
 print(f"{len(draws)} posterior draws; census temperatures {draws.data_temperature_range_c} C")
 

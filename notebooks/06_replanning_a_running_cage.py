@@ -38,22 +38,17 @@ from bsf_robust.data import CensusData, Experiment, ExperimentDesign, World, syn
 from bsf_robust.model import THETA_INDEX
 from bsf_robust.parameters import Cage, paper_parameters
 from bsf_robust.plots import plot_schedules, show
-from bsf_robust.priors import CalibrationSettings
 from bsf_robust.replan import ReplanSettings, replan
 from bsf_robust.schedule import Schedule
 from bsf_robust.simulate import Simulator
-from bsf_robust.stages import run_calibrate
+from bsf_robust.stages import calibrated_folder
 
 QUICK = True
 
 paper = paper_parameters()
-POSTERIOR = Path(os.environ.get("BSF_POSTERIOR", "../runs/all/calibrate"))
-if not (POSTERIOR / "posterior.nc").exists():
-    # No calibration yet (`make run` makes one): a quick one on the shipped census.
-    POSTERIOR = Path("quick_posterior")
-    run_calibrate(CalibrationSettings(draws=100, tune=100, chains=2, seed=0),
-                  CensusData.load("../data/synthetic/census.csv"), paper, {},
-                  progressbar=False).save(POSTERIOR)
+# `make run`'s calibration (or $BSF_POSTERIOR); without one, a quick one of the shipped census.
+POSTERIOR = calibrated_folder(Path(os.environ.get("BSF_POSTERIOR", "../runs/all/calibrate")),
+                              Path("../data/synthetic/census.csv"), paper)
 print("posterior:", POSTERIOR)
 
 # %% [markdown]

@@ -420,3 +420,24 @@ def test_notebook_runs_top_to_bottom(notebook, executed_notebooks):
     outputs = [o for c in executed.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.get("output_type") == "error"]
     assert any("image/png" in o.get("data", {}) for o in outputs), "no inline figure"
+
+
+def test_tutorials_plan_with_a_calibration_found_or_made_once(tmp_path, monkeypatch, paper):
+    """calibrated_folder: the given folder when it holds a posterior, else the quick folder,
+    calibrated (here a fake) only when that is empty too."""
+    from bsf_robust import stages
+
+    calls = []
+
+    class Fake:
+        def save(self, folder):
+            folder.mkdir()
+            (folder / "posterior.nc").write_text("fake")
+
+    monkeypatch.setattr(stages, "run_calibrate", lambda *a, **k: calls.append(a) or Fake())
+    given, quick = tmp_path / "given", tmp_path / "quick"
+    assert stages.calibrated_folder(given, DATA, paper, quick) == quick
+    assert stages.calibrated_folder(given, DATA, paper, quick) == quick
+    assert len(calls) == 1 and calls[0][0].draws == 100  # calibrated once, then reused
+    Fake().save(given)
+    assert stages.calibrated_folder(given, DATA, paper, quick) == given
