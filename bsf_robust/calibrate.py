@@ -216,7 +216,9 @@ class Calibration:
         limb = next((p for p in LIMB_PRIORS if p.name == name), None)
         if limb is not None and limb.family == "margin":
             curve = self.base.curve(name.removeprefix("T_let_"))
-            bound = logan_t_let_max(curve.k_L, curve.p, curve.T_R, curve.dT)
+            # The same cap as the model's (_t_let): without a finite positivity bound the
+            # margin is measured from 60 C, not from the 1e6 of "no bound".
+            bound = min(logan_t_let_max(curve.k_L, curve.p, curve.T_R, curve.dT), T_LET_CAP_C)
             return "margin", math.log(bound - centre), limb.scale
         if limb is not None:
             return limb.family, math.log(centre), limb.scale

@@ -8,7 +8,11 @@ day: :meth:`bsf_robust.observation.ObservationNoise.extend`) updates the posteri
 (:func:`bsf_robust.replan.importance_update`) and the remaining days are re-optimised with
 the days run so far fixed (:class:`bsf_robust.control.ControlBox`). The value of replanning
 is the paired difference of the truth's paper objective, open loop minus replanned (positive:
-replanning is better), with a 95 % CI over the cages.
+replanning is better), with a 95 % CI over the cages (Student's t: K is small).
+
+A truth drawn from the posterior is never a draw the planner holds (its updates and
+scenarios): a cage whose exact parameters are among the planner's draws flatters both plans,
+and the replanned one most (its update can find the truth itself).
 
 Cages are independent units (:func:`bsf_robust.parallel.run_units`): serial, ``--workers N``
 local processes or ``--scheduler ADDRESS`` (Dask); each finished cage is kept in
@@ -24,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 from .artefacts import Artefact, Manifest
 from .control import EGG, MODES, ControlBox, OCPSettings, optimize
@@ -33,7 +38,6 @@ from .model import THETA_INDEX
 from .observation import ObservationNoise, measure
 from .parallel import Execution, run_units
 from .parameters import Cage, CageOptions, ParameterSet
-from .planning import mean_estimate
 from .plots import plot_closed_loop, png
 from .posterior import ParameterDraws
 from .priors import CAGE_EFFECT_ON
@@ -43,6 +47,10 @@ from .settings import Settings, group, option, to_dict
 from .simulate import Simulator
 
 POLICIES: tuple[str, ...] = ("benchmark", "open_loop", "replanned")
+
+#: The fewest draws the planner may hold beside the truths: fewer leave its updates nothing
+#: to weigh.
+MIN_PLANNER_DRAWS = 10
 
 
 @dataclass(frozen=True)
@@ -85,11 +93,16 @@ class ClosedLoopSettings(Settings):
 
 @dataclass(frozen=True)
 class Truths:
-    """The virtual cages: theta per cage, their observation noise and where they came from."""
+    """The virtual cages: theta per cage, their observation noise and where they came from.
+
+    ``origins[k]`` is the posterior draw cage k was made from (an index into the draws given
+    to :func:`closed_loop`, which keeps them from the planner); None for cages of a world.
+    """
 
     theta: np.ndarray
     noise: ObservationNoise
     label: str
+    origins: np.ndarray | None = None
 
     @classmethod
     def of_world(cls, world: World, n: int, seed: int, cage: Cage) -> Truths:
@@ -101,10 +114,20 @@ class Truths:
     @classmethod
     def of_posterior(cls, draws: ParameterDraws, params: ParameterSet, n: int, seed: int,
                      cage: Cage) -> Truths:
+        """n new cages of the posterior, each on a draw of its own while that leaves the
+        planner :data:`MIN_PLANNER_DRAWS` others; a short posterior's cages share the draws
+        the planner does not need (each of them used, each cage with its own effect)."""
         valid = np.flatnonzero(draws.valid(params))
-        pick = np.random.default_rng([seed, 13]).choice(valid, n, replace=n > valid.size)
-        cages = draws.new_cages(seed, stream=7).theta(params, cage, pick)
-        return cls(cages, ObservationNoise(), f"new cages of {draws.source}")
+        distinct = min(n, valid.size - MIN_PLANNER_DRAWS)
+        if distinct < 1:
+            raise InputError(f"{valid.size} usable posterior draws: too few for virtual cages "
+                             f"beside the planner's {MIN_PLANNER_DRAWS} (calibrate with more "
+                             "--draws, or give --world)", draws.source)
+        rng = np.random.default_rng([seed, 13])
+        pool = rng.choice(valid, distinct, replace=False)
+        pick = np.concatenate([pool, rng.choice(pool, n - distinct)])
+        cages = draws.subset(pick).new_cages(seed, stream=7).theta(params, cage)
+        return cls(cages, ObservationNoise(), f"new cages of {draws.source}", pick)
 
 
 def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: ClosedLoopSettings,
@@ -137,6 +160,25 @@ def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: Close
     return out
 
 
+def planner_draws(valid: np.ndarray, truths: Truths, wanted: int, seed: int) -> np.ndarray:
+    """The draws the planner holds (sorted indices): a seeded subset of ``wanted`` of the
+    ``valid`` draws that are no cage's truth (all of them when fewer are left)."""
+    rest = valid if truths.origins is None else np.setdiff1d(valid, truths.origins)
+    if rest.size < MIN_PLANNER_DRAWS:
+        raise InputError(f"{rest.size} usable posterior draws are no virtual cage's truth: "
+                         f"the planner needs {MIN_PLANNER_DRAWS} (calibrate with more --draws, "
+                         "or use fewer --cages)")
+    rng = np.random.default_rng([seed, 14])
+    return np.sort(rng.choice(rest, min(wanted, rest.size), replace=False))
+
+
+def open_loop_scenarios(n: int, size: int, seed: int) -> np.ndarray:
+    """Which of the planner's n draws the open-loop plan optimises over: a seeded sample of
+    ``size`` across the posterior, as the draws are chain by chain (the first ones are one
+    chain's, and a chain's consecutive draws are correlated)."""
+    return np.random.default_rng([seed, 15]).choice(n, min(size, n), replace=False)
+
+
 @dataclass(frozen=True, eq=False)
 class ClosedLoopArtefact(Artefact):
     """``closed_loop.json`` (summary), ``cages.csv`` (one row per cage) and a figure."""
@@ -164,13 +206,18 @@ def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
     """Run the study (see the module docstring); ``store`` keeps finished cages."""
     cage = settings.cage.cage()
     valid = np.flatnonzero(draws.valid(params))
-    rng = np.random.default_rng([settings.seed, 14])
-    keep = np.sort(rng.choice(valid, min(settings.draws, valid.size), replace=False))
+    keep = planner_draws(valid, truths, settings.draws, settings.seed)
+    notes = _notes(truths, keep.size, valid.size, settings)
+    if progress:
+        for note in notes:
+            progress(f"note: {note}")
     draws, egg_sigma_log = draws.subset(keep), egg_sigma_log[keep]
     scenarios = draws.new_cages(settings.seed, stream=1).theta(params, cage)
+    scenarios = scenarios[open_loop_scenarios(len(scenarios), settings.scenarios,
+                                              settings.seed)]
     if progress:
-        progress(f"open-loop {settings.ocp.mode} plan over {settings.scenarios} new cages")
-    open_loop = optimize(scenarios[: settings.scenarios], settings.ocp).schedule
+        progress(f"open-loop {settings.ocp.mode} plan over {len(scenarios)} new cages")
+    open_loop = optimize(scenarios, settings.ocp).schedule
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, settings, open_loop, draws,
                                 egg_sigma_log, params)) for k in range(settings.cages)]
     results = list(run_units(run_cage, units, settings.execution, store,
@@ -182,6 +229,10 @@ def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
     summary = {
         "truth": truths.label, "posterior": draws.source, "cages": len(results),
         "replan_every_days": settings.replan_every, "mode": settings.ocp.mode,
+        "planner_draws": int(keep.size),
+        "truth_draws_held_by_planner": None if truths.origins is None else
+        int(np.isin(truths.origins, keep).sum()),
+        "notes": notes,
         "open_loop_schedule": {"temperature_c": open_loop.temperature_c.tolist(),
                                "light_h": open_loop.light_h.tolist()},
         "final_egg_mass_mg": {p: _distribution([c[p]["egg_mass_mg"] for c in results])
@@ -199,6 +250,21 @@ def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
                               {"closed_loop.png": figure}, summary, results)
 
 
+def _notes(truths: Truths, kept: int, valid: int, settings: ClosedLoopSettings) -> list[str]:
+    """What a short posterior cost the study: fewer draws for the planner, shared truths."""
+    notes = []
+    held = 0 if truths.origins is None else np.unique(truths.origins).size
+    if kept < settings.draws:
+        notes.append(f"the planner holds {kept} of the {settings.draws} draws asked for: the "
+                     f"posterior has {valid} usable draws"
+                     + (f", {held} of them the truths'" if held else ""))
+    if held and held < truths.origins.size:
+        notes.append(f"{truths.origins.size} virtual cages share {held} posterior draws (each "
+                     "cage its own cage effect): too few draws for a truth each beside the "
+                     "planner's")
+    return notes
+
+
 def _distribution(values) -> dict:
     v = np.asarray(values, dtype=float)
     return {"mean": float(v.mean()), "p05": float(np.quantile(v, 0.05)),
@@ -206,10 +272,14 @@ def _distribution(values) -> dict:
 
 
 def _paired(values: np.ndarray) -> dict:
+    """Mean of a paired difference over the cages with its 95 % CI: Student's t, as K is
+    often a few tens or fewer, where the normal interval is too narrow."""
+    mean = float(values.mean())
     if values.size < 2:
-        return {"mean": float(values.mean()), "ci": None, "n": int(values.size)}
-    est = mean_estimate(values)
-    return {"mean": est.value, "ci": list(est.ci), "n": int(values.size)}
+        return {"mean": mean, "ci": None, "n": int(values.size)}
+    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1)
+                 / np.sqrt(values.size))
+    return {"mean": mean, "ci": [mean - half, mean + half], "n": int(values.size)}
 
 
 def partial_store(out: Path, settings: ClosedLoopSettings) -> Path:

@@ -16,7 +16,7 @@ or, with ``objective="profit"``, minus the profit of :class:`Economics`.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 
 import casadi as ca
@@ -51,6 +51,25 @@ PAD_CLIMATE = (25.0, 16.0)
 #: energy curve falls off below the climate lose their reserves faster than the fixed-step
 #: integrator can follow (the exact solution has the flies dead within hours).
 NON_FINITE_START = "Non_Finite_States_At_Warm_Start"
+#: Status of a solve whose returned schedule violates the chance constraint's exact CVaR form
+#: by more than :data:`CHANCE_TOLERANCE` (in units of :func:`chance_units`).
+CHANCE_VIOLATED = "Chance_Constraint_Violated"
+CHANCE_TOLERANCE = 1e-6
+
+
+def chance_units(min_egg_mass_mg: float, final_mg: np.ndarray) -> float:
+    """The unit of the chance constraint's shortfall ``M - m_e``: the larger of M and the
+    warm start's mean final egg mass (at least 1 mg), so the shortfall and its CVaR
+    variable stay of order one (and inside :data:`AUX_BOUND`) for any M."""
+    mean = float(np.mean(final_mg)) if np.all(np.isfinite(final_mg)) else 0.0
+    return max(min_egg_mass_mg, mean, 1.0)
+
+
+def chance_excess(settings: OCPSettings, final_mg: np.ndarray, unit: float) -> float:
+    """The exact conservative form of the chance constraint, ``CVaR_{1-P}((M - m_e) /
+    unit)``: <= 0 where it holds (it implies P(m_e >= M) >= P)."""
+    shortfall = (settings.min_egg_mass_mg - np.asarray(final_mg, dtype=float)) / unit
+    return risk_measure(shortfall, "cvar", 1 - settings.confidence)
 
 
 @dataclass(frozen=True)
@@ -108,19 +127,24 @@ def egg_loss(eggs_mg, q: float, s: float):
 
 
 @dataclass(frozen=True)
-class Economics:
+class Economics(Settings):
     """Energy and value of one cage (documented defaults; set your own).
 
     Heating power ``ua_w_per_k * (T - T_amb)`` above ambient, cooling the same divided by
     ``cop_cooling`` below it, for 24 h a day; lighting ``light_w`` for tau hours a day.
     """
 
-    ua_w_per_k: float = 1.5  # thermal conductance of an insulated 1 m^3 cage
-    cop_cooling: float = 3.0  # coefficient of performance of the cooler
-    light_w: float = 40.0  # LED panel over the cage
-    price_eur_per_kwh: float = 0.30
-    egg_value_eur_per_g: float = 2.0  # assumption: ~40,000 eggs per gram
-    T_amb: float = 20.0
+    ua_w_per_k: float = option(1.5, "thermal conductance of the cage (an insulated 1 m^3 "
+                               "cage)", minimum=0.0, unit="W/K")
+    cop_cooling: float = option(3.0, "coefficient of performance of the cooler", above=0.0)
+    light_w: float = option(40.0, "power of the LED panel over the cage", minimum=0.0,
+                            unit="W")
+    price_eur_per_kwh: float = option(0.30, "electricity price", minimum=0.0,
+                                      unit="EUR/kWh")
+    egg_value_eur_per_g: float = option(2.0, "value of the eggs (assumption: about 40,000 "
+                                        "eggs per gram)", minimum=0.0, unit="EUR/g")
+    T_amb: float = option(20.0, "ambient temperature of the room: neither heating nor "
+                          "cooling", unit="C", flag="--economics-ambient-c")
 
     def heating_kwh(self, temperature_c):
         delta = np.asarray(temperature_c, dtype=float) - self.T_amb
@@ -190,9 +214,10 @@ class OCPSettings(Settings):
     tol: float = option(1e-8, "IPOPT tolerance", above=0.0)
     max_iter: int = option(500, "IPOPT iteration limit", minimum=1)
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
-    economics: Economics = field(default_factory=Economics)
+    economics: Economics = group(Economics, "economics (--objective profit, the energy report)")
     integrator: Integrator = DEFAULT_INTEGRATOR
-    threads: int = 2
+    threads: int = option(2, "threads the compiled scenario function is mapped over",
+                          minimum=1)
 
     def __post_init__(self):
         super().__post_init__()
@@ -355,6 +380,9 @@ class ScheduleOptimizer:
         theta = ca.MX.sym("theta", N_THETA, m)
         # Losses are ~1e5 (paper weights): IPOPT works in units of the warm start's loss.
         scale = ca.MX.sym("loss_scale")
+        # The chance constraint's shortfall in units of the larger of M and the warm start's
+        # mean egg mass: M alone makes it -50 and below for an M far under what cages lay.
+        chance_scale = ca.MX.sym("chance_scale")
         temperature_c, light_h = self._unscale(v)
         controls = ca.vertcat(temperature_c, light_h)
         effort = s.input_cost(temperature_c, light_h)
@@ -381,22 +409,25 @@ class ScheduleOptimizer:
             lbg.append(np.zeros(m))
             ubg.append(np.full(m, np.inf))
         if s.min_egg_mass_mg is not None:
-            # P(m_e >= M) >= P, conservatively: CVaR at 1 - P of the relative shortfall
-            # (M - m_e) / M is <= 0 (Rockafellar-Uryasev, as the cvar mode; the smoothing
+            # P(m_e >= M) >= P, conservatively: CVaR at 1 - P of the scaled shortfall
+            # (M - m_e) / scale is <= 0 (Rockafellar-Uryasev, as the cvar mode; the smoothing
             # only over-estimates the CVaR, so the constraint stays conservative).
-            shortfall = (s.min_egg_mass_mg - final_mg) / max(s.min_egg_mass_mg, 1.0)
+            shortfall = (s.min_egg_mass_mg - final_mg) / chance_scale
             cvar_c = self._cvar(shortfall, 1 - s.confidence, "_c", extra, g_parts, lbg, ubg)
             g_parts.append(cvar_c)
             lbg.append(np.full(1, -np.inf))
             ubg.append(np.zeros(1))
         if s.max_ramp_c is not None and n > 1:
+            # Last, so that solve() can free the steps between days already applied.
             g_parts.append((temperature_c[1:] - temperature_c[:-1]).T)
             lbg.append(np.full(n - 1, -s.max_ramp_c))
             ubg.append(np.full(n - 1, s.max_ramp_c))
         variables = ca.vertcat(ca.vec(v), *[e[1] for e in extra])
-        nlp = {"x": variables, "p": ca.vertcat(ca.vec(theta), scale), "f": risk + effort / scale,
+        nlp = {"x": variables, "p": ca.vertcat(ca.vec(theta), scale, chance_scale),
+               "f": risk + effort / scale,
                "g": ca.vertcat(*g_parts) if g_parts else ca.MX(0, 1)}
         options = {"ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter, "ipopt.print_level": 0,
+                   "ipopt.sb": "yes",  # no banner: it showed even with --quiet
                    "print_time": False, "ipopt.acceptable_tol": 1e-6,
                    # 60 > the 28 controls: quasi-Newton with a full-rank memory (IPOPT's
                    # default of 6 needs three times the iterations, and on heavy-tailed
@@ -477,16 +508,26 @@ class ScheduleOptimizer:
         eta_c and z_c), never by its size. ``box`` narrows the temperatures (the trust
         region around the data) and fixes the days already applied."""
         s, n = self.settings, self.settings.n_days
-        start = box.with_applied(start)
-        v0 = self._scale(start)
+        lower, upper = np.zeros((2, n)), np.ones((2, n))
+        if box.temperature_c is not None:
+            (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, box.temperature_c
+            lower[0], upper[0] = (lo - t_lo) / (t_hi - t_lo), (hi - t_lo) / (t_hi - t_lo)
+        v_applied = self._scale(box.with_applied(start))
+        d = box.fixed_days  # as applied, even where outside the boxes (a census's dark days)
+        lower[:, :d] = upper[:, :d] = v_applied[:, :d]
+        # The start IPOPT gets is the clipped one: judge that one (a start outside the trust
+        # region may overflow where the clipped one does not).
+        v0 = np.clip(v_applied, lower, upper)
+        start = self._unscale_schedule(v0)
         losses0, final0 = s.egg_outcomes(start, theta, self._simulate)
         mean_loss = float(np.abs(losses0).mean())
         loss_scale = max(mean_loss, 1e-9) if np.isfinite(mean_loss) else float("nan")
         loss0 = losses0 / loss_scale
         var = np.quantile(loss0, 1 - s.alpha)
-        short0 = np.zeros(len(theta))
+        short0, chance_scale = np.zeros(len(theta)), 1.0
         if s.min_egg_mass_mg is not None:
-            short0 = (s.min_egg_mass_mg - final0) / max(s.min_egg_mass_mg, 1.0)
+            chance_scale = chance_units(s.min_egg_mass_mg, final0)
+            short0 = (s.min_egg_mass_mg - final0) / chance_scale
         var_c = np.quantile(short0, s.confidence)
         warm = {"eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
                 "z": np.maximum(loss0 - var, 0.0),  # excess over VaR: the tightest feasible z
@@ -494,13 +535,7 @@ class ScheduleOptimizer:
                 "eta_c": np.full(1, var_c), "z_c": np.maximum(short0 - var_c, 0.0)}
         if s.transcription == "multiple":  # the warm start's trajectories
             warm["states"] = self._simulate(theta, start)[:, 1:, :].reshape(-1)
-        lower, upper = np.zeros((2, n)), np.ones((2, n))
-        if box.temperature_c is not None:
-            (t_lo, t_hi), (lo, hi) = TEMPERATURE_BOUNDS_C, box.temperature_c
-            lower[0], upper[0] = (lo - t_lo) / (t_hi - t_lo), (hi - t_lo) / (t_hi - t_lo)
-        d = box.fixed_days  # as applied, even where outside the boxes (a census's dark days)
-        lower[:, :d] = upper[:, :d] = v0[:, :d]
-        x0 = [np.clip(v0, lower, upper).ravel(order="F")]
+        x0 = [v0.ravel(order="F")]
         lbx, ubx = [lower.ravel(order="F")], [upper.ravel(order="F")]
         for role, size, lo, hi in self._extra:
             lbx.append(np.full(size, lo))
@@ -508,6 +543,7 @@ class ScheduleOptimizer:
             x0.append(warm[role])
         return {"x0": np.concatenate(x0), "lbx": np.concatenate(lbx),
                 "ubx": np.concatenate(ubx), "loss_scale": np.array(loss_scale),
+                "chance_scale": np.array(chance_scale),
                 "roles": np.concatenate([[role] * size for role, size, *_ in
                                          [("controls", 2 * n), *self._extra]])}
 
@@ -530,29 +566,46 @@ class ScheduleOptimizer:
                              np.full(m, np.nan), np.full(m, np.nan),
                              {"dual_infeasibility": float("nan"),
                               "primal_infeasibility": float("nan")}, self._scale(start))
+        lbg, ubg = self._lbg.copy(), self._ubg.copy()
+        if s.max_ramp_c is not None and box.fixed_days > 1:
+            # Steps between two applied days are history, not decisions: a census climate
+            # that jumped would make the plan infeasible. The step from the last applied day
+            # to the first free one stays limited.
+            first = lbg.size - (n - 1)
+            lbg[first:first + box.fixed_days - 1] = -np.inf
+            ubg[first:first + box.fixed_days - 1] = np.inf
         clock = time.perf_counter()
-        sol = self.solver(x0=warm["x0"], lbx=warm["lbx"], ubx=warm["ubx"], lbg=self._lbg,
-                          ubg=self._ubg, p=np.r_[theta.T.ravel(order="F"), loss_scale])
+        sol = self.solver(x0=warm["x0"], lbx=warm["lbx"], ubx=warm["ubx"], lbg=lbg, ubg=ubg,
+                          p=np.r_[theta.T.ravel(order="F"), loss_scale, warm["chance_scale"]])
         seconds = time.perf_counter() - clock
         stats = self.solver.stats()
         status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
         x_opt = np.array(sol["x"]).ravel()
         aux = x_opt[np.isin(warm["roles"], ("eta", "z", "t", "eta_c", "z_c"))]
         if np.any(np.abs(aux) > 0.99 * AUX_BOUND):
-            status = "Auxiliary_Variable_At_Bound"
+            status, success = "Auxiliary_Variable_At_Bound", False
         v_opt = x_opt[: 2 * n].reshape(2, n, order="F")
-        (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
-        schedule = box.with_applied(Schedule(np.clip(t_lo + (t_hi - t_lo) * v_opt[0], t_lo, t_hi),
-                                             np.clip(l_lo + (l_hi - l_lo) * v_opt[1], l_lo,
-                                                     l_hi)))
+        schedule = box.with_applied(self._unscale_schedule(v_opt))
         per_scenario, final_mg = s.judge(schedule, theta, self._simulate)
+        if success and s.min_egg_mass_mg is not None and chance_excess(
+                s, final_mg, float(warm["chance_scale"])) > CHANCE_TOLERANCE:
+            # IPOPT's acceptable level admits a violated constraint (and the returned
+            # schedule is clipped): what counts is the exact CVaR form of what is returned.
+            status, success = CHANCE_VIOLATED, False
         kkt = {"dual_infeasibility": _final(stats, "inf_du"),
                "primal_infeasibility": _final(stats, "inf_pr")}
-        return OCPResult(schedule, s, status,
-                         bool(stats.get("success", False)),
+        return OCPResult(schedule, s, status, success,
                          risk_measure(per_scenario, s.mode, s.alpha),
                          int(stats.get("iter_count", -1)), seconds, final_mg,
                          per_scenario, kkt, v_opt)
+
+    @staticmethod
+    def _unscale_schedule(v: np.ndarray) -> Schedule:
+        """The schedule of scaled controls ``v`` (2 x n in [0, 1]), clipped to the box."""
+        (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H
+        return Schedule(np.clip(t_lo + (t_hi - t_lo) * v[0], t_lo, t_hi),
+                        np.clip(l_lo + (l_hi - l_lo) * v[1], l_lo, l_hi))
 
     def _scale(self, schedule: Schedule) -> np.ndarray:
         (t_lo, t_hi), (l_lo, l_hi) = TEMPERATURE_BOUNDS_C, LIGHT_BOUNDS_H

@@ -15,13 +15,16 @@ homogeneous, so the risk of eggs per cage-day is the N-day risk divided by ``N +
 search solves N = MIN..MAX in order, each warm-started from its neighbour's optimum with the
 last day repeated (so ``m*(N)`` cannot fall short of ``m*(N-1)`` when only eggs count) or a
 given start where that is better, all with ONE compiled scenario function of MAX days
-(:class:`control.ScheduleOptimizer`).
+(:class:`control.ScheduleOptimizer`). An N that IPOPT fails on from every start is kept in
+the table as failed and the next N starts from the last optimum found: one hard N does not
+end a search whose other lengths plan well.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import numpy as np
 
@@ -34,7 +37,7 @@ from .control import (
     optimize,
     risk_measure,
 )
-from .errors import InputError
+from .errors import InputError, NumericalError
 from .progress import steps
 from .schedule import Schedule
 from .settings import Settings, option
@@ -66,6 +69,22 @@ def cycle_settings(settings: OCPSettings, n_days: int) -> OCPSettings:
 
 
 @dataclass(frozen=True)
+class FailedCycle:
+    """A cycle length IPOPT failed on from every start, with the error's message as its
+    status: the search records it and goes on, so the table shows which N could not be
+    planned instead of the search ending there."""
+
+    settings: OCPSettings
+    status: str
+    success: ClassVar[bool] = False  # as an OCPResult's, for the table and best()
+
+
+#: The numbers of a cycle length's line in ``summary.json`` (None where the N failed).
+PLAN_KEYS = ("objective", "objective_per_cage_day", "egg_mass_mg", "egg_mass_per_cage_day",
+             "iterations", "solve_seconds", "schedule")
+
+
+@dataclass(frozen=True)
 class CycleSearch:
     """The N-day optimum of every cycle length N = MIN..MAX, and the best N per turnaround.
 
@@ -73,22 +92,27 @@ class CycleSearch:
     (:meth:`FeedCosts.objective_units`).
     """
 
-    results: tuple[OCPResult, ...]
+    results: tuple[OCPResult | FailedCycle, ...]
     feed_cost: float = 0.0
 
     @property
     def cycle_days(self) -> np.ndarray:
         return np.array([r.settings.n_days for r in self.results])
 
+    def _per_cycle(self, value: Callable[[OCPResult], float]) -> np.ndarray:
+        """``value`` of every N's optimum, NaN where the N failed."""
+        return np.array([np.nan if isinstance(r, FailedCycle) else value(r)
+                         for r in self.results])
+
     def objective_per_cage_day(self, turnaround_days: int) -> np.ndarray:
-        """J(N) of every N (lower is better)."""
+        """J(N) of every N (lower is better; NaN where the N failed)."""
         n = self.cycle_days
-        objective = np.array([r.objective for r in self.results])
+        objective = self._per_cycle(lambda r: r.objective)
         return (objective + self.feed_cost * n) / (n + turnaround_days)
 
     def egg_mass_per_cage_day(self, turnaround_days: int) -> np.ndarray:
         """Mean over the scenarios of ``m_e(t_N) / (N + D)``, in mg per cage-day."""
-        return np.array([r.egg_mass_mg.mean() for r in self.results]) / (
+        return self._per_cycle(lambda r: r.egg_mass_mg.mean()) / (
             self.cycle_days + turnaround_days)
 
     def best(self, turnaround_days: int) -> int:
@@ -96,8 +120,28 @@ class CycleSearch:
         values = self.objective_per_cage_day(turnaround_days)
         values = np.where([r.success for r in self.results], values, np.inf)
         if not np.isfinite(values).any():
-            raise InputError("no cycle length converged")
+            raise NumericalError("no cycle length converged")
         return int(np.argmin(values))
+
+    def rows(self, turnaround_days: int) -> list[dict]:
+        """Every N's line of ``summary.json``: its status, J(N), eggs and plan (the schedule,
+        so any N can be run or checked, not only the best). A failed N's numbers are None:
+        JSON has no NaN."""
+        best = self.best(turnaround_days)
+        per_day = self.objective_per_cage_day(turnaround_days)
+        eggs = self.egg_mass_per_cage_day(turnaround_days)
+        rows = []
+        for k, r in enumerate(self.results):
+            schedule = None if isinstance(r, FailedCycle) else {
+                "temperature_c": r.schedule.temperature_c.tolist(),
+                "light_h": r.schedule.light_h.tolist()}
+            numbers = (None,) * len(PLAN_KEYS) if schedule is None else (
+                r.objective, float(per_day[k]), float(r.egg_mass_mg.mean()), float(eggs[k]),
+                r.iterations, r.solve_seconds, schedule)
+            rows.append({"cycle_days": r.settings.n_days, "solver_status": r.status,
+                         "success": r.success, "best": k == best}
+                        | dict(zip(PLAN_KEYS, numbers, strict=True)))
+        return rows
 
 
 def search_cycles(theta: np.ndarray, settings: OCPSettings, cycle: tuple[int, int],
@@ -107,24 +151,35 @@ def search_cycles(theta: np.ndarray, settings: OCPSettings, cycle: tuple[int, in
     """The optimum of every cycle length in ``cycle`` for the scenarios ``theta``: N = MIN
     from the default starts, each later N from the better (by its objective on ``theta``)
     of its neighbour's optimum extended by a day and ``starts(N)`` (e.g. the nominal cycle's
-    optimum at N): one solve per N, and never worse than either start."""
+    optimum at N): one solve per N, and never worse than either start. An N that fails is
+    recorded (:class:`FailedCycle`) and the next starts from the last optimum found (from the
+    default starts while there is none); raises :class:`NumericalError` if every N fails."""
     if box.applied is not None:
         raise InputError("a cycle search plans whole cycles: it cannot start from days "
                          "already applied (replan with a fixed --days instead)")
     low, high = cycle
-    results: list[OCPResult] = []
+    results: list[OCPResult | FailedCycle] = []
+    last: OCPResult | None = None
     with steps(progress, high - low + 1, f"{settings.mode} cycle lengths") as advance:
         for n in range(low, high + 1):
             problem = cycle_settings(settings, n)
             extra = tuple(starts(n)) if starts else ()
-            if results:
-                tried = _best_start(problem, theta, (extend(results[-1].schedule, n), *extra))
+            if last is not None:
+                tried = _best_start(problem, theta, (extend(last.schedule, n), *extra))
             else:
                 tried = (*default_starts(n), *extra)
-            result = optimize(theta, problem, tried, None, box, horizon=high)
-            results.append(result)
-            advance(f"cycle {n} d: {result.status}, {result.egg_mass_mg.mean():.1f} mg, "
-                    f"objective {result.objective:.6g}, {result.solve_seconds:.1f} s")
+            try:
+                last = optimize(theta, problem, tried, None, box, horizon=high)
+            except NumericalError as err:
+                results.append(FailedCycle(problem, str(err)))
+                advance(f"cycle {n} d: failed ({err}), going on")
+                continue
+            results.append(last)
+            advance(f"cycle {n} d: {last.status}, {last.egg_mass_mg.mean():.1f} mg, "
+                    f"objective {last.objective:.6g}, {last.solve_seconds:.1f} s")
+    if last is None:
+        raise NumericalError(f"every cycle length of --cycle {low}:{high} failed; {low} d: "
+                             f"{results[0].status}")
     return CycleSearch(tuple(results), feed_cost)
 
 

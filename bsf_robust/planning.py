@@ -12,8 +12,10 @@ S = 100 set), replication batches and a held-out set.
 - :func:`plan` solves, validates and, with ``scenarios=None`` (``--scenarios auto``), grows S
   (50, 100, 200, ...) until the in-sample value lies inside the held-out CI.
 - :func:`optimality_gap`: the multiple-replication procedure (Mak, Morton and Wood 1999):
-  K fresh scenario sets, each solved from the candidate; the gap of the candidate is the mean
-  of ``f_k(candidate) - z_k*`` with a one-sided 95 % upper bound.
+  K fresh scenario sets, each solved from the candidate and the other warm starts; the gap
+  of the candidate is the mean of ``f_k(candidate) - z_k*`` with a one-sided 95 % upper
+  bound, for the expected-value objective without chance constraints only (where it is a
+  valid bound).
 """
 
 from __future__ import annotations
@@ -30,12 +32,11 @@ from .control import (
     ControlBox,
     OCPResult,
     OCPSettings,
-    ScheduleOptimizer,
     default_starts,
     optimize,
     risk_measure,
 )
-from .errors import InputError
+from .errors import InputError, NumericalError
 from .parameters import Cage, ParameterSet
 from .posterior import ParameterDraws
 from .schedule import Schedule
@@ -54,7 +55,10 @@ class Estimate:
     n: int
 
     def contains(self, x: float) -> bool:
-        return self.ci[0] <= x <= self.ci[1]
+        """``x`` inside the CI, up to rounding (a CI of zero width, identical values, would
+        otherwise miss the same mean summed in another order)."""
+        slack = 1e-9 * max(abs(x), 1.0)
+        return self.ci[0] - slack <= x <= self.ci[1] + slack
 
 
 def estimate(values: np.ndarray, mode: str, alpha: float, seed: int,
@@ -86,6 +90,10 @@ class ScenarioPool:
 
     ``held_out`` new cages are asked for; when the posterior has few draws the set shrinks
     to leave room for ``largest`` scenarios (never below 50 or what was asked), with a note.
+    With ``grow`` (``--scenarios auto``) ``largest`` is only a cap: where the draws cannot
+    hold it beside the held-out set, the held-out set keeps half of them (at least 50) and
+    the scenarios grow into the rest. Copies of one draw (after an importance update) are
+    never split between the scenarios and the held-out set.
     """
 
     draws: ParameterDraws
@@ -94,6 +102,7 @@ class ScenarioPool:
     seed: int
     held_out: int
     largest: int = 0
+    grow: bool = False
     order: np.ndarray = field(init=False)
     held_out_size: int = field(init=False)
     notes: tuple[str, ...] = field(init=False)
@@ -101,14 +110,21 @@ class ScenarioPool:
     def __post_init__(self):
         valid = np.flatnonzero(self.draws.valid(self.params))
         size = min(self.held_out, valid.size - self.largest)
+        if self.grow and size < self.held_out:
+            size = min(self.held_out, max(50, valid.size // 2))
         if size < min(self.held_out, 50):
             raise InputError(f"{valid.size} usable draws: too few for {self.largest} "
                              f"scenarios and {min(self.held_out, 50)} held-out new cages "
                              "(sample more draws or lower --scenarios)")
+        order, size = _split_by_origin(valid, self.draws.origin[valid], size, self.seed)
+        if size < min(self.held_out, 50):
+            raise InputError(f"{np.unique(self.draws.origin[valid]).size} distinct usable "
+                             f"draws: too few for {self.largest} scenarios and a held-out "
+                             "set that shares none of them (sample more draws)")
         notes = () if size == self.held_out else (
             f"held-out set reduced to {size} new cages (the posterior has {valid.size} "
-            f"usable draws, {self.largest} go to the scenarios)",)
-        object.__setattr__(self, "order", np.random.default_rng(self.seed).permutation(valid))
+            f"usable draws, {valid.size - size} go to the scenarios)",)
+        object.__setattr__(self, "order", order)
         object.__setattr__(self, "held_out_size", size)
         object.__setattr__(self, "notes", notes)
 
@@ -131,6 +147,22 @@ class ScenarioPool:
         """theta of the held-out new cages (computed once: every plan is judged on them)."""
         index = np.sort(self.order[self.order.size - self.held_out_size:])
         return self.draws.new_cages(self.seed, stream=3).theta(self.params, self.cage, index)
+
+
+def _split_by_origin(rows: np.ndarray, origin: np.ndarray, size: int, seed: int
+                     ) -> tuple[np.ndarray, int]:
+    """``rows`` in a seeded random order whose last ``size'`` rows (the held-out set) share
+    no draw (``origin``, aligned with ``rows``) with the others: copies of a draw (an
+    importance update resamples them) stay together, on one side. ``size'`` is the most rows
+    of whole draws, taken from the end, not above ``size`` (``size`` when no draw repeats,
+    and then the order is the plain seeded permutation)."""
+    shuffle = np.random.default_rng(seed).permutation(rows.size)
+    _, first_seen, group = np.unique(origin[shuffle], return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first_seen))[group]  # draws in the order first met
+    together = np.argsort(rank, kind="stable")
+    rows_of_draw = np.bincount(rank)
+    tail = np.cumsum(rows_of_draw[::-1])  # rows of the last 1, 2, ... draws
+    return rows[shuffle][together], int(tail[tail <= size].max(initial=0))
 
 
 @dataclass(frozen=True)
@@ -212,6 +244,10 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
     held_out = pool.held_out_theta
     sizes = [scenarios] if scenarios is not None else \
         [s for s in auto_sizes(max_scenarios) if s <= pool.available]
+    if not sizes:
+        raise InputError(f"--scenarios auto: {pool.available} usable draws beside the "
+                         f"{pool.held_out_size} held out, fewer than the smallest automatic "
+                         f"size {AUTO_SIZES[0]} (sample more draws)")
     growth, previous, warnings = [], None, list(pool.notes)
     for size in sizes:
         used = pool.scenario_index(size)
@@ -234,7 +270,13 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
         if scenarios is None and inside:
             break
     else:
-        if scenarios is None:
+        if scenarios is None and sizes[-1] < auto_sizes(max_scenarios)[-1]:
+            warnings.append(f"--scenarios auto stopped at S = {sizes[-1]}, where the "
+                            f"posterior's draws run out ({pool.available} beside the "
+                            f"{pool.held_out_size} held out), with the in-sample value "
+                            "outside the held-out 95 % CI: the plan may be fitted to its "
+                            "scenarios (sample more draws)")
+        elif scenarios is None:
             warnings.append(f"--scenarios auto stopped at the cap S = {sizes[-1]} with the "
                             "in-sample value outside the held-out 95 % CI: the plan may be "
                             "fitted to its scenarios (raise --max-scenarios)")
@@ -242,32 +284,66 @@ def plan(pool: ScenarioPool, settings: OCPSettings, scenarios: int | None,
                 tuple(warnings))
 
 
-def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Plan,
-                   replications: int,
-                   box: ControlBox = MODEL_BOX) -> dict | None:
-    """Multiple-replication estimate of the candidate's optimality gap: ``replications``
-    batches of S fresh new cages (drawn after the candidate's scenarios), each solved from
-    the candidate; ``G_k = f_k(candidate) - z_k*`` >= 0 up to solver tolerance. Returns the
-    mean, the one-sided 95 % upper bound (Student t) and each G_k, or None when the pool is
-    too small for one batch."""
-    size = len(candidate.used)
-    k_max = (pool.available - size) // size
-    k = min(replications, k_max)
-    if k < 2:
-        return None
-    optimizer = ScheduleOptimizer(settings, size)
+def gap_unavailable(settings: OCPSettings) -> str | None:
+    """Why the multiple-replication bound does not hold for this problem, or None.
+
+    It bounds ``E f(candidate) - z*`` because each batch's SAA optimum is, in expectation,
+    below the true optimum (``E z_k* <= z*``) and the candidate is feasible in every batch.
+    Neither holds for the sample CVaR and the sample maximum (biased low as estimates of
+    the risk of a fixed schedule, so ``f_k(candidate)`` is optimistic too), nor with a chance
+    constraint (the candidate may break it in a batch)."""
+    if settings.min_egg_mass_mg is not None:
+        return ("not available with a chance constraint: the candidate may be infeasible in "
+                "a batch, so the batch optima do not bound its gap")
+    if settings.mode in ("cvar", "worst"):
+        return (f"not available for --mode {settings.mode}: the sample "
+                f"{'CVaR' if settings.mode == 'cvar' else 'maximum'} of a batch is biased "
+                "low, so the multiple-replication bound is not valid")
+    return None
+
+
+def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Schedule,
+                   size: int, replications: int, starts: tuple[Schedule, ...] = (),
+                   box: ControlBox = MODEL_BOX) -> dict:
+    """Multiple-replication estimate of the candidate's optimality gap (Mak, Morton and
+    Wood 1999), for expected-value objectives without chance constraints
+    (:func:`gap_unavailable` says why not otherwise): ``replications`` batches of ``size``
+    fresh new cages (drawn after the candidate's scenarios); each batch's optimum ``z_k*``
+    from the candidate and ``starts`` (the problem has several local optima: a batch optimum
+    stuck at a worse one would hide the gap), failed or non-finite solves dropped and
+    counted. ``G_k = f_k(candidate) - z_k*``, at least 0 (the candidate is one of the
+    starts). Returns the mean, the one-sided 95 % upper bound (Student t) and each G_k."""
+    reason = gap_unavailable(settings)
+    k = min(replications, (pool.available - size) // size)
+    if reason is None and k < 2:
+        reason = (f"not available: the pool holds {pool.available - size} draws beside the "
+                  f"plan's {size} scenarios, fewer than two batches of {size}")
+    if reason is not None:
+        return {"available": False, "reason": reason, "replications": 0}
     run = BatchSimulator(settings.n_days).run
-    gaps = []
+    gaps, dropped = [], []
     for r in range(k):
         theta = pool.scenarios(pool.scenario_index(size, size * (r + 1)))
-        value = risk_measure(settings.judge(candidate.result.schedule, theta, run)[0],
-                             settings.mode, settings.alpha)
-        best = optimizer.solve(theta, candidate.result.schedule, box)
+        value = risk_measure(settings.judge(candidate, theta, run)[0], settings.mode,
+                             settings.alpha)
+        try:
+            best = optimize(theta, settings, (candidate, *starts), box=box)
+        except NumericalError as err:
+            dropped.append(str(err))
+            continue
+        if not (np.isfinite(best.objective) and np.isfinite(value)):
+            dropped.append(f"batch {r + 1}: non-finite objective")
+            continue
         gaps.append(value - min(best.objective, value))
+    if len(gaps) < 2:
+        return {"available": False, "replications": len(gaps), "dropped": len(dropped),
+                "reason": f"not available: {len(dropped)} of {k} batch solves failed"}
     gaps = np.array(gaps)
-    upper = gaps.mean() + stats.t.ppf(0.95, k - 1) * gaps.std(ddof=1) / np.sqrt(k)
-    return {"estimate": float(gaps.mean()), "ci_high": float(upper), "replications": k,
-            "scenarios_per_replication": size, "per_replication": gaps.tolist()}
+    n = gaps.size
+    upper = gaps.mean() + stats.t.ppf(0.95, n - 1) * gaps.std(ddof=1) / np.sqrt(n)
+    return {"available": True, "estimate": float(gaps.mean()), "ci_high": float(upper),
+            "replications": n, "dropped": len(dropped), "scenarios_per_replication": size,
+            "starts_per_replication": 1 + len(starts), "per_replication": gaps.tolist()}
 
 
 def nominal_starts(n_days: int, nominal: Schedule) -> tuple[Schedule, ...]:

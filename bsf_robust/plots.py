@@ -281,18 +281,25 @@ def plot_cycle_search(rows: list[dict], turnaround_days: int, path: str | Path,
                       title: str = "") -> None:
     """Eggs per cage-day against the cycle length N (``summary.json``'s ``cycle_search``):
     the plans on their own scenarios, on held-out new cages (mean and 5-95 % band) and the
-    benchmark climate cleared after N days; the best N marked."""
+    benchmark climate cleared after N days; the best N marked. A cycle length the solver
+    failed on (its numbers None) is a gap in the plan's lines (None becomes NaN), shaded so
+    the gap reads as no plan rather than as no eggs."""
     n = np.array([r["cycle_days"] for r in rows])
     fig, ax = plt.subplots(figsize=(7.5, 4.2))
-    ax.plot(n, [r["egg_mass_per_cage_day"] for r in rows], "o-", color="C0",
-            label="plan, own scenarios")
+    failed = [r["cycle_days"] for r in rows if r["egg_mass_per_cage_day"] is None]
+    for k, day in enumerate(failed):
+        ax.axvspan(day - 0.5, day + 0.5, color="0.85", lw=0,
+                   label="no plan: the solver failed" if k == 0 else None)
+    ax.plot(n, np.array([r["egg_mass_per_cage_day"] for r in rows], dtype=float), "o-",
+            color="C0", label="plan, own scenarios")
     held = [r.get("held_out") for r in rows]
     if all(held):
-        band = np.array([h["egg_mass_per_cage_day_band"] for h in held])
+        band = np.array([h["egg_mass_per_cage_day_band"] or (None, None) for h in held],
+                        dtype=float)
         ax.fill_between(n, band[:, 0], band[:, 1], color="C0", alpha=0.2,
                         label="plan, held-out new cages: 5-95 %")
-        ax.plot(n, [h["egg_mass_per_cage_day"] for h in held], "--", color="C0",
-                label="plan, held-out mean")
+        ax.plot(n, np.array([h["egg_mass_per_cage_day"] for h in held], dtype=float), "--",
+                color="C0", label="plan, held-out mean")
         ax.plot(n, [h["benchmark_egg_mass_per_cage_day"] for h in held], "--", color="C1",
                 label="25 C / 16 h, held-out mean")
     ax.plot(n, [r["benchmark_egg_mass_per_cage_day"] for r in rows], "s-", color="C1",

@@ -36,19 +36,26 @@ class ParameterDraws:
     experiments: tuple[str, ...] = ()
     #: The temperatures of the data the draws were calibrated on (where extrapolation starts).
     data_temperature_range_c: tuple[float, float] | None = None
+    #: Which draw of the source each row is (default: row i is draw i). Resampling repeats
+    #: draws; held-out sets must be disjoint in these, not in rows (:class:`ScenarioPool`).
+    origin: np.ndarray | None = None
 
     def __post_init__(self):
         values = np.atleast_2d(np.asarray(self.values, dtype=float))
         if values.shape[1] != len(self.names):
             raise InputError(f"draws have {values.shape[1]} columns for {len(self.names)} names")
         object.__setattr__(self, "values", values)
+        origin = np.arange(len(values)) if self.origin is None else np.asarray(self.origin)
+        if origin.shape != (len(values),):
+            raise InputError(f"draws have {origin.size} origins for {len(values)} rows")
+        object.__setattr__(self, "origin", origin)
 
     def __len__(self) -> int:
         return self.values.shape[0]
 
     def subset(self, index) -> ParameterDraws:
         index = np.asarray(index)
-        return replace(self, values=self.values[index],
+        return replace(self, values=self.values[index], origin=self.origin[index],
                        cage_sd=None if self.cage_sd is None else self.cage_sd[index],
                        cage_effects=None if self.cage_effects is None else
                        self.cage_effects[index])

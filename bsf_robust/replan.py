@@ -30,7 +30,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from .artefacts import MANIFEST, Manifest
-from .control import EGG
+from .control import EGG, MODES, OCPSettings
 from .data import CensusData, Experiment
 from .errors import InputError, NumericalError
 from .observation import OBSERVED_COLUMNS, ObservationPairs, measure
@@ -38,9 +38,19 @@ from .parameters import Cage, CageOptions, ParameterSet
 from .posterior import ParameterDraws
 from .priors import EGG_SIGMA_NAME, CalibrationSettings
 from .schedule import Schedule
-from .settings import from_dict, option, to_dict
+from .settings import from_dict, group, option, to_dict
 from .simulate import BatchSimulator
 from .stages import OptimizeSettings, PlanArtefact, Progress, _say, run_optimize
+
+
+@dataclass(frozen=True)
+class ReplanOCPSettings(OCPSettings):
+    """The OCP of a replan: a scenario mode by default, since the point of the update is
+    the running cage's own predictive (its spread included)."""
+
+    mode: str = option("cvar", "cvar (at --alpha), mean, worst: one schedule over S new "
+                       "cages of the updated posterior; nominal: its centre (the updated "
+                       "draws' mean), never the parameter set", choices=MODES)
 
 
 @dataclass(frozen=True)
@@ -48,6 +58,7 @@ class ReplanSettings(OptimizeSettings):
     """Replan the remaining days of a running cage (SPEC section 9): the plan's options as
     ``optimize`` (the cage's feed and N0 come from its census), and the update's."""
 
+    ocp: ReplanOCPSettings = group(ReplanOCPSettings, "problem")
     experiment: str | None = option(None, "the running cage in the census file (needed when "
                                     "it holds several)", metavar="NAME")
     cage_effect_samples: int = option(32, "cage effects per posterior draw over which the "
@@ -71,6 +82,8 @@ class Update:
     method: str  # "importance" or "calibration"
     effective_sample_size: float
     draws_in_posterior: int
+    #: The normalised importance weight of each posterior draw (the fast path's), or None.
+    weights: np.ndarray | None = None
 
     def summary(self) -> dict:
         return {"method": self.method, "effective_sample_size": self.effective_sample_size,
@@ -117,54 +130,75 @@ def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.
         cages = rows.subset(each).with_cage_effects(z.ravel(), draws.source)
         return cage_log_likelihood(exp, cages, params, sigma[each]).reshape(n, samples)
 
-    log_w = logsumexp(loglik(draws, egg_sigma_log, rng.standard_normal((n, samples))),
+    log_w = logsumexp(_finite(loglik(draws, egg_sigma_log, rng.standard_normal((n, samples)))),
                       axis=1) - np.log(samples)
     if not np.isfinite(log_w).any():
         raise NumericalError(f"no posterior draw can produce the census of '{exp.name}' "
                              "(every weight is zero): check the census, or recalibrate")
     weights = np.exp(log_w - log_w.max())
-    ess = float(weights.sum() ** 2 / (weights ** 2).sum())
+    weights /= weights.sum()
+    ess = float(1.0 / (weights ** 2).sum())
     # Sampling-importance-resampling: a draw by its weight, then its cage effect among
-    # `samples` fresh ones by their likelihood.
-    chosen = rng.choice(n, size=n, p=weights / weights.sum())
+    # `samples` fresh ones by their likelihood (a row with none finite: uniformly).
+    chosen = rng.choice(n, size=n, p=weights)
     z = rng.standard_normal((n, samples))
     fresh = draws.subset(chosen)
-    ll = loglik(fresh, egg_sigma_log[chosen], z)
+    ll = _finite(loglik(fresh, egg_sigma_log[chosen], z))
+    ll = np.where(np.isfinite(ll).any(axis=1, keepdims=True), ll, 0.0)
     p = np.exp(ll - ll.max(axis=1, keepdims=True))
     pick = np.array([rng.choice(samples, p=row / row.sum()) for row in p])
     updated = fresh.with_cage_effects(
         z[np.arange(n), pick],
         f"{draws.source}, updated with '{exp.name}' days 0..{exp.n_days} (importance "
         f"reweighting, effective sample size {ess:.0f})")
-    return Update(updated, "importance", ess, n)
+    return Update(updated, "importance", ess, n, weights)
+
+
+def _finite(log_likelihood: np.ndarray) -> np.ndarray:
+    """Log-likelihoods with NaN and +inf (a draw whose states overflow) as -inf: such a
+    draw cannot have produced the census, so its weight is 0 (one NaN would make every
+    normalised weight NaN)."""
+    return np.where(np.isfinite(log_likelihood), log_likelihood, -np.inf)
 
 
 def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
            params: ParameterSet, provenance: dict[str, str],
            progress: Progress = None) -> PlanArtefact:
-    """Update the posterior with the running cage, then re-optimise its remaining days."""
+    """Update the posterior with the running cage, then re-optimise its remaining days on
+    the updated posterior (its new cages in a scenario mode, its centre in nominal mode)."""
     exp = running_cage(census, settings.experiment, settings.ocp.n_days)
     if exp.cage.n_female_0 != exp.cage.n_male_0:
         raise InputError(f"experiment '{exp.name}' starts with {exp.cage.n_female_0:g} "
                          f"females and {exp.cage.n_male_0:g} males: replanning needs equal "
                          "numbers (the plan's --n0)", census.source)
     draws, sigma, idata = load_posterior(posterior)
+    if exp.name in [e.name for e in census_of(idata)]:
+        # Its census would count twice: once in the posterior, once in the update.
+        raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
+                         "name the running cage differently", census.source)
     valid = np.flatnonzero(draws.valid(params))
     draws, sigma = draws.subset(valid), sigma[valid]
     _say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
                    f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
-    update = importance_update(exp, draws, sigma, params, settings.cage_effect_samples,
-                               settings.seed)
-    _say(progress, f"importance reweighting: effective sample size "
-                   f"{update.effective_sample_size:.0f} of {len(draws)}")
+    try:
+        update = importance_update(exp, draws, sigma, params, settings.cage_effect_samples,
+                                   settings.seed)
+        _say(progress, f"importance reweighting: effective sample size "
+                       f"{update.effective_sample_size:.0f} of {len(draws)}")
+    except NumericalError as err:  # no draw can produce the census: the full update may
+        _say(progress, f"importance reweighting failed ({err})")
+        update = Update(draws, "importance", 0.0, len(draws))
     if update.effective_sample_size < settings.min_ess:
         _say(progress, f"below --min-ess {settings.min_ess:g}: recalibrating with this "
                        "cage (NUTS) ...")
         update = _recalibrate(exp, census, idata, posterior, params, settings, update,
                               progress)
     plan_settings = replace(settings, cage=CageOptions(exp.cage.feed, exp.cage.n_female_0))
-    artefact = run_optimize(plan_settings, params, update.draws, provenance, progress,
-                            applied=exp.schedule)
+    # The updated centre stands in for the parameter set everywhere a plan uses one: the
+    # nominal plan and the nominal warm start of a scenario plan (the draws override the
+    # rest of it in the scenarios).
+    artefact = run_optimize(plan_settings, updated_centre(update.draws, params),
+                            update.draws, provenance, progress, applied=exp.schedule)
     schedule = artefact.schedule
     updated = _final_egg_mass(update.draws, params, exp.cage, schedule)
     before = _final_egg_mass(draws.new_cages(settings.seed, stream=4), params, exp.cage,
@@ -174,8 +208,22 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
         "predicted_egg_mass_mg": _band(updated),
         "prior_predicted_egg_mass_mg": _band(before),
         "update": update.summary()}
+    if settings.ocp.mode == "nominal":
+        summary["scenario_source"] = f"centre (mean) of {update.draws.source}"
     manifest = Manifest("replan", to_dict(settings), provenance)
     return PlanArtefact(manifest, artefact.figures, summary, schedule)
+
+
+def updated_centre(draws: ParameterDraws, params: ParameterSet) -> ParameterSet:
+    """The parameter set at the centre of the updated draws (their mean: the importance
+    weights' centre, since the resampled draws carry equal weight), the running cage's
+    effect on k_ovi included."""
+    centre = dict(zip(draws.names, draws.values.mean(axis=0).tolist(), strict=True))
+    try:
+        return params.with_values(centre)
+    except InputError as err:
+        raise NumericalError(f"the updated posterior's centre is not a valid parameter set "
+                             f"({err}): replan with --mode cvar or mean") from None
 
 
 def load_posterior(path: Path):
@@ -228,9 +276,6 @@ def _recalibrate(exp: Experiment, census: CensusData, idata, posterior: Path,
     if (folder / MANIFEST).exists():
         earlier = from_dict(CalibrationSettings, Manifest.read(folder).settings)
     history = census_of(idata)
-    if exp.name in [e.name for e in history]:
-        raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
-                         "name the running cage differently", census.source)
     combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
     result = run_calibrate(replace(earlier, seed=settings.seed), combined, params,
                            {}, progressbar=False, progress=progress)

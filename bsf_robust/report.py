@@ -138,6 +138,11 @@ def _f(value, digits: int = 1) -> str:
     return "never" if value is None else f"{value:.{digits}f}"
 
 
+def _n(value, spec: str = ".6g") -> str:
+    """A number of a table, "-" where there is none (a failed cycle length or feed)."""
+    return "-" if value is None else format(value, spec)
+
+
 def _ci(d: dict, digits: int = 4) -> str:
     return f"{d['ci_low']:.{digits}g} .. {d['ci_high']:.{digits}g}"
 
@@ -439,13 +444,13 @@ where a posterior is at hand.""")
                    f"Eggs per cage-day against the cycle length N, m_e(N) / (N + {d}).")
         doc.table(["N (days)", "egg mass (mg)", "per cage-day, plan", "held out (5-95 %)",
                    "per cage-day, 25 C / 16 h", "IPOPT", "solve s"], [
-            [r["cycle_days"], _f(r["egg_mass_mg"]), _f(r["egg_mass_per_cage_day"], 2),
-             "-" if "held_out" not in r else
+            [r["cycle_days"], _n(r["egg_mass_mg"], ".1f"), _n(r["egg_mass_per_cage_day"], ".2f"),
+             "-" if r.get("held_out", {}).get("egg_mass_per_cage_day") is None else
              f"{r['held_out']['egg_mass_per_cage_day']:.2f} "
              f"({r['held_out']['egg_mass_per_cage_day_band'][0]:.1f} .. "
              f"{r['held_out']['egg_mass_per_cage_day_band'][1]:.1f})",
-             _f(r["benchmark_egg_mass_per_cage_day"], 2), r["solver_status"],
-             _f(r["solve_seconds"], 2)] for r in s["cycle_search"]])
+             _f(r["benchmark_egg_mass_per_cage_day"], 2), html.escape(r["solver_status"]),
+             _n(r["solve_seconds"], ".2f")] for r in s["cycle_search"]])
     room = ops.get("room")
     if room is not None:
         s, r = room.summary, room.summary["room"]
@@ -472,10 +477,10 @@ where a posterior is at hand.""")
             "where starved adults live 5 days against 11-14 with water (Chia et al. 2018).")
         doc.table(["feed", "egg mass (mg)", "held-out egg mass (mg)", "feed cost (EUR)",
                    "objective", "with feed cost"], [
-            [f + (" (chosen)" if f == s["feed"] else ""), _f(row["egg_mass_mg"]),
-             _f(row["held_out_egg_mass_mg"]) if "held_out_egg_mass_mg" in row else "-",
-             _f(row["feed_cost_eur"], 3),
-             f"{row['objective']:.6g}", f"{row['objective_with_feed_cost']:.6g}"]
+            [f + (" (chosen)" if f == s["feed"] else "" if row["success"] else " (failed)"),
+             _n(row["egg_mass_mg"], ".1f"), _n(row.get("held_out_egg_mass_mg"), ".1f"),
+             _n(row["feed_cost_eur"], ".3f"), _n(row["objective"]),
+             _n(row["objective_with_feed_cost"])]
             for f, row in s["feeds"].items()])
 
 
@@ -496,7 +501,8 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
                      _f(s["in_sample"]["egg_mass_mg"]),
                      f"{out['egg_mass_mg']:.1f} ({out['egg_mass_mg_ci'][0]:.1f} .. "
                      f"{out['egg_mass_mg_ci'][1]:.1f})",
-                     "-" if not gap else f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
+                     "-" if not gap else "n/a" if not gap["available"] else
+                     f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
                      "-" if ext["days_outside"] is None else ext["days_outside"],
                      "-" if ext["max_excess_c"] is None else _f(ext["max_excess_c"])])
         growth += [[label, g["scenarios"], f"{g['in_sample_objective']:.6g}",
@@ -514,7 +520,10 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
     doc.paragraph("Each plan judged on its own scenarios (in sample, optimistic) and on "
                   "held-out new cages it never saw, with 95 % confidence intervals; the gap is "
                   "the multiple-replication estimate of how far the plan is from the best plan "
-                  "for the predictive (with its one-sided 95 % bound).")
+                  "for the predictive (with its one-sided 95 % bound), valid for the "
+                  "expected-value objective without a chance constraint only (n/a: the "
+                  "sample CVaR and maximum are biased low, and a chance-constrained plan "
+                  "may be infeasible in a batch).")
     doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
                "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
                "optimality gap", "days beyond data", "max excess (C)"], rows)

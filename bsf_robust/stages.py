@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .artefacts import Artefact, Manifest
-from .control import ControlBox, Economics, OCPSettings, optimize
+from .control import ControlBox, OCPSettings, optimize
 from .data import CensusData
 from .errors import InputError
 from .evaluate import NamedSchedule, evaluate, plan_label
@@ -406,6 +406,10 @@ class OptimizeSettings(Settings):
                 raise InputError("--cycle plans one cage: leave out --cage-starts")
             if self.scenarios == "auto" and self.ocp.mode != "nominal":
                 raise InputError("--cycle needs a number of --scenarios, not auto")
+        if self.scenarios == "auto" and self.ocp.mode == "worst":
+            raise InputError("--scenarios auto cannot settle --mode worst: the maximum over S "
+                             "scenarios lies below the maximum over more held-out cages for "
+                             "every S; give a number of --scenarios")
 
     @property
     def scenario_count(self) -> int | None:
@@ -485,36 +489,50 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
                  draws: ParameterDraws | None, provenance: dict[str, str],
                  progress: Progress = None, applied: Schedule | None = None) -> PlanArtefact:
     """A plan for one feed, or with ``--feed auto`` for each feed in turn, keeping the one
-    of the best objective with its feed cost (the summary lists every feed's result).
+    of the best objective with its feed cost (the summary lists every feed's result). A feed
+    whose plan fails numerically is listed as failed with its message and the others go on;
+    :class:`NumericalError` only if no feed is planned successfully.
     ``applied``: the first days, already run (replanning), fixed in every plan."""
+    from .errors import NumericalError
+
     if settings.cage.feed != "auto":
         summary, schedule, figures = _plan_for_feed(settings, params, draws, progress, applied)
     else:
         if applied is not None:
             raise InputError("--feed auto plans a new cage: a running cage's feed is its own")
-        plans = {}
+        plans, failed = {}, {}
         with steps(progress, len(FEEDS), "feeds") as advance:
             for feed in FEEDS:
-                plans[feed] = _plan_for_feed(replace(settings, cage=replace(settings.cage,
-                                                                            feed=feed)),
-                                             params, draws, progress, None)
+                try:
+                    plans[feed] = _plan_for_feed(replace(settings, cage=replace(
+                        settings.cage, feed=feed)), params, draws, progress, None)
+                except NumericalError as err:
+                    failed[feed] = {"success": False, "error": str(err)}
+                    advance(f"feed {feed}: failed ({err}), going on")
+                    continue
                 advance(f"feed {feed}: objective with its cost "
                         f"{plans[feed][0]['objective_with_feed_cost']:.6g}")
-        best = min(FEEDS, key=lambda f: plans[f][0]["objective_with_feed_cost"]
-                   if plans[f][0]["success"] else np.inf)
+        solved = [f for f in plans if plans[f][0]["success"]]
+        if not solved:
+            raise NumericalError("no feed could be planned: " + "; ".join(
+                f"{f}: {failed[f]['error'] if f in failed else plans[f][0]['solver_status']}"
+                for f in FEEDS))
+        best = min(solved, key=lambda f: plans[f][0]["objective_with_feed_cost"])
         summary, schedule, figures = plans[best]
-        summary = summary | {"feed_choice": "auto",
-                             "feeds": {f: _feed_row(plans[f][0]) for f in FEEDS}}
+        summary = summary | {"feed_choice": "auto", "feeds": {
+            f: _feed_row(failed[f] if f in failed else plans[f][0]) for f in FEEDS}}
     return PlanArtefact(Manifest("optimize", to_dict(settings), provenance), figures, summary,
                         schedule)
 
 
 def _feed_row(summary: dict) -> dict:
-    """One feed's line of ``--feed auto``'s table."""
+    """One feed's line of ``--feed auto``'s table, from its plan's summary or, for a feed
+    that failed, ``{"success": False, "error": message}``: every feed keeps a line, a failed
+    one with its error and None (JSON has no NaN) for the numbers."""
     row = {key: summary.get(key) for key in (
-        "success", "objective", "objective_with_feed_cost", "egg_mass_mg", "cycle_days",
-        "egg_mass_per_cage_day", "objective_per_cage_day")}
-    row["feed_cost_eur"] = summary["feed_cost"]["eur"]
+        "success", "error", "objective", "objective_with_feed_cost", "egg_mass_mg",
+        "cycle_days", "egg_mass_per_cage_day", "objective_per_cage_day")}
+    row["feed_cost_eur"] = summary.get("feed_cost", {}).get("eur")
     if "held_out" in summary:
         row["held_out_egg_mass_mg"] = summary["held_out"]["egg_mass_mg"]
     return row
@@ -571,7 +589,8 @@ def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraw
         if draws is None:
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
         largest = settings.scenario_count or auto_sizes(settings.max_scenarios)[-1]
-        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out, largest)
+        pool = ScenarioPool(draws, params, cage, settings.seed, settings.held_out, largest,
+                            grow=settings.scenario_count is None)
         chosen = plan(pool, ocp, settings.scenario_count, settings.max_scenarios,
                       nominal_starts(ocp.n_days, nominal.schedule), box, progress)
         result, used, source = chosen.result, chosen.used.tolist(), \
@@ -582,8 +601,9 @@ def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraw
             "scenario_growth": list(chosen.growth), "warnings": list(chosen.warnings),
             "nominal_schedule": rival.summary(ocp)}
         if settings.gap_replications:
-            extra["optimality_gap"] = optimality_gap(pool, ocp, chosen,
-                                                     settings.gap_replications, box)
+            extra["optimality_gap"] = optimality_gap(
+                pool, ocp, result.schedule, len(chosen.used), settings.gap_replications,
+                nominal_starts(ocp.n_days, nominal.schedule), box)
         for warning in chosen.warnings:
             _say(progress, f"warning: {warning}")
     if len(ocp.cage_starts) > 1:
@@ -607,7 +627,7 @@ def _common(settings: OptimizeSettings, result, data_range, bounds) -> dict:
     return {"extrapolation": extrapolation(result.schedule, data_range),
             "temperature_bounds_c": list(bounds or TEMPERATURE_BOUNDS_C),
             "max_ramp_c": settings.ocp.max_ramp_c, "cage_starts": list(settings.ocp.cage_starts),
-            "economics_report": Economics().report(result.schedule, float(np.mean(
+            "economics_report": settings.ocp.economics.report(result.schedule, float(np.mean(
                 result.egg_mass_mg))), "feed": settings.cage.feed, "n0": settings.cage.n0}
 
 
@@ -632,8 +652,10 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
     """The cycle length as a decision (:mod:`bsf_robust.operations`): the nominal search
     always, for a scenario mode the search over S new cages warm-started from it too; every
     N's plan and the benchmark climate's judged in eggs per cage-day (with a posterior also
-    on the held-out new cages: mean, 95 % CI, 5-95 % band), the best N validated."""
-    from .operations import cycle_settings, search_cycles
+    on the held-out new cages: mean, 95 % CI, 5-95 % band), the best N validated. A failed
+    N keeps its row with its message and None for its plan's numbers; the benchmark
+    climate's, simulated and not solved, stand in every row."""
+    from .operations import FailedCycle, cycle_settings, search_cycles
     from .planning import ScenarioPool, mean_estimate, validate
 
     ocp, cage, d = settings.ocp, settings.cage.cage(), settings.turnaround_days
@@ -654,37 +676,34 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
             raise InputError(f"--mode {ocp.mode} needs --posterior (or draws from the prior)")
         used = pool.scenario_index(settings.scenario_count)
         theta_in, source = pool.scenarios(used), f"{draws.source}, new cages"
-        at = {r.settings.n_days: r.schedule for r in nominal.results}
-        search = search_cycles(theta_in, ocp, (low, high), lambda n: (at[n],), feed_cost, box,
-                               progress)
+        at = {r.settings.n_days: r.schedule for r in nominal.results
+              if not isinstance(r, FailedCycle)}
+        search = search_cycles(theta_in, ocp, (low, high),
+                               lambda n: (at[n],) if n in at else (), feed_cost, box, progress)
     best = search.best(d)
     result = search.results[best]
     n_best = int(search.cycle_days[best])
-    rows = []
-    for k, (r, per_day, eggs_day) in enumerate(zip(
-            search.results, search.objective_per_cage_day(d), search.egg_mass_per_cage_day(d),
-            strict=True)):
+    rows = search.rows(d)
+    for r, row in zip(search.results, rows, strict=True):
         n = r.settings.n_days
         run = BatchSimulator(n).run
         bench = Schedule.benchmark(n)
-        row = {"cycle_days": n, "solver_status": r.status, "objective": r.objective,
-               "objective_per_cage_day": float(per_day), "egg_mass_mg": float(
-                   r.egg_mass_mg.mean()), "egg_mass_per_cage_day": float(eggs_day),
-               "benchmark_egg_mass_per_cage_day": float(
-                   ocp.judge(bench, theta_in, run)[1].mean() / (n + d)),
-               "iterations": r.iterations, "solve_seconds": r.solve_seconds, "best": k == best}
+        row["benchmark_egg_mass_per_cage_day"] = float(
+            ocp.judge(bench, theta_in, run)[1].mean() / (n + d))
         if pool is not None:
             held = pool.held_out_theta
-            plan_days = ocp.judge(r.schedule, held, run)[1] / (n + d)
-            estimate = mean_estimate(plan_days)
-            row["held_out"] = {
-                "egg_mass_per_cage_day": estimate.value,
-                "egg_mass_per_cage_day_ci": list(estimate.ci),
-                "egg_mass_per_cage_day_band": [float(q) for q in np.percentile(plan_days,
-                                                                               [5, 95])],
+            row["held_out"] = dict.fromkeys(("egg_mass_per_cage_day", "egg_mass_per_cage_day_ci",
+                                             "egg_mass_per_cage_day_band")) | {
                 "benchmark_egg_mass_per_cage_day": float(
                     ocp.judge(bench, held, run)[1].mean() / (n + d))}
-        rows.append(row)
+            if not isinstance(r, FailedCycle):
+                plan_days = ocp.judge(r.schedule, held, run)[1] / (n + d)
+                estimate = mean_estimate(plan_days)
+                row["held_out"] |= {
+                    "egg_mass_per_cage_day": estimate.value,
+                    "egg_mass_per_cage_day_ci": list(estimate.ci),
+                    "egg_mass_per_cage_day_band": [float(q) for q in np.percentile(
+                        plan_days, [5, 95])]}
     bench_key = "benchmark_egg_mass_per_cage_day"
     best_bench = max(rows, key=lambda row: row[bench_key])
     benchmark = {"cycle_days": best_bench["cycle_days"],
@@ -694,6 +713,10 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
         warnings.append(f"the best cycle, {n_best} days, is at the end of --cycle {low}:{high}: "
                         "widen the range to see whether a "
                         f"{'shorter' if n_best == low else 'longer'} one is better")
+    failed = [row["cycle_days"] for row in rows if not row["success"]]
+    if failed:
+        warnings.append(f"no plan for N = {', '.join(map(str, failed))} days (IPOPT failed; "
+                        "see cycle_search): the best is chosen among the other cycle lengths")
     extra: dict = {"warnings": warnings}
     if pool is not None:
         extra |= validate(result.schedule, theta_in, pool.held_out_theta,

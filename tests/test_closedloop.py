@@ -1,5 +1,7 @@
 """Closed-loop studies: no value of replanning without uncertainty, positive value with strong
-cage effects, the same results serially, on local processes and on a Dask cluster, resume."""
+cage effects, the same results serially, on local processes and on a Dask cluster, resume;
+truths from the posterior are no draws the planner holds, the open-loop plan's scenarios a
+sample across the posterior, the CI over the cages Student's t."""
 
 from __future__ import annotations
 
@@ -8,12 +10,23 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy import stats
 
+from bsf_robust import closedloop
 from bsf_robust.cli import main
-from bsf_robust.closedloop import ClosedLoopSettings, StudyOCPSettings, Truths, closed_loop
+from bsf_robust.closedloop import (
+    ClosedLoopSettings,
+    StudyOCPSettings,
+    Truths,
+    _paired,
+    closed_loop,
+)
+from bsf_robust.control import optimize
+from bsf_robust.errors import InputError
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from bsf_robust.observation import ObservationNoise
 from bsf_robust.parallel import Execution, run_units
+from bsf_robust.parameters import Cage
 from bsf_robust.posterior import ParameterDraws
 
 DAYS, DRAWS = 6, 60  # a short season (as test_planning's) keeps the studies quick
@@ -33,6 +46,76 @@ def study(paper, cages: int, cage_sd: float, **options):
                                   replan_every=2, scenarios=20, draws=DRAWS,
                                   cage_effect_samples=8, **options)
     return settings, draws, Truths(theta, ObservationNoise(), "test world")
+
+
+def distinct(paper, n: int) -> ParameterDraws:
+    """n draws near the paper's parameters, every one different: a row names its draw."""
+    return ParameterDraws.from_prior(paper, n, sigma_log=0.05, seed=3)
+
+
+def rows(theta: np.ndarray) -> set[tuple[float, ...]]:
+    return {tuple(row) for row in theta}
+
+
+def test_posterior_truths_are_no_draws_the_planner_holds(paper, monkeypatch):
+    """The truths of a posterior study and the draws the planner holds (its updates and
+    scenarios) share no draw, checked on the draws themselves; the open-loop plan optimises
+    over a sample across the planner's draws, not its first S (chain 0's); the summary says
+    how many draws the planner kept."""
+    settings, _, _ = study(paper, 3, 0.0)
+    draws, cage = distinct(paper, DRAWS), settings.cage.cage()
+    truths = Truths.of_posterior(draws, paper, settings.cages, settings.seed, cage)
+    held, optimised = [], []
+
+    def spy_units(fn, units, *args):
+        held.extend(unit[5] for _, unit in units)
+        return run_units(fn, units, *args)
+
+    def spy_optimize(theta, *args, **kwargs):
+        optimised.append(theta)
+        return optimize(theta, *args, **kwargs)
+
+    monkeypatch.setattr(closedloop, "run_units", spy_units)
+    monkeypatch.setattr(closedloop, "optimize", spy_optimize)
+    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    planner = held[0].theta(paper, cage)
+    assert len(rows(draws.theta(paper, cage))) == DRAWS
+    assert len(rows(truths.theta)) == settings.cages
+    assert not rows(truths.theta) & rows(planner)
+    assert rows(truths.theta) == rows(draws.theta(paper, cage, truths.origins))
+    assert len(planner) == DRAWS - settings.cages
+    scenarios = rows(optimised[0])  # the open-loop plan's: optimised before any cage runs
+    assert len(scenarios) == settings.scenarios and scenarios <= rows(planner)
+    assert not scenarios <= rows(planner[: settings.scenarios])
+    assert s["planner_draws"] == DRAWS - settings.cages
+    assert s["truth_draws_held_by_planner"] == 0
+    assert len(s["notes"]) == 1
+    assert f"holds {DRAWS - settings.cages} of the {DRAWS} draws" in s["notes"][0]
+
+
+def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
+    """Too few draws for a truth each beside the planner's 10: the cages share the draws
+    the planner does not need (each its own cage effect); too few for even that, or truths
+    that leave the planner fewer than 10, is an input error."""
+    few = replace(distinct(paper, 15), cage_sd=np.full(15, 0.3))
+    truths = Truths.of_posterior(few, paper, 8, 0, Cage())
+    assert len(truths.origins) == 8 and np.unique(truths.origins).size == 5
+    assert len(rows(truths.theta)) == 8
+    with pytest.raises(InputError, match="too few for virtual cages"):
+        Truths.of_posterior(distinct(paper, 10), paper, 1, 0, Cage())
+    settings, draws, world = study(paper, 2, 0.0)
+    crowded = replace(world, origins=np.arange(DRAWS - 9))
+    with pytest.raises(InputError, match="the planner needs 10"):
+        closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, crowded, {})
+
+
+def test_the_ci_over_the_cages_is_student_t():
+    """K is small: the CI is mean +- t(0.975, K-1) sd / sqrt(K), wider than the normal one."""
+    values = np.array([1.0, 2.0, 4.0, 7.0, 11.0])
+    half = stats.t.ppf(0.975, 4) * values.std(ddof=1) / np.sqrt(5)
+    out = _paired(values)
+    assert out["mean"] == 5.0 and out["n"] == 5
+    assert out["ci"] == pytest.approx([5.0 - half, 5.0 + half], rel=1e-12)
 
 
 def test_perfect_information_leaves_nothing_to_replan(paper):

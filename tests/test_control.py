@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -10,10 +12,13 @@ import pytest
 from benchmarks.ocp_heavy_tails import egg_tail_scenarios
 from bsf_robust.cli import main
 from bsf_robust.control import (
+    CHANCE_VIOLATED,
     NON_FINITE_START,
+    ControlBox,
     Economics,
     OCPSettings,
     ScheduleOptimizer,
+    chance_excess,
     default_starts,
     optimize,
     paper_objective,
@@ -262,3 +267,85 @@ def test_one_scenario_cvar_warm_start_gives_each_variable_its_role(paper):
     worst = ScheduleOptimizer(OCPSettings(mode="worst"), 3).warm_start(
         np.tile(paper.theta(), (3, 1)), Schedule.benchmark())
     assert worst["x0"][worst["roles"] == "t"] == pytest.approx(-1.0)
+
+
+def test_the_warm_start_is_judged_where_ipopt_starts_inside_the_trust_region(paper):
+    """A start at 40 C with a trust region up to 33 C: IPOPT starts from the clipped
+    schedule, so its loss scale (and the non-finite check) is that schedule's, not 40 C's."""
+    optimizer = ScheduleOptimizer(OCPSettings(n_days=6), 1)
+    theta = paper.theta()[None, :]
+    box = ControlBox((20.0, 33.0))
+    warm = optimizer.warm_start(theta, Schedule.constant(40.0, 12.0, 6), box)
+    clipped = Schedule.constant(33.0, 12.0, 6)
+    eggs = Simulator().simulate(clipped, paper).egg_mass_mg[None, :]
+    expected = abs(OCPSettings(n_days=6).objectives(clipped, eggs)[0]
+                   - OCPSettings(n_days=6).input_cost(clipped.temperature_c, clipped.light_h))
+    assert float(warm["loss_scale"]) == pytest.approx(expected, rel=1e-9)
+
+
+def test_the_chance_variable_starts_inside_its_box_for_any_target(paper, draws):
+    """The chance constraint's shortfall is in units of the larger of M and the mean egg
+    mass: with M = 1 mg (cages lay hundreds) its CVaR variable still starts inside its box
+    (in units of M it started at about -300 against a box of +-50)."""
+    theta = draws.theta(paper)[:20]
+    optimizer = ScheduleOptimizer(OCPSettings(n_days=6, mode="mean", min_egg_mass_mg=1.0), 20)
+    warm = optimizer.warm_start(theta, Schedule.benchmark(6))
+    eta = warm["x0"][warm["roles"] == "eta_c"]
+    low, high = warm["lbx"][warm["roles"] == "eta_c"], warm["ubx"][warm["roles"] == "eta_c"]
+    assert low <= eta <= high and abs(eta[0]) < 1.0
+
+
+def test_a_returned_schedule_that_breaks_the_chance_constraint_is_a_failure(paper, draws):
+    """IPOPT's acceptable level admits a violated constraint: the exact CVaR form is checked
+    on the returned schedule (IPOPT faked to stop 'acceptably' at the benchmark, which no
+    cage turns into 10 g of eggs)."""
+    theta = draws.theta(paper)[:5]
+    settings = OCPSettings(n_days=6, mode="mean", min_egg_mass_mg=10_000.0)
+    optimizer = ScheduleOptimizer(settings, 5)
+    warm = optimizer.warm_start(theta, Schedule.benchmark(6))
+
+    class AcceptableStop:
+        def __call__(self, **kwargs):
+            return {"x": warm["x0"]}
+
+        def stats(self):
+            return {"return_status": "Solved_To_Acceptable_Level", "success": True,
+                    "iter_count": 3}
+
+    optimizer.solver = AcceptableStop()
+    result = optimizer.solve(theta, Schedule.benchmark(6))
+    assert result.status == CHANCE_VIOLATED and not result.success
+    assert chance_excess(settings, result.egg_mass_mg, 10_000.0) > 0.9
+
+
+def test_the_ramp_limit_binds_only_from_the_first_free_day(paper):
+    """A running cage whose census climate jumped 25 -> 35 C between two applied days, with
+    --max-ramp 1: the plan is feasible (the applied jump is history), its first free day is
+    within 1 C of the last applied one and every later step within 1 C."""
+    applied = Schedule(np.array([25.0, 25.0, 35.0]), np.array([16.0, 16.0, 16.0]))
+    settings = OCPSettings(n_days=6, max_ramp_c=1.0)
+    result = optimize(paper.theta()[None, :], settings, box=ControlBox(applied=applied))
+    temps = result.schedule.temperature_c
+    np.testing.assert_array_equal(temps[:3], applied.temperature_c)
+    assert np.abs(np.diff(temps[2:])).max() <= 1.0 + 1e-6
+    assert result.success
+
+
+def test_ipopt_prints_no_banner():
+    """--quiet means quiet: IPOPT's banner (printed on the first solve of a process) is off."""
+    code = ("from bsf_robust.control import OCPSettings, optimize\n"
+            "from bsf_robust.parameters import paper_parameters\n"
+            "optimize(paper_parameters().theta()[None, :], OCPSettings(n_days=6))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert "Ipopt" not in out.stdout + out.stderr, out.stdout
+
+
+def test_every_planning_setting_says_what_it_means():
+    """The report's settings table and --help take the meaning from each option: none is
+    blank (economics and threads were)."""
+    from bsf_robust.settings import describe
+    from bsf_robust.stages import OptimizeSettings
+
+    blank = [name for name, _, meaning in describe(OptimizeSettings()) if not meaning]
+    assert not blank, blank

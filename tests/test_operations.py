@@ -9,10 +9,20 @@ import json
 import numpy as np
 import pytest
 
+import bsf_robust.operations as operations
+import bsf_robust.stages as stages
 from bsf_robust.cli import main
-from bsf_robust.control import ObjectiveWeights, OCPSettings, ScheduleOptimizer, optimize
+from bsf_robust.control import (
+    EGG,
+    ObjectiveWeights,
+    OCPSettings,
+    ScheduleOptimizer,
+    default_starts,
+    optimize,
+)
+from bsf_robust.errors import NumericalError
 from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
-from bsf_robust.operations import FeedCosts, extend, search_cycles
+from bsf_robust.operations import PLAN_KEYS, FeedCosts, cycle_settings, extend, search_cycles
 from bsf_robust.parameters import Cage
 from bsf_robust.planning import ScenarioPool
 from bsf_robust.posterior import ParameterDraws
@@ -60,15 +70,31 @@ def test_best_egg_mass_never_falls_as_the_cycle_grows(paper):
     assert eggs[-1] > eggs[0] * 1.2  # the test sees growth, not a flat line
 
 
-def test_a_longer_turnaround_never_shortens_the_best_cycle(paper):
-    """m(N) / (N + D) has increasing differences in N and D, so the best N cannot fall as
-    the turnaround D grows; with these parameters it does move (the test can tell). The
-    N-day optima do not depend on D: one search, judged for each D as the plan is."""
-    search = search_cycles(paper.theta()[None, :], OCPSettings(), (5, 14))
-    best = [int(search.cycle_days[search.best(d)]) for d in (0, 1, 3, 10)]
-    assert best == sorted(best), best
+def test_the_searched_best_cycle_is_the_brute_force_one(paper):
+    """Every N solved on its own from four starts (no neighbour's warm start) and J(N) =
+    (objective + feed cost x N) / (N + D) computed here: for each turnaround D the search's
+    best N and its J are the brute force's, and no N's optimum of the search is worse than
+    the brute force's. The best N moves with D, so a wrong divisor or feed term shows."""
+    theta, settings = paper.theta()[None, :], OCPSettings()
+    feed_cost = FeedCosts().objective_units("water", settings)
+    search = search_cycles(theta, settings, (5, 14), feed_cost=feed_cost)
+    brute = {}
+    for n in range(5, 15):
+        starts = (*default_starts(n), Schedule.constant(30.0, 12.0, n),
+                  Schedule.constant(20.0, 20.0, n))
+        brute[n] = optimize(theta, cycle_settings(settings, n), starts, horizon=14).objective
+    for r in search.results:
+        value = brute[r.settings.n_days]
+        assert r.objective <= value + 1e-6 * abs(value)
+    best = []
+    for d in (0, 1, 3, 10):
+        per_day = {n: (value + feed_cost * n) / (n + d) for n, value in brute.items()}
+        n_best = min(per_day, key=per_day.get)
+        k = search.best(d)
+        assert search.cycle_days[k] == n_best, d
+        assert search.objective_per_cage_day(d)[k] == pytest.approx(per_day[n_best], rel=1e-7)
+        best.append(n_best)
     assert best[-1] > best[0], best
-    assert best[1] == cycle_plan(paper, 1).summary["cycle_days"]  # as optimize chooses
 
 
 def test_a_room_of_one_late_cage_is_the_single_cage_ocp(paper):
@@ -126,6 +152,41 @@ def test_feed_auto_with_equal_costs_picks_the_most_eggs_and_costs_can_overrule(p
         "objective"]
 
 
+def test_a_failing_feed_is_listed_and_the_best_other_feed_chosen(paper, monkeypatch):
+    """--feed auto with milk's plan failing: milk keeps its line (not successful, its error,
+    no numbers) and, the costs being equal, the feed of the most eggs among the others is
+    chosen."""
+    real = stages._plan_for_feed
+
+    def plan_for_feed(settings, *args):
+        if settings.cage.feed == "milk":
+            raise NumericalError("IPOPT failed from every start: Infeasible_Problem_Detected")
+        return real(settings, *args)
+
+    monkeypatch.setattr(stages, "_plan_for_feed", plan_for_feed)
+    s = feed_plan(paper, FeedCosts(0.01, 0.01, 0.01, 0.01))
+    json.dumps(s, allow_nan=False)
+    milk = s["feeds"].pop("milk")
+    assert milk["success"] is False and "Infeasible_Problem_Detected" in milk["error"]
+    assert all(value is None for key, value in milk.items() if key not in ("success", "error"))
+    eggs = {feed: row["egg_mass_mg"] for feed, row in s["feeds"].items()}
+    assert set(eggs) == {"none", "water", "agar"}
+    assert all(row["success"] and row["error"] is None for row in s["feeds"].values())
+    assert s["feed"] == max(eggs, key=eggs.get)
+
+
+def test_feed_auto_fails_only_if_every_feed_fails(paper, monkeypatch):
+    """No feed planned: a NumericalError with every feed's message, not a plan of none."""
+
+    def failing(settings, *args):
+        raise NumericalError(f"IPOPT failed on {settings.cage.feed}")
+
+    monkeypatch.setattr(stages, "_plan_for_feed", failing)
+    with pytest.raises(NumericalError, match=r"no feed could be planned: none: IPOPT failed on "
+                                             r"none; water: .*milk: IPOPT failed on milk$"):
+        feed_plan(paper, FeedCosts())
+
+
 def test_extend_repeats_the_last_day():
     schedule = Schedule(np.array([20.0, 30.0]), np.array([5.0, 10.0]))
     longer = extend(schedule, 4)
@@ -163,26 +224,113 @@ def test_cycle_cli_writes_its_summary_rows_and_figure(tmp_path):
     assert "widen the range to see whether a longer one" in summary["warnings"][0]
 
 
-def test_a_scenario_cycle_search_is_validated_on_held_out_cages(paper):
-    """Mean mode over new cages (the paper's parameters, cages differing in k_ovi): every N
-    is judged on held-out cages too (mean inside its band), and no N's plan is worse on its
-    own scenarios than the nominal plan of that N (a warm start of it)."""
-    draws = ParameterDraws(DYNAMIC_PARAMETER_NAMES, np.tile(
+def paper_cages(paper) -> ParameterDraws:
+    """80 draws at the paper's parameters, the cages differing in k_ovi (cage sd 0.3)."""
+    return ParameterDraws(DYNAMIC_PARAMETER_NAMES, np.tile(
         [paper.theta()[THETA_INDEX[k]] for k in DYNAMIC_PARAMETER_NAMES], (80, 1)),
         "test draws", cage_sd=np.full(80, 0.3))
+
+
+def mean_cycle_plan(paper) -> dict:
     settings = OptimizeSettings(OCPSettings(mode="mean"), scenarios="12", held_out=60,
                                 cycle="4:6", turnaround_days=1)
-    s = run_optimize(settings, paper, draws, {}).summary
+    return run_optimize(settings, paper, paper_cages(paper), {})
+
+
+def test_every_cycle_row_is_its_schedule_simulated_afresh(paper):
+    """Mean mode over new cages: each N's row (its schedule as listed) re-simulated here on
+    the plan's 12 scenarios and on the 60 held-out cages gives the row's objective, J(N),
+    eggs per cage-day, held-out mean and band, and the benchmark climate's likewise; the
+    best N is the least J; and no N's plan is worse on its own scenarios than the nominal
+    plan of that N (a warm start of it)."""
+    s = mean_cycle_plan(paper).summary
     assert s["n_scenarios"] == 12 and s["held_out"]["draws"] == 60
-    pool = ScenarioPool(draws, paper, Cage(), 0, 60, 12)
-    theta = pool.scenarios(pool.scenario_index(12))
+    pool = ScenarioPool(paper_cages(paper), paper, Cage(), 0, 60, 12)
+    theta, held = pool.scenarios(pool.scenario_index(12)), pool.held_out_theta
+    weights = ObjectiveWeights()
+    feed_cost = FeedCosts().objective_units("water", OCPSettings())
+    per_day = {}
     for row in s["cycle_search"]:
-        low, high = row["held_out"]["egg_mass_per_cage_day_band"]
-        assert low <= row["held_out"]["egg_mass_per_cage_day"] <= high
-        n = row["cycle_days"]
+        n, d = row["cycle_days"], 1
+        plan = Schedule(np.array(row["schedule"]["temperature_c"]),
+                        np.array(row["schedule"]["light_h"]))
+        run = BatchSimulator(n).run
+        own_mg, out_mg = (run(t, plan)[:, -1, EGG] for t in (theta, held))
+        objective = np.mean(-weights.S * own_mg / 1000) + weights.effort(plan.temperature_c,
+                                                                       plan.light_h)
+        assert row["objective"] == pytest.approx(objective, rel=1e-9)
+        per_day[n] = (objective + feed_cost * n) / (n + d)
+        assert row["objective_per_cage_day"] == pytest.approx(per_day[n], rel=1e-9)
+        assert row["egg_mass_per_cage_day"] == pytest.approx(own_mg.mean() / (n + d),
+                                                             rel=1e-9)
+        assert row["held_out"]["egg_mass_per_cage_day"] == pytest.approx(
+            out_mg.mean() / (n + d), rel=1e-9)
+        assert row["held_out"]["egg_mass_per_cage_day_band"] == pytest.approx(
+            np.percentile(out_mg / (n + d), [5, 95]), rel=1e-9)
+        bench = Schedule.benchmark(n)
+        assert row["benchmark_egg_mass_per_cage_day"] == pytest.approx(
+            run(theta, bench)[:, -1, EGG].mean() / (n + d), rel=1e-9)
+        assert row["held_out"]["benchmark_egg_mass_per_cage_day"] == pytest.approx(
+            run(held, bench)[:, -1, EGG].mean() / (n + d), rel=1e-9)
         plain = OCPSettings(n_days=n, weights=ObjectiveWeights(Q=0.0))
         nominal_n = optimize(paper.theta()[None, :], plain, horizon=6)
-        value = plain.judge(nominal_n.schedule, theta, BatchSimulator(n).run)[0].mean()
+        value = plain.judge(nominal_n.schedule, theta, run)[0].mean()
         assert row["objective"] <= value + 1e-6 * abs(value)
-    assert s["cycle_days"] == min(s["cycle_search"], key=lambda r: r[
-        "objective_per_cage_day"])["cycle_days"]
+    assert s["cycle_days"] == min(per_day, key=per_day.get)
+    assert [row["best"] for row in s["cycle_search"]] == [n == s["cycle_days"] for n in per_day]
+
+
+def failing_at(n_days: int, calls: list | None = None):
+    """``operations.optimize`` failing, as IPOPT from every start, on ``n_days`` (every N if
+    None), solving the others; ``calls`` records each call's length, mode, starts, result."""
+    real = operations.optimize
+
+    def fake(theta, settings, starts, *args, **kwargs):
+        result = None
+        if n_days is not None and settings.n_days != n_days:
+            result = real(theta, settings, starts, *args, **kwargs)
+        if calls is not None:
+            calls.append((settings.n_days, settings.mode, starts, result))
+        if result is None:
+            raise NumericalError("IPOPT failed from every start: Infeasible_Problem_Detected")
+        return result
+    return fake
+
+
+def test_a_failing_cycle_length_is_a_row_and_the_search_goes_on(paper, monkeypatch):
+    """N = 5 failing in both searches of a mean-mode plan: its row has the error as status
+    and None for every number of its plan (summary.json stays strict JSON), the benchmark's
+    numbers stay, N = 6 starts from N = 4's optimum, the best N is one that converged and the
+    figure draws the gap."""
+    calls = []
+    monkeypatch.setattr(operations, "optimize", failing_at(5, calls))
+    plan = mean_cycle_plan(paper)
+    text = json.dumps(plan.summary, allow_nan=False)  # raises on a NaN
+    rows = {r["cycle_days"]: r for r in json.loads(text)["cycle_search"]}
+    failed = rows.pop(5)
+    assert not failed["success"] and not failed["best"]
+    assert "Infeasible_Problem_Detected" in failed["solver_status"]
+    assert all(failed[key] is None for key in PLAN_KEYS)
+    assert failed["held_out"]["egg_mass_per_cage_day"] is None
+    assert failed["benchmark_egg_mass_per_cage_day"] > 0
+    assert failed["held_out"]["benchmark_egg_mass_per_cage_day"] > 0
+    assert all(r["success"] and r["schedule"] is not None for r in rows.values())
+    assert plan.summary["cycle_days"] in rows
+    assert any("no plan for N = 5 days" in w for w in plan.summary["warnings"])
+    nominal = {n: (starts, result) for n, mode, starts, result in calls if mode == "nominal"}
+    (start,) = nominal[6][0]
+    np.testing.assert_array_equal(start.temperature_c,
+                                  extend(nominal[4][1].schedule, 6).temperature_c)
+    assert len(plan.figures["cycle.png"]) > 10_000
+
+
+def test_a_cycle_search_fails_only_if_every_length_fails(paper, monkeypatch, tmp_path,
+                                                         capsys):
+    """Every N failing: a NumericalError naming the range, exit code 1 with one line."""
+    monkeypatch.setattr(operations, "optimize", failing_at(None))
+    with pytest.raises(NumericalError, match="every cycle length of --cycle 4:6 failed"):
+        search_cycles(paper.theta()[None, :], OCPSettings(), (4, 6))
+    out = tmp_path / "cycle"
+    assert main(["optimize", "--cycle", "4:6", "--quiet", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "every cycle length" in err and "\n" not in err and not out.exists()

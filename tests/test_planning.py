@@ -12,11 +12,19 @@ import pytest
 from scipy.optimize import linprog, minimize_scalar
 
 from bsf_robust.cli import main
-from bsf_robust.control import EGG, OCPSettings, risk_measure, smoothed_cvar
-from bsf_robust.errors import InputError
+from bsf_robust.control import EGG, OCPSettings, default_starts, risk_measure, smoothed_cvar
+from bsf_robust.errors import InputError, NumericalError
 from bsf_robust.parameters import Cage
-from bsf_robust.planning import ScenarioPool, estimate, optimality_gap, plan, validate
+from bsf_robust.planning import (
+    AUTO_SIZES,
+    ScenarioPool,
+    estimate,
+    optimality_gap,
+    plan,
+    validate,
+)
 from bsf_robust.posterior import ParameterDraws
+from bsf_robust.schedule import Schedule
 from bsf_robust.simulate import BatchSimulator
 from bsf_robust.stages import OptimizeSettings, extrapolation, run_optimize
 
@@ -76,20 +84,69 @@ def test_confidence_intervals_cover_at_their_rate():
     assert 0.87 <= hits["cvar"] / 200 <= 0.99
 
 
-def test_no_uncertainty_means_no_gap_and_no_optimism(paper):
+def test_no_uncertainty_means_no_optimism_and_auto_stops_at_once(paper):
     """A world without uncertainty (every draw the parameter set): in-sample and held-out
-    values coincide exactly, the CI has zero width, and the multiple-replication gap of the
-    SAA solution is zero up to the solver's tolerance."""
-    same = ParameterDraws(("k_ovi",), np.full((60, 1), paper.dynamic()["k_ovi"]), "point")
+    values coincide exactly, the CI has zero width, so --scenarios auto stops at its first
+    size."""
+    same = ParameterDraws(("k_ovi",), np.full((200, 1), paper.dynamic()["k_ovi"]), "point")
     settings = OCPSettings(n_days=SHORT, mode="mean")
     pool = ScenarioPool(same, paper, Cage(), seed=0, held_out=20)
-    chosen = plan(pool, settings, 10, 10, ())
-    check = chosen.validation
+    check = plan(pool, settings, 10, 10, ()).validation
     assert check.held_out_objective.value == pytest.approx(check.in_sample_objective, rel=1e-12)
     assert check.held_out_objective.ci[1] - check.held_out_objective.ci[0] < 1e-9
-    gap = optimality_gap(pool, settings, chosen, 3)
-    assert gap["replications"] == 3
-    assert 0 <= gap["estimate"] <= 1e-6 * abs(check.in_sample_objective)
+    auto = plan(pool, settings, None, 100, ())
+    assert [g["scenarios"] for g in auto.growth] == [AUTO_SIZES[0]] and not auto.warnings
+
+
+def test_the_gap_of_a_poor_plan_is_what_it_loses_held_out(paper, draws):
+    """Real variation (600 prior draws): the multiple-replication gap of the benchmark
+    schedule is at least what it loses against the SAA plan on held-out new cages (the batch
+    optima are optimistic, E z_k* <= z*: the estimate errs high), and far above the SAA
+    plan's own gap; the SAA plan's upper bound is small against the benchmark's loss."""
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(draws, paper, Cage(), seed=4, held_out=200)
+    chosen = plan(pool, settings, 20, 20, ())
+    bench = Schedule.benchmark(SHORT)
+    run = BatchSimulator(SHORT).run
+    held = {name: settings.judge(schedule, pool.held_out_theta, run)[0].mean()
+            for name, schedule in (("plan", chosen.result.schedule), ("bench", bench))}
+    loss = held["bench"] - held["plan"]
+    assert loss > 0
+    starts = default_starts(SHORT)
+    poor = optimality_gap(pool, settings, bench, 20, 3, starts)
+    good = optimality_gap(pool, settings, chosen.result.schedule, 20, 3, starts)
+    assert poor["available"] and poor["replications"] == 3 and poor["dropped"] == 0
+    assert poor["estimate"] >= 0.8 * loss
+    assert good["estimate"] < 0.1 * poor["estimate"]
+    assert good["ci_high"] < 0.25 * loss
+
+
+def test_the_gap_drops_failed_batches_and_is_refused_where_it_is_no_bound(paper, draws,
+                                                                         monkeypatch):
+    """A batch whose solve fails is dropped and counted (the sampler's failure is faked);
+    for CVaR, worst case and chance-constrained plans the gap is 'not available', with the
+    reason."""
+    import bsf_robust.planning as planning
+
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(draws, paper, Cage(), seed=4, held_out=200)
+    real, calls = planning.optimize, []
+
+    def flaky(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise NumericalError("IPOPT failed from every start: Infeasible_Problem_Detected")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(planning, "optimize", flaky)
+    gap = optimality_gap(pool, settings, Schedule.benchmark(SHORT), 20, 3)
+    assert gap["available"] and gap["replications"] == 2 and gap["dropped"] == 1
+    assert len(gap["per_replication"]) == 2
+    for other, words in ((replace(settings, mode="cvar"), "biased low"),
+                         (replace(settings, mode="worst"), "biased low"),
+                         (replace(settings, min_egg_mass_mg=100.0), "infeasible")):
+        gap = optimality_gap(pool, other, Schedule.benchmark(SHORT), 20, 3)
+        assert not gap["available"] and words in gap["reason"]
 
 
 def test_chance_constraint_holds_in_sample_and_is_reported_held_out(paper, draws):
@@ -109,8 +166,21 @@ def test_chance_constraint_holds_in_sample_and_is_reported_held_out(paper, draws
     assert held.validation.in_sample_objective > free.validation.in_sample_objective  # costs
     summary = held.validation.summary(constrained)["chance"]
     assert summary["min_egg_mass_mg"] == target and summary["confidence"] == 0.9
-    assert 0.0 <= summary["achieved_held_out"] <= 1.0
-    assert summary["achieved_in_sample"] >= 0.9
+    eggs_out = BatchSimulator(SHORT).run(pool.held_out_theta, held.result.schedule)[:, -1, EGG]
+    assert summary["achieved_held_out"] == np.mean(eggs_out >= target)  # re-simulated
+    assert summary["achieved_in_sample"] == np.mean(eggs >= target)
+
+
+def test_a_chance_constraint_far_below_what_cages_lay_does_not_bind(paper, draws):
+    """M = 1 mg, where every cage lays hundreds: the constraint is slack, so the plan is the
+    unconstrained one (its CVaR variable in the shortfall's own units stays inside its box;
+    in units of M it sat at the box and every start was reported failed)."""
+    settings = OCPSettings(n_days=SHORT, mode="mean")
+    pool = ScenarioPool(draws, paper, Cage(), seed=1, held_out=200)
+    free = plan(pool, settings, 40, 40, ())
+    slack = plan(pool, replace(settings, min_egg_mass_mg=1.0, confidence=0.9), 40, 40, ())
+    assert slack.result.success and slack.validation.chance_in_sample == 1.0
+    assert slack.result.objective == pytest.approx(free.result.objective, rel=1e-6)
 
 
 def test_ramp_limit_and_trust_region_hold(paper, draws):
@@ -142,28 +212,63 @@ def test_robust_plan_never_loses_to_the_nominal_schedule_in_sample(paper, draws)
         assert s["in_sample"]["objective"] == pytest.approx(s["objective"], rel=1e-6)
 
 
-def test_auto_grows_until_in_sample_lies_inside_the_held_out_ci(paper, draws, monkeypatch):
-    """Nested scenario sets of growing size; it stops at the first size whose in-sample
-    value lies in the held-out CI, or at the cap with a warning."""
+def test_auto_keeps_the_held_out_set_apart_and_nests_the_scenarios(paper, draws,
+                                                                   monkeypatch):
+    """Nested scenario sets of growing size, none sharing a draw with the held-out set; the
+    held-out figures are an independent re-simulation of the returned schedule."""
     import bsf_robust.planning as planning
 
     monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40))
     settings = OCPSettings(n_days=SHORT, mode="mean")
     pool = ScenarioPool(draws, paper, Cage(), seed=2, held_out=300)
     chosen = plan(pool, settings, None, 40, ())
-    sizes = [g["scenarios"] for g in chosen.growth]
-    assert sizes == [5, 10, 20, 40][:len(sizes)]
-    inside = [g["inside_ci"] for g in chosen.growth]
-    assert not any(inside[:-1])
-    assert inside[-1] or chosen.warnings
+    assert [g["scenarios"] for g in chosen.growth] == [5, 10, 20, 40][:len(chosen.growth)]
     assert set(pool.scenario_index(5)) <= set(pool.scenario_index(10))  # nested
     assert not set(pool.scenario_index(40)) & set(pool.order[-300:])  # held out is apart
-    # The held-out figures are an independent re-simulation of the returned schedule.
     eggs = BatchSimulator(SHORT).run(pool.held_out_theta, chosen.result.schedule)[:, -1, EGG]
     assert chosen.validation.held_out_egg_mass_mg.value == pytest.approx(eggs.mean())
     again = validate(chosen.result.schedule, pool.scenarios(chosen.used), pool.held_out_theta,
                      settings, pool.seed)
     assert again == chosen.validation
+
+
+def test_auto_on_a_small_posterior_grows_until_the_draws_run_out(paper, draws, monkeypatch):
+    """600 draws cannot hold the cap of 800 scenarios beside 1,000 held-out cages: half go
+    to the held-out set and S grows into the other half (it used to fail at once)."""
+    import bsf_robust.planning as planning
+
+    monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40, 400, 800))
+    settings = OptimizeSettings(OCPSettings(n_days=SHORT, mode="mean"), scenarios="auto",
+                                held_out=1000)
+    s = run_optimize(settings, paper, draws, {}).summary
+    usable = int(draws.valid(paper).sum())
+    assert s["held_out"]["draws"] == usable // 2
+    sizes = [g["scenarios"] for g in s["scenario_growth"]]
+    assert sizes == [5, 10, 20, 40][:len(sizes)]
+    if not s["scenario_growth"][-1]["inside_ci"]:
+        assert any("draws run out" in w for w in s["warnings"])
+    assert any("held-out set reduced" in w for w in s["warnings"])
+
+
+def test_duplicated_draws_never_straddle_scenarios_and_held_out(paper, draws):
+    """After an importance update the pool holds copies of draws (resampling): scenarios and
+    held-out cages are disjoint in draws (origins), not only in rows."""
+    rng = np.random.default_rng(0)
+    weights = rng.dirichlet(np.full(len(draws), 0.05))  # ESS of a few dozen
+    resampled = draws.subset(rng.choice(len(draws), len(draws), p=weights))
+    pool = ScenarioPool(resampled, paper, Cage(), seed=3, held_out=200, largest=100)
+    held = resampled.origin[pool.order[pool.order.size - pool.held_out_size:]]
+    used = resampled.origin[pool.scenario_index(pool.available)]
+    assert not set(held) & set(used)
+    assert 0 < pool.held_out_size <= 200 and pool.available >= 100
+
+
+def test_worst_case_auto_is_refused_in_one_line(capsys):
+    with pytest.raises(InputError, match="cannot settle --mode worst"):
+        OptimizeSettings(OCPSettings(mode="worst"), scenarios="auto")
+    assert main(["optimize", "--mode", "worst", "--scenarios", "auto", "--out", "x"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot settle --mode worst" in err and err.count("\n") == 1
 
 
 def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, capsys):
@@ -181,6 +286,7 @@ def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, 
     assert set(s["held_out"]) == {"objective", "objective_ci", "egg_mass_mg",
                                   "egg_mass_mg_ci", "egg_mass_mg_band", "draws"}
     assert s["held_out"]["draws"] == 40 and s["optimality_gap"]["replications"] == 2
+    assert s["optimality_gap"]["available"]
     assert set(s["extrapolation"]) == {"data_temperature_range_c", "days_outside",
                                        "max_excess_c"}
 

@@ -14,6 +14,7 @@ from benchmarks.replan_speed import running_census as benchmark_census
 from bsf_robust import replan as replan_module
 from bsf_robust.cli import main
 from bsf_robust.data import CensusData, World
+from bsf_robust.errors import NumericalError
 from bsf_robust.model import THETA_INDEX
 from bsf_robust.observation import ObservationPairs, measure
 from bsf_robust.parameters import paper_parameters
@@ -57,23 +58,89 @@ def test_replan_of_a_low_fecundity_cage_predicts_it_and_keeps_the_observed_days(
     census = tmp_path / "running.csv"
     world = running_census(census, 6)
     out = tmp_path / "replan"
+    # The default mode (CVaR at the plan's alpha), as a user gets it; smaller sets.
     assert main(["replan", "--quiet", "--census", str(census), "--posterior",
-                 str(run / "calibrate"), "--days", "14", "--mode", "mean", "--scenarios", "20",
+                 str(run / "calibrate"), "--days", "14", "--scenarios", "20",
                  "--held-out", "60", "--min-ess", "5", "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "cvar" and s["alpha"] == 0.1
     schedule = Schedule.load(out / "schedule.csv")
     theta = world.params.theta()
     theta[THETA_INDEX["k_ovi"]] *= LOW
     truth = Simulator().run(schedule, theta).egg_mass_mg[-1]
     now, before = s["predicted_egg_mass_mg"], s["prior_predicted_egg_mass_mg"]
     assert s["replanned_from_day"] == 6 and s["update"]["method"] == "importance"
-    assert 5 <= s["update"]["effective_sample_size"] <= s["update"]["posterior_draws"]
     assert abs(now["mean"] - truth) < 0.5 * abs(before["mean"] - truth)
     assert now["p05"] < now["mean"] < now["p95"]
     np.testing.assert_array_equal(schedule.temperature_c[:6], 25.0)
     np.testing.assert_array_equal(schedule.light_h[:6], 16.0)
     assert abs(s["egg_mass_mg"] - now["mean"]) < 0.25 * abs(before["mean"] - now["mean"])
     assert "replanned days 6..13" in capsys.readouterr().out
+
+
+def test_nominal_replan_plans_on_the_updated_centre(quick_run, tmp_path):
+    """--mode nominal plans on the updated posterior's centre, never on the parameter set:
+    its one-scenario egg mass under the plan is the updated prediction's, not the prior's."""
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    running_census(census, 6)
+    out = tmp_path / "replan"
+    assert main(["replan", "--quiet", "--census", str(census), "--posterior",
+                 str(run / "calibrate"), "--mode", "nominal", "--held-out", "60",
+                 "--min-ess", "5", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    now, before = s["predicted_egg_mass_mg"], s["prior_predicted_egg_mass_mg"]
+    assert s["mode"] == "nominal" and s["scenario_source"].startswith("centre (mean) of")
+    assert abs(s["egg_mass_mg"] - now["mean"]) < 0.25 * abs(before["mean"] - now["mean"])
+    schedule = Schedule.load(out / "schedule.csv")
+    paper_eggs = Simulator().simulate(schedule, paper_parameters()).egg_mass_mg_final
+    assert abs(s["egg_mass_mg"] - paper_eggs) > 0.25 * abs(before["mean"] - now["mean"])
+
+
+def test_importance_weights_are_the_integrated_likelihood(quick_run, tmp_path):
+    """Brute force on a small case: the weight of each of 4 draws is its likelihood with
+    the cage effect integrated out, computed here on a fine grid of z (the likelihood is
+    peaked in z: Gauss-Hermite nodes miss it) instead of the update's Monte Carlo; the
+    effective sample size follows."""
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    running_census(census, 3, effect=1.0)  # a typical cage: z near 0, where M draws land
+    exp = CensusData.load(census).experiments[0]
+    draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
+    pick = np.array([0, 50, 100, 150])
+    draws, sigma = draws.subset(pick), sigma[pick]
+    update = replan_module.importance_update(exp, draws, sigma, paper_parameters(), 4000, 1)
+    nodes = np.linspace(-6.0, 6.0, 2401)
+    weights = np.exp(-nodes ** 2 / 2)  # the standard normal density, up to a constant
+    log_l = np.array([replan_module.cage_log_likelihood(
+        exp, draws.subset(np.full(nodes.size, i)).with_cage_effects(nodes, "quadrature"),
+        paper_parameters(), np.full(nodes.size, sigma[i])) for i in range(len(draws))])
+    log_w = np.log(np.exp(log_l - log_l.max()) @ weights)
+    expected = np.exp(log_w - log_w.max())
+    expected /= expected.sum()
+    np.testing.assert_allclose(update.weights, expected, atol=0.02)
+    assert update.effective_sample_size == pytest.approx(1 / (expected ** 2).sum(), rel=0.05)
+
+
+def test_a_draw_that_cannot_be_simulated_gets_weight_zero(quick_run, tmp_path):
+    """One draw with a NaN rate constant (its states are NaN): weight 0, the others' weights
+    finite and the update made; every draw NaN is a one-line numerical error."""
+    run, _, _ = quick_run
+    census = tmp_path / "running.csv"
+    running_census(census, 3)
+    exp = CensusData.load(census).experiments[0]
+    draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
+    draws, sigma = draws.subset(np.arange(40)), sigma[:40]
+    values = draws.values.copy()
+    values[7, draws.names.index("k1")] = np.nan
+    broken = replace(draws, values=values)
+    update = replan_module.importance_update(exp, broken, sigma, paper_parameters(), 8, 1)
+    assert update.weights[7] == 0.0 and np.isfinite(update.weights).all()
+    assert update.weights.sum() == pytest.approx(1.0) and 7 not in update.draws.origin
+    values[:, draws.names.index("k1")] = np.nan
+    with pytest.raises(NumericalError, match="every weight is zero"):
+        replan_module.importance_update(exp, replace(draws, values=values), sigma,
+                                        paper_parameters(), 8, 1)
 
 
 def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp_path,
@@ -128,11 +195,14 @@ def test_replan_bad_input_is_one_line_exit_2(quick_run, tmp_path, capsys):
     one, two = (tmp_path / f"{k}.csv" for k in ("one", "two"))
     running_census(one, 4, name="cage_a")
     running_census(two, 4, name="cage_b")
+    known = tmp_path / "known.csv"  # a cage of the calibration: its census would count twice
+    running_census(known, 4, name=CensusData.load(DATA).experiments[0].name)
     CensusData((*CensusData.load(one), *CensusData.load(two))).save(several)
     cases = [
         (["--census", str(several)], "choose the running cage with --experiment"),
         (["--census", str(several), "--experiment", "cage_c"], "'cage_c' is not in the census"),
         (["--census", str(one), "--days", "4"], "nothing is left to plan"),
+        (["--census", str(known)], "already in the posterior's census"),
     ]
     for extra, message in cases:
         assert main(["replan", "--quiet", "--posterior", posterior, "--out",
