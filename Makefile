@@ -1,9 +1,10 @@
-# Quick start: `make run` (the whole pipeline -> reports/report.html) and `make test`.
+# Quick start: `make run` (the whole pipeline -> reports/report.html) and `make test`;
+# `make check` is the inner loop (ruff and the unit tests, under 90 s warm).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run quick test bench clean
+.PHONY: run quick test check bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +27,12 @@ quick: $(VENV)/.installed
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks
 	$(BIN)/python -m pytest
+
+# The unit tests: no end-to-end run, notebooks or decision-quality world (marker e2e), none
+# of the few that sample or start a cluster (slow); make test runs them all.
+check: $(VENV)/.installed-test
+	$(BIN)/ruff check bsf_robust tests benchmarks
+	$(BIN)/python -m pytest -q -m "not e2e and not slow"
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/batch_simulation.py

@@ -14,10 +14,10 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, build_rhs, initial_state
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import DEFAULT_INTEGRATOR, BatchSimulator
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, build_rhs, initial_state
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import DEFAULT_INTEGRATOR, BatchSimulator
 
 
 def parameter_sets(n: int, seed: int) -> np.ndarray:

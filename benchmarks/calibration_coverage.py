@@ -19,17 +19,17 @@ from pathlib import Path
 
 import numpy as np
 
-from bsf_robust.calibrate import CalibrationSettings, calibrate
-from bsf_robust.data import synthesize
-from bsf_robust.parallel import Execution, run_units
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.posterior import ParameterDraws
+from bsf_robust.core.parallel import Execution, run_units
+from bsf_robust.inference.calibrate import CalibrationSettings, calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.census import synthesize
+from bsf_robust.model.parameters import paper_parameters
 
 
 def replicate(r: int, truth_values: np.ndarray, names: tuple[str, ...],
               settings: CalibrationSettings) -> dict:
     """One replicate: census from the truth, calibration, 90 % interval hits (a unit of
-    :func:`bsf_robust.parallel.run_units`)."""
+    :func:`bsf_robust.core.parallel.run_units`)."""
     paper = paper_parameters()
     truth = paper.with_dynamic(**dict(zip(names, truth_values, strict=True)))
     census = synthesize(params=truth, seed=1000 + r)

@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from bsf_robust.calibrate import calibrate
-from bsf_robust.data import CensusData
-from bsf_robust.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
+from bsf_robust.inference.calibrate import calibrate
+from bsf_robust.inference.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
+from bsf_robust.model.census import CensusData
 
 #: The reference world of the shipped census (data/worlds/reference.toml).
 TRUTH = {"T_let_egg": 38.5, "dT_egg": 2.0, "T_let_energy": 38.0, "dT_energy": 9.0,

@@ -5,7 +5,7 @@ Both PyMC models use the same data, priors and likelihood (Binomial survival, lo
 increments); they differ only in how the ODE and its gradient are computed:
   * bsf-robust: the CasADi census predictor (fixed-step DP5) with its exact adjoint, in C;
   * pymc.ode.DifferentialEquation: scipy odeint with forward sensitivities, the right-hand side
-    built from the same model equations (`bsf_robust.model.derivatives`) in PyTensor.
+    built from the same model equations (`bsf_robust.model.equations.derivatives`) in PyTensor.
 Prints the time of one logp + gradient evaluation of each, and, from a short single-chain NUTS
 run of each, the time per draw and the bulk ESS per second, with the ratios. pymc.ode takes
 seconds per gradient, so its run is kept short (--ode-draws); its ESS from so few draws is
@@ -24,15 +24,15 @@ import pymc as pm
 import pytensor.tensor as pt
 from pymc.ode import DifferentialEquation
 
-from bsf_robust.calibrate import (
+from bsf_robust.inference.calibrate import (
     EGG_SIGMA_NAME,
     Calibration,
     CalibrationSettings,
 )
-from bsf_robust.data import CensusData
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, N_STATES, THETA_NAMES, derivatives
-from bsf_robust.observation import ObservationPairs, measure
-from bsf_robust.parameters import paper_parameters
+from bsf_robust.model.census import CensusData
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, N_STATES, THETA_NAMES, derivatives
+from bsf_robust.model.observation import ObservationPairs, measure
+from bsf_robust.model.parameters import paper_parameters
 
 
 def pymc_ode_model(census: CensusData, sigma_log: float = 0.3) -> pm.Model:

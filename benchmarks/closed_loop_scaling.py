@@ -12,11 +12,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from bsf_robust.closedloop import ClosedLoopSettings, Truths, closed_loop
-from bsf_robust.data import World
-from bsf_robust.parallel import Execution
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.replan import load_posterior
+from bsf_robust.core.parallel import Execution
+from bsf_robust.decisions.closedloop import ClosedLoopSettings, Truths
+from bsf_robust.decisions.replan import load_posterior
+from bsf_robust.model.census import World
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.workflow.stages import closed_loop
 
 
 def main() -> None:

@@ -17,17 +17,17 @@ import time
 
 import numpy as np
 
-from bsf_robust.calibrate import calibrate
-from bsf_robust.control import EGG, OCPSettings
-from bsf_robust.data import World
-from bsf_robust.model import THETA_INDEX
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parameters import Cage, paper_parameters
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.priors import CalibrationSettings
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import BatchSimulator
-from bsf_robust.stages import OptimizeSettings, run_optimize
+from bsf_robust.decisions.control import EGG, OCPSettings
+from bsf_robust.inference.calibrate import calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import World
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.stages import OptimizeSettings, run_optimize
 
 LOW_LIMBS = {"T_let_egg": 36.5, "dT_egg": 1.8, "T_let_energy": 37.0, "dT_energy": 9.0}
 

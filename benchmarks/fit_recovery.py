@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import time
 
-from bsf_robust.data import ExperimentDesign, default_designs, synthesize
-from bsf_robust.fit import fit_census
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parameters import Cage, paper_parameters
+from bsf_robust.inference.fit import fit_census
+from bsf_robust.model.census import ExperimentDesign, default_designs, synthesize
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.parameters import Cage, paper_parameters
 
 FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
 

@@ -39,14 +39,14 @@ import warnings
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from bsf_robust.calibrate import Calibration
-from bsf_robust.control import EGG, OCPSettings, ScheduleOptimizer, default_starts
-from bsf_robust.data import default_designs, synthesize
-from bsf_robust.model import STATE_INDEX, THETA_INDEX, build_rhs, initial_state
-from bsf_robust.parameters import ParameterSet, paper_parameters
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.priors import CAGE_SD_NAME, CalibrationSettings
-from bsf_robust.schedule import Schedule
+from bsf_robust.decisions.control import EGG, OCPSettings, ScheduleOptimizer, default_starts
+from bsf_robust.inference.calibrate import Calibration
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CAGE_SD_NAME, CalibrationSettings
+from bsf_robust.model.census import default_designs, synthesize
+from bsf_robust.model.equations import STATE_INDEX, THETA_INDEX, build_rhs, initial_state
+from bsf_robust.model.parameters import ParameterSet, paper_parameters
+from bsf_robust.model.schedule import Schedule
 
 
 def egg_tail_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:

@@ -23,11 +23,11 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
-from bsf_robust.control import OCPSettings, ScheduleOptimizer, optimize, paper_objective
-from bsf_robust.model import build_rhs, initial_state
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.schedule import Schedule
+from bsf_robust.decisions.control import OCPSettings, ScheduleOptimizer, optimize, paper_objective
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.equations import build_rhs, initial_state
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.model.schedule import Schedule
 
 
 def scipy_baseline(theta: np.ndarray, budget_s: float) -> tuple[float, float, int]:

@@ -22,9 +22,14 @@ import argparse
 import json
 import time
 
-from bsf_robust.control import OCPSettings
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.stages import OptimizeSettings, PlanCageOptions, PosteriorArtefact, run_optimize
+from bsf_robust.decisions.control import OCPSettings
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.workflow.stages import (
+    OptimizeSettings,
+    PlanCageOptions,
+    PosteriorArtefact,
+    run_optimize,
+)
 
 
 def timed(settings: OptimizeSettings, params, draws) -> tuple[dict, float]:

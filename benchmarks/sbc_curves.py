@@ -21,20 +21,20 @@ from pathlib import Path
 import numpy as np
 import pymc as pm
 
-from bsf_robust.calibrate import Calibration, calibrate
-from bsf_robust.data import default_designs, synthesize
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
-from bsf_robust.parallel import Execution, run_units
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.priors import LIMB_NAMES, CalibrationSettings
+from bsf_robust.core.parallel import Execution, run_units
+from bsf_robust.inference.calibrate import Calibration, calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import LIMB_NAMES, CalibrationSettings
+from bsf_robust.model.census import default_designs, synthesize
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.model.parameters import paper_parameters
 
 WATCHED = (*LIMB_NAMES, "cage_sd", "k_ovi")
 
 
 def replicate(r: int, truth: dict, effects: np.ndarray, settings: CalibrationSettings) -> dict:
     """One SBC replicate: census from the truth, calibration, rank and coverage per watched
-    parameter (a unit of :func:`bsf_robust.parallel.run_units`)."""
+    parameter (a unit of :func:`bsf_robust.core.parallel.run_units`)."""
     paper, designs = paper_parameters(), default_designs()
     world = paper.with_values({n: truth[n] for n in (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES)})
     census = synthesize(designs, world, 1000 + r, cage_effects=effects)

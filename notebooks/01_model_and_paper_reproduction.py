@@ -29,19 +29,19 @@
 # partner finding, $r_L(\tau) = a_1 (1 - e^{-a_2 \tau})$ (Eq. 3); the feed scales
 # maintenance and egg production (Table II). Egg mass grows at
 # $\dot m_e = r_{T,egg}(T)\, k_{fed2}\, k_{ovi}\, N_{fert}$ (Eq. 21). All of it is ONE CasADi
-# function (`bsf_robust.model.build_rhs`); simulation, calibration and optimisation call it.
+# function (`bsf_robust.model.equations.build_rhs`); simulation, calibration and optimisation call it.
 
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bsf_robust.control import OCPSettings, optimize
-from bsf_robust.model import CURVE_GRID_C, STATE_NAMES, logan10
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.plots import plot_schedules, plot_trajectories, show
-from bsf_robust.report import PAPER_TABLE_III
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import Simulator
+from bsf_robust.decisions.control import OCPSettings, optimize
+from bsf_robust.model.equations import CURVE_GRID_C, STATE_NAMES, logan10
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.workflow.plots import plot_schedules, plot_trajectories, show
+from bsf_robust.workflow.report import PAPER_TABLE_III
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import Simulator
 
 QUICK = True  # nothing here is slow; the switch is kept for the series
 

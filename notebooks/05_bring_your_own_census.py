@@ -38,16 +38,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bsf_robust.cli import main
-from bsf_robust.control import EGG, Economics, OCPSettings
-from bsf_robust.data import CensusData
-from bsf_robust.errors import InputError
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.planning import ScenarioPool
-from bsf_robust.plots import show
-from bsf_robust.priors import CalibrationSettings
-from bsf_robust.simulate import BatchSimulator
-from bsf_robust.stages import OptimizeSettings, run_calibrate, run_optimize
+from bsf_robust.workflow.cli import main
+from bsf_robust.decisions.control import EGG, Economics, OCPSettings
+from bsf_robust.model.census import CensusData
+from bsf_robust.core.errors import InputError
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.decisions.planning import ScenarioPool
+from bsf_robust.workflow.plots import show
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.stages import OptimizeSettings, run_calibrate, run_optimize
 
 QUICK = True
 

@@ -33,15 +33,15 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bsf_robust.control import OCPSettings
-from bsf_robust.data import CensusData, Experiment, ExperimentDesign, World, synthesize
-from bsf_robust.model import THETA_INDEX
-from bsf_robust.parameters import Cage, paper_parameters
-from bsf_robust.plots import plot_schedules, show
-from bsf_robust.replan import ReplanSettings, replan
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import Simulator
-from bsf_robust.stages import calibrated_folder
+from bsf_robust.decisions.control import OCPSettings
+from bsf_robust.model.census import CensusData, Experiment, ExperimentDesign, World, synthesize
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.workflow.plots import plot_schedules, show
+from bsf_robust.workflow.stages import ReplanSettings, replan
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import Simulator
+from bsf_robust.workflow.stages import calibrated_folder
 
 QUICK = True
 

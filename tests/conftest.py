@@ -7,13 +7,21 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from bsf_robust.parameters import paper_parameters
+from bsf_robust.model.parameters import paper_parameters
 
 settings.register_profile("bsf", max_examples=25, deadline=None, derandomize=True)
 settings.load_profile("bsf")
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "synthetic" / "census.csv"
+
+
+def pytest_collection_modifyitems(items):
+    """Tests on the end-to-end run (and the notebooks, which plan on its posterior) are
+    ``e2e``: ``make check`` leaves them, and the ``slow`` ones, to ``make test``."""
+    for item in items:
+        if "quick_run" in item.fixturenames:
+            item.add_marker(pytest.mark.e2e)
 
 
 @pytest.fixture(scope="session")
@@ -25,7 +33,7 @@ def paper():
 def quick_run(tmp_path_factory):
     """The one end-to-end run, ``all --quick`` on the shipped census (shared by the pipeline
     and replanning tests)."""
-    from bsf_robust.cli import main
+    from bsf_robust.workflow.cli import main
 
     root = tmp_path_factory.mktemp("all")
     run, reports = root / "run", root / "reports"

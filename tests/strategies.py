@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import strategies as st
 
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.schedule import Schedule
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, LIGHT_BOUNDS_H, TEMPERATURE_BOUNDS_C
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.model.schedule import Schedule
 
 
 def schedules(min_days: int = 1, max_days: int = 14):

@@ -1,5 +1,10 @@
-"""The module graph: stages depend on the domain modules, the shells (CLI, pipeline) on the
-stages, never the other way round; no import cycles, not even through function-level imports."""
+"""The package's layers, from the bottom: ``core`` (errors, files, settings, progress,
+parallel units), ``model`` (equations, parameters, simulation, the measurement equation,
+census data), ``inference`` (priors, fits, calibration, posterior draws, sensitivity),
+``decisions`` (control, planning, evaluation, operations, updates, closed loop) and
+``workflow`` (stages, pipeline, CLI, report, plots). A module imports only from its own
+layer and those below, never through a cycle, not even by function-level imports; within the
+workflow the shells (CLI, pipeline) sit on the stages and the report, never the other way."""
 
 from __future__ import annotations
 
@@ -8,20 +13,45 @@ from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "bsf_robust"
+LAYERS = ("core", "model", "inference", "decisions", "workflow")
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts) or "__init__"
 
 
 def imports(function_level: bool) -> dict[str, set[str]]:
-    """Module -> the package modules it imports (at module level, or anywhere)."""
+    """Module (dotted, below bsf_robust) -> the package modules it imports (at module level,
+    or anywhere); a name imported from a package counts as its submodule when it is one."""
+    modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
     graph = {}
-    for path in sorted(PACKAGE.glob("*.py")):
+    for name, path in modules.items():
+        package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
         tree = ast.parse(path.read_text())
         nodes = ast.walk(tree) if function_level else iter(tree.body)
         deps = set()
         for node in nodes:
-            if isinstance(node, ast.ImportFrom) and node.level == 1:
-                deps.add(node.module.split(".")[0] if node.module else "__init__")
-        graph[path.stem] = deps - {path.stem}
+            if isinstance(node, ast.ImportFrom) and node.level:
+                base = package[:len(package) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+                for alias in node.names:
+                    sub = f"{target}.{alias.name}" if target else alias.name
+                    deps.add(sub if sub in modules else target or "__init__")
+        graph[name] = deps - {name}
     return graph
+
+
+def layer(module: str) -> int:
+    """The layer's rank; the package's root modules (``__init__``, ``__main__``) sit on top."""
+    top = module.split(".")[0]
+    return LAYERS.index(top) if top in LAYERS else len(LAYERS)
+
+
+def test_the_layers_are_the_packages():
+    assert {p.name for p in PACKAGE.iterdir() if p.is_dir() and p.name != "__pycache__"} == \
+        set(LAYERS)
+    assert {p.name for p in PACKAGE.glob("*.py")} == {"__init__.py", "__main__.py"}
 
 
 def test_no_import_cycles():
@@ -30,17 +60,23 @@ def test_no_import_cycles():
             order = list(TopologicalSorter(imports(function_level)).static_order())
         except CycleError as err:  # pragma: no cover - the message is the point
             raise AssertionError(f"import cycle: {err.args[1]}") from None
-        assert order.index("model") < order.index("stages") < order.index("pipeline")
+        assert order.index("model.equations") < order.index("workflow.stages.optimize") < \
+            order.index("workflow.pipeline")
 
 
 def test_layers_point_one_way():
     graph = imports(function_level=True)
-    shells = {"cli", "pipeline", "__main__"}
+    upward = {(module, dep) for module, deps in graph.items() for dep in deps
+              if dep != "__init__" and layer(dep) > layer(module)}
+    assert not upward, sorted(upward)
+    # The stages' root package re-exports its modules; below it nothing uses the shells.
+    shells = {"workflow.cli", "workflow.pipeline"}
     for module, deps in graph.items():
-        if module not in shells:
-            assert not deps & {"cli"}, module
-        # replan is a stage (update, then the optimize stage): it may call stages.
-        if module not in shells | {"report", "stages", "replan"}:
-            assert not deps & {"stages", "pipeline", "report"}, (module, deps)
-    assert "cli" not in graph["pipeline"]
-    assert not graph["observation"] - {"errors", "model", "settings"}
+        if module not in {"__main__", "workflow.cli"}:
+            assert "workflow.cli" not in deps, module
+        if module.startswith("workflow.stages") or module in {"workflow.report",
+                                                               "workflow.plots"}:
+            assert not deps & shells, (module, deps)
+    # The measurement equation knows the model's states only (do-mpc's y = h(x)).
+    assert not graph["model.observation"] - {"core.errors", "model.equations",
+                                             "core.settings"}

@@ -7,18 +7,18 @@ import pytensor
 import pytensor.tensor as pt
 import pytest
 
-from bsf_robust.calibrate import (
+from bsf_robust.inference.calibrate import (
     EGG_SIGMA_NAME,
     Calibration,
     CalibrationSettings,
     CensusOp,
     calibrate,
 )
-from bsf_robust.cli import main
-from bsf_robust.data import default_designs, synthesize
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.priors import LIMB_NAMES
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import LIMB_NAMES
+from bsf_robust.model.census import default_designs, synthesize
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from bsf_robust.workflow.cli import main
 
 # The default (section 7) model: rate constants, curve upper limbs and cage effects.
 TINY = CalibrationSettings(draws=20, tune=20, chains=2, cores=2, seed=7)
@@ -58,9 +58,9 @@ def test_op_gradient_matches_finite_differences(small_calibration, paper):
 def test_compiled_census_model_equals_the_simulator_and_compiles_once(small_census, paper):
     """Climates and start counts are inputs of the compiled functions: another census of the
     same length reuses them (no new C code), and the numbers are the simulator's."""
-    from bsf_robust.calibrate import CensusModel, experiment_functions
-    from bsf_robust.observation import measure
-    from bsf_robust.simulate import Simulator
+    from bsf_robust.inference.calibrate import CensusModel, experiment_functions
+    from bsf_robust.model.observation import measure
+    from bsf_robust.model.simulate import Simulator
 
     other = synthesize(default_designs()[3:6], paper, seed=2)
     before = experiment_functions.cache_info().misses
@@ -75,6 +75,7 @@ def test_compiled_census_model_equals_the_simulator_and_compiles_once(small_cens
         np.testing.assert_allclose(got, expected, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_model_logp_gradient_matches_finite_differences(small_calibration):
     model = small_calibration.model
     logp, dlogp = model.compile_logp(), model.compile_dlogp()
@@ -95,6 +96,7 @@ def test_model_logp_gradient_matches_finite_differences(small_calibration):
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, tmp_path):
     idata, diag, summary, _ = calibrate(small_census, TINY, paper, progressbar=False)
     assert set(idata.groups()) >= {"posterior", "posterior_predictive", "observed_data",
@@ -140,7 +142,7 @@ def test_calibrate_cli_bad_input_writes_nothing(tmp_path, capsys):
 
 
 def test_curve_parameters_and_positivity_guard(small_census, paper):
-    from bsf_robust.priors import CURVE_PARAMETER_NAMES
+    from bsf_robust.inference.priors import CURVE_PARAMETER_NAMES
 
     # Limbs fixed: with them calibrated T_let follows p below the positivity bound, and the
     # egg and energy curves cannot turn negative (test_pymc_guard_and_draw_filter_agree).
@@ -165,7 +167,7 @@ def test_curve_parameters_and_positivity_guard(small_census, paper):
 def test_predictive_with_noise_covers_new_data_at_its_rate(paper):
     """A world with known truth: the 90 % band of the predictive with observation noise holds
     about 90 % of a fresh census of that world; the noise-free model band holds far fewer."""
-    from bsf_robust.calibrate import band_coverage, census_predictive
+    from bsf_robust.inference.calibrate import band_coverage, census_predictive
 
     census = synthesize(default_designs(), paper, seed=31)
     truth = ParameterDraws(DYNAMIC_PARAMETER_NAMES, np.tile(
@@ -180,8 +182,8 @@ def test_predictive_with_noise_covers_new_data_at_its_rate(paper):
 def test_pymc_guard_and_draw_filter_agree(small_census, paper):
     """One positivity guard: the prior's Potential rejects exactly the draws that
     ParameterDraws.valid (positive_logan_mask) rejects, on the same grid."""
-    from bsf_robust.model import LOGAN_CURVES
-    from bsf_robust.parameters import positive_logan_mask
+    from bsf_robust.model.equations import LOGAN_CURVES
+    from bsf_robust.model.parameters import positive_logan_mask
 
     cal = Calibration(small_census, CalibrationSettings(curves=True), paper)
     model = cal.model
@@ -230,9 +232,9 @@ def test_curve_limb_prior_stays_where_the_curves_are_positive(small_census, pape
     """T_let is the positivity bound minus a lognormal margin: prior draws of the section 7
     model never make a curve non-positive, reach below 37 C (a fall-off anywhere from about
     34 C up), and each margin follows its lognormal (median = the parameter set's margin)."""
-    from bsf_robust.model import THETA_INDEX as INDEX
-    from bsf_robust.model import logan_t_let_max
-    from bsf_robust.parameters import positive_logan_mask
+    from bsf_robust.model.equations import THETA_INDEX as INDEX
+    from bsf_robust.model.equations import logan_t_let_max
+    from bsf_robust.model.parameters import positive_logan_mask
 
     cal = Calibration(small_census, TINY, paper)
     prior = cal.prior_draws(2000, seed=1)

@@ -8,8 +8,8 @@ import sys
 
 import pytest
 
-from bsf_robust.cli import main
-from bsf_robust.model import STATE_NAMES
+from bsf_robust.model.equations import STATE_NAMES
+from bsf_robust.workflow.cli import main
 from tests.conftest import REPO
 
 GOOD = "day,temperature_c,light_h\n0,25,16\n1,30,12\n2,35,8\n"
@@ -132,12 +132,12 @@ def test_non_utf8_parameter_file_is_one_line_exit_2(tmp_path, capsys, command):
 
 
 def test_every_reader_turns_unreadable_files_into_input_errors(tmp_path):
-    from bsf_robust.data import CensusData
-    from bsf_robust.errors import InputError
-    from bsf_robust.fit import ResponseData
-    from bsf_robust.parameters import ParameterSet
-    from bsf_robust.schedule import Schedule
-    from bsf_robust.sensitivity import FactorSpace
+    from bsf_robust.core.errors import InputError
+    from bsf_robust.inference.fit import ResponseData
+    from bsf_robust.inference.sensitivity import FactorSpace
+    from bsf_robust.model.census import CensusData
+    from bsf_robust.model.parameters import ParameterSet
+    from bsf_robust.model.schedule import Schedule
 
     bad = tmp_path / "bad.bin"
     bad.write_bytes(b"\xff\xfe\x00")

@@ -10,24 +10,23 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from scipy import stats
 
-from bsf_robust import closedloop
-from bsf_robust.cli import main
-from bsf_robust.closedloop import (
+from bsf_robust.core.errors import InputError
+from bsf_robust.core.parallel import Execution, run_units
+from bsf_robust.decisions import closedloop
+from bsf_robust.decisions.closedloop import (
     ClosedLoopSettings,
     StudyOCPSettings,
     Truths,
     _paired,
-    closed_loop,
 )
-from bsf_robust.control import optimize
-from bsf_robust.errors import InputError
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parallel import Execution, run_units
-from bsf_robust.parameters import Cage
-from bsf_robust.posterior import ParameterDraws
+from bsf_robust.decisions.control import optimize
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.parameters import Cage
+from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.stages import closed_loop
 
 DAYS, DRAWS = 6, 60  # a short season (as test_planning's) keeps the studies quick
 
@@ -109,13 +108,15 @@ def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
         closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, crowded, {})
 
 
-def test_the_ci_over_the_cages_is_student_t():
-    """K is small: the CI is mean +- t(0.975, K-1) sd / sqrt(K), wider than the normal one."""
-    values = np.array([1.0, 2.0, 4.0, 7.0, 11.0])
-    half = stats.t.ppf(0.975, 4) * values.std(ddof=1) / np.sqrt(5)
-    out = _paired(values)
-    assert out["mean"] == 5.0 and out["n"] == 5
-    assert out["ci"] == pytest.approx([5.0 - half, 5.0 + half], rel=1e-12)
+def test_the_ci_over_the_cages_covers_at_its_rate_for_few_cages():
+    """K = 5 cages: the CI holds the true mean (0) in about 95 % of 2,000 repeated studies
+    of normal differences (the normal interval held about 88 %)."""
+    rng = np.random.default_rng(3)
+    hits = 0
+    for _ in range(2000):
+        low, high = _paired(rng.standard_normal(5))["ci"]
+        hits += low <= 0.0 <= high
+    assert 0.935 <= hits / 2000 <= 0.965
 
 
 def test_perfect_information_leaves_nothing_to_replan(paper):
@@ -137,6 +138,7 @@ def test_strong_cage_effects_make_replanning_pay(paper):
     assert s["value_of_replanning"]["ci"][0] > 0, s["value_of_replanning"]
 
 
+@pytest.mark.slow
 def test_serial_local_processes_and_dask_give_the_same_study(paper, tmp_path):
     """The same seeds give the same cages whether they run here, on 2 local processes or on
     a Dask LocalCluster of 2 workers."""

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from benchmarks.ocp_heavy_tails import egg_tail_scenarios
-from bsf_robust.cli import main
-from bsf_robust.control import (
+from bsf_robust.core.errors import NumericalError
+from bsf_robust.decisions.control import (
     CHANCE_VIOLATED,
     NON_FINITE_START,
     ControlBox,
@@ -23,12 +23,12 @@ from bsf_robust.control import (
     optimize,
     paper_objective,
 )
-from bsf_robust.errors import NumericalError
-from bsf_robust.evaluate import NamedSchedule, evaluate
-from bsf_robust.model import THETA_INDEX
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import Simulator
+from bsf_robust.decisions.evaluate import NamedSchedule, evaluate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import Simulator
+from bsf_robust.workflow.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +109,7 @@ def test_identical_scenarios_all_modes_agree(nominal, paper):
         np.testing.assert_allclose(result.schedule.light_h, nominal.schedule.light_h, atol=0.5)
 
 
+@pytest.mark.slow
 def test_cvar_at_alpha_one_is_the_mean(paper, draws):
     theta = draws.theta(paper, index=np.arange(8))
     mean = optimize(theta, OCPSettings(mode="mean"))
@@ -190,7 +191,7 @@ def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
                 "sum_temperature_cd", "sum_light_h"):
         assert key in evaluation["mean"]
     # IPOPT failure -> exit code 1 with the status.
-    import bsf_robust.stages as stages
+    import bsf_robust.workflow.stages.optimize as stages
 
     def failing(*args, **kwargs):
         raise NumericalError("IPOPT failed: Infeasible_Problem_Detected")
@@ -215,6 +216,7 @@ def test_smooth_cvar_form_reaches_the_exact_epigraph_optimum(paper, draws):
                                    exact.schedule.temperature_c, atol=0.5)
 
 
+@pytest.mark.slow
 def test_mean_and_cvar_converge_on_a_heavy_tailed_scenario_set(paper):
     """The issue's failing case: new cages whose egg curve falls off anywhere from about 36 C
     (T_let_egg ~ N(40, 1.75), dT_egg lognormal) spread the losses of one schedule over a
@@ -277,9 +279,19 @@ def test_the_warm_start_is_judged_where_ipopt_starts_inside_the_trust_region(pap
     box = ControlBox((20.0, 33.0))
     warm = optimizer.warm_start(theta, Schedule.constant(40.0, 12.0, 6), box)
     clipped = Schedule.constant(33.0, 12.0, 6)
-    eggs = Simulator().simulate(clipped, paper).egg_mass_mg[None, :]
-    expected = abs(OCPSettings(n_days=6).objectives(clipped, eggs)[0]
-                   - OCPSettings(n_days=6).input_cost(clipped.temperature_c, clipped.light_h))
+
+    def egg_loss(schedule):
+        eggs = Simulator().simulate(schedule, paper).egg_mass_mg[None, :]
+        return abs(OCPSettings(n_days=6).objectives(schedule, eggs)[0] - OCPSettings(
+            n_days=6).input_cost(schedule.temperature_c, schedule.light_h))
+
+    assert float(warm["loss_scale"]) == pytest.approx(egg_loss(clipped), rel=1e-9)
+    # Days already applied stay as applied, even outside the model's box (a dark day).
+    applied = Schedule(np.array([25.0, 25.0]), np.array([0.0, 16.0]))
+    warm = optimizer.warm_start(theta, Schedule.constant(40.0, 12.0, 6),
+                                ControlBox((20.0, 33.0), applied))
+    expected = egg_loss(Schedule(np.r_[25.0, 25.0, np.full(4, 33.0)],
+                                 np.r_[0.0, 16.0, np.full(4, 12.0)]))
     assert float(warm["loss_scale"]) == pytest.approx(expected, rel=1e-9)
 
 
@@ -333,8 +345,8 @@ def test_the_ramp_limit_binds_only_from_the_first_free_day(paper):
 
 def test_ipopt_prints_no_banner():
     """--quiet means quiet: IPOPT's banner (printed on the first solve of a process) is off."""
-    code = ("from bsf_robust.control import OCPSettings, optimize\n"
-            "from bsf_robust.parameters import paper_parameters\n"
+    code = ("from bsf_robust.decisions.control import OCPSettings, optimize\n"
+            "from bsf_robust.model.parameters import paper_parameters\n"
             "optimize(paper_parameters().theta()[None, :], OCPSettings(n_days=6))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
@@ -344,8 +356,8 @@ def test_ipopt_prints_no_banner():
 def test_every_planning_setting_says_what_it_means():
     """The report's settings table and --help take the meaning from each option: none is
     blank (economics and threads were)."""
-    from bsf_robust.settings import describe
-    from bsf_robust.stages import OptimizeSettings
+    from bsf_robust.core.settings import describe
+    from bsf_robust.workflow.stages import OptimizeSettings
 
     blank = [name for name, _, meaning in describe(OptimizeSettings()) if not meaning]
     assert not blank, blank

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bsf_robust.cli import main
-from bsf_robust.data import CENSUS_COLUMNS, CensusData, World, synthesize
-from bsf_robust.errors import InputError
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parameters import FEEDS
-from bsf_robust.simulate import simulate
+from bsf_robust.core.errors import InputError
+from bsf_robust.model.census import CENSUS_COLUMNS, CensusData, World, synthesize
+from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.parameters import FEEDS
+from bsf_robust.model.simulate import simulate
+from bsf_robust.workflow.cli import main
 from tests.conftest import REPO
 
 SHIPPED = REPO / "data" / "synthetic" / "census.csv"

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 
 from benchmarks.decision_quality import judge, low_limbs_world
-from bsf_robust.priors import CalibrationSettings
+from bsf_robust.inference.priors import CalibrationSettings
+
+pytestmark = pytest.mark.e2e  # a calibration and four plans in a world of its own
 
 
 @pytest.fixture(scope="module")

@@ -9,26 +9,26 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from bsf_robust.cli import main
-from bsf_robust.data import (
-    CensusData,
-    ExperimentDesign,
-    default_designs,
-    synthesize,
-    synthesize_response,
-)
-from bsf_robust.errors import InputError
-from bsf_robust.fit import (
+from bsf_robust.core.errors import InputError
+from bsf_robust.core.parallel import Execution
+from bsf_robust.inference.fit import (
     CensusPredictor,
     ResponseData,
     fit_census,
     fit_light_curve,
     fit_logan_curve,
 )
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES
-from bsf_robust.observation import ObservationNoise
-from bsf_robust.parallel import Execution
-from bsf_robust.parameters import Cage, LoganCurve, ParameterSet
+from bsf_robust.model.census import (
+    CensusData,
+    ExperimentDesign,
+    default_designs,
+    synthesize,
+    synthesize_response,
+)
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES
+from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.parameters import Cage, LoganCurve, ParameterSet
+from bsf_robust.workflow.cli import main
 
 FACTORS = (1.2, 0.85, 1.1, 0.9, 1.15, 0.95, 1.1, 0.9, 1.2, 0.8, 1.1, 0.9)
 
@@ -97,7 +97,7 @@ def test_prediction_jacobian_matches_finite_differences(paper):
 
 
 def test_predictions_equal_the_simulator(paper):
-    from bsf_robust.simulate import Simulator
+    from bsf_robust.model.simulate import Simulator
 
     census = synthesize(default_designs()[:2], paper, seed=1)
     predictor = CensusPredictor(census, ("k1",), paper)

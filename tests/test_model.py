@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from bsf_robust.model import (
+from bsf_robust.model.equations import (
     FEMALE_STATES,
     MALE_STATES,
     N_STATES,
@@ -17,9 +17,9 @@ from bsf_robust.model import (
     light_factor,
     logan10,
 )
-from bsf_robust.parameters import FEEDS, Cage, paper_parameters, positive_logan_mask
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import Simulator, simulate
+from bsf_robust.model.parameters import FEEDS, Cage, paper_parameters, positive_logan_mask
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import Simulator, simulate
 from tests.strategies import dynamic_parameter_sets, schedules
 
 SIM = Simulator()
@@ -150,7 +150,7 @@ def test_light_only_acts_through_mating(paper):
 
 def test_logan_positivity_guard(paper):
     theta = np.tile(paper.theta(), (3, 1))
-    from bsf_robust.model import THETA_INDEX
+    from bsf_robust.model.equations import THETA_INDEX
 
     theta[1, THETA_INDEX["k_L_energy"]] = -1.1  # 1 - 1.1*1.17 + 0.22 < 0 at 25 C
     theta[2, THETA_INDEX["k_L_egg"]] = -0.2342 * 1.01  # tiny change, still positive
@@ -163,7 +163,7 @@ def test_logan_positivity_guard(paper):
 def test_t_let_max_is_the_positivity_boundary(curve, dT):
     """Just below the bound every denominator on the guard grid is positive, just above one
     is not (the same grid as the guard)."""
-    from bsf_robust.model import GUARD_TEMPERATURES_C, logan_denominator, logan_t_let_max
+    from bsf_robust.model.equations import GUARD_TEMPERATURES_C, logan_denominator, logan_t_let_max
 
     c = paper_parameters().curve(curve)
     bound = float(logan_t_let_max(c.k_L, c.p, c.T_R, dT))

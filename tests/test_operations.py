@@ -9,10 +9,10 @@ import json
 import numpy as np
 import pytest
 
-import bsf_robust.operations as operations
-import bsf_robust.stages as stages
-from bsf_robust.cli import main
-from bsf_robust.control import (
+import bsf_robust.decisions.operations as operations
+import bsf_robust.workflow.stages.optimize as stages
+from bsf_robust.core.errors import NumericalError
+from bsf_robust.decisions.control import (
     EGG,
     ObjectiveWeights,
     OCPSettings,
@@ -20,15 +20,21 @@ from bsf_robust.control import (
     default_starts,
     optimize,
 )
-from bsf_robust.errors import NumericalError
-from bsf_robust.model import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
-from bsf_robust.operations import PLAN_KEYS, FeedCosts, cycle_settings, extend, search_cycles
-from bsf_robust.parameters import Cage
-from bsf_robust.planning import ScenarioPool
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import BatchSimulator, Simulator
-from bsf_robust.stages import OptimizeSettings, PlanCageOptions, run_optimize
+from bsf_robust.decisions.operations import (
+    PLAN_KEYS,
+    FeedCosts,
+    cycle_settings,
+    extend,
+    search_cycles,
+)
+from bsf_robust.decisions.planning import ScenarioPool
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from bsf_robust.model.parameters import Cage
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator, Simulator
+from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.stages import OptimizeSettings, PlanCageOptions, run_optimize
 
 #: Cycle lengths of the tests: the 14-day scenario function is compiled for the other tests
 #: too, and the best cycle of the paper's parameters (7 days with one day's turnaround) lies
@@ -70,6 +76,7 @@ def test_best_egg_mass_never_falls_as_the_cycle_grows(paper):
     assert eggs[-1] > eggs[0] * 1.2  # the test sees growth, not a flat line
 
 
+@pytest.mark.slow
 def test_the_searched_best_cycle_is_the_brute_force_one(paper):
     """Every N solved on its own from four starts (no neighbour's warm start) and J(N) =
     (objective + feed cost x N) / (N + D) computed here: for each turnaround D the search's
@@ -139,6 +146,7 @@ def feed_plan(paper, costs: FeedCosts):
     return run_optimize(settings, paper, None, {}).summary
 
 
+@pytest.mark.slow
 def test_feed_auto_with_equal_costs_picks_the_most_eggs_and_costs_can_overrule(paper):
     """Equal feed costs shift every feed's objective alike, so the best is the feed of the
     most eggs (milk, with Table II's k_fed2); a prohibitive milk price moves the choice."""

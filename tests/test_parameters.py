@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bsf_robust.errors import InputError
-from bsf_robust.model import THETA_INDEX, THETA_NAMES
-from bsf_robust.parameters import Cage, ParameterSet, paper_parameters
+from bsf_robust.core.errors import InputError
+from bsf_robust.model.equations import THETA_INDEX, THETA_NAMES
+from bsf_robust.model.parameters import Cage, ParameterSet, paper_parameters
 from tests.conftest import REPO
 
 SHIPPED = REPO / "data" / "parameters" / "paper.toml"

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import pytest
 
-import bsf_robust.artefacts as artefacts
-from bsf_robust.artefacts import Artefact, Manifest, source_hash
-from bsf_robust.cli import main
-from bsf_robust.errors import InputError, NumericalError
-from bsf_robust.pipeline import PipelineSettings, pipeline_steps, run_pipeline
-from bsf_robust.settings import to_dict
+import bsf_robust.workflow.artefacts as artefacts
+from bsf_robust.core.errors import InputError, NumericalError
+from bsf_robust.core.settings import to_dict
+from bsf_robust.workflow.artefacts import Artefact, Manifest, source_hash
+from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.pipeline import PipelineSettings, pipeline_steps, run_pipeline
 from tests.conftest import DATA, REPO
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -136,11 +136,14 @@ def test_changed_source_code_reruns_everything(fake_run, monkeypatch):
 def test_source_hash_follows_every_source_file(tmp_path):
     package = tmp_path / "bsf_robust"
     shutil.copytree(artefacts.PACKAGE, package, ignore=shutil.ignore_patterns("__pycache__"))
-    before = source_hash(package)
+    original = before = source_hash(package)
     assert before == source_hash(package)  # deterministic
-    (package / "model.py").write_text((package / "model.py").read_text() + "\n# changed\n")
-    assert source_hash(package) != before
-    assert source_hash(artefacts.PACKAGE) == before  # the copy was the installed code
+    for layer_file in ("model/equations.py", "core/errors.py"):  # every layer counts
+        changed = package / layer_file
+        changed.write_text(changed.read_text() + "\n# changed\n")
+        assert source_hash(package) != before
+        before = source_hash(package)
+    assert source_hash(artefacts.PACKAGE) == original  # the copy was the installed code
 
 
 @pytest.mark.parametrize("error", [NumericalError("IPOPT failed: Infeasible_Problem_Detected"),
@@ -179,14 +182,14 @@ def test_interrupted_save_leaves_the_folder_as_it_was(tmp_path):
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["artefact"]  # no staging folder left
     with pytest.raises(InputError, match="a fake artefact, expected optimize"):
-        from bsf_robust.stages import PlanArtefact
+        from bsf_robust.workflow.stages import PlanArtefact
 
         PlanArtefact.load(folder)
 
 
 def test_pipeline_imports_no_cli():
-    code = ("import sys, bsf_robust.pipeline; "
-            "sys.exit(1 if 'bsf_robust.cli' in sys.modules else 0)")
+    code = ("import sys, bsf_robust.workflow.pipeline; "
+            "sys.exit(1 if 'bsf_robust.workflow.cli' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
@@ -242,10 +245,10 @@ def test_quick_posterior_learns_what_the_data_reach_and_no_more(quick_run):
     benchmarks/sbc_curves.py measures."""
     import numpy as np
 
-    from bsf_robust.data import World
-    from bsf_robust.model import THETA_INDEX
-    from bsf_robust.priors import LIMB_NAMES
-    from bsf_robust.stages import PosteriorArtefact
+    from bsf_robust.inference.priors import LIMB_NAMES
+    from bsf_robust.model.census import World
+    from bsf_robust.model.equations import THETA_INDEX
+    from bsf_robust.workflow.stages import PosteriorArtefact
 
     run, _, _ = quick_run
     posterior = PosteriorArtefact.load(run / "calibrate")
@@ -278,7 +281,7 @@ def test_quick_posterior_learns_what_the_data_reach_and_no_more(quick_run):
 
 def test_report_takes_its_numbers_and_settings_from_the_artefacts(quick_run, tmp_path):
     """Edit the recorded settings of a copy of the run: the report follows them."""
-    from bsf_robust.report import RunArtefacts, render
+    from bsf_robust.workflow.report import RunArtefacts, render
 
     run, _, _ = quick_run
     copy = tmp_path / "run"
@@ -425,7 +428,7 @@ def test_notebook_runs_top_to_bottom(notebook, executed_notebooks):
 def test_tutorials_plan_with_a_calibration_found_or_made_once(tmp_path, monkeypatch, paper):
     """calibrated_folder: the given folder when it holds a posterior, else the quick folder,
     calibrated (here a fake) only when that is empty too."""
-    from bsf_robust import stages
+    from bsf_robust.workflow.stages import calibrate as stages
 
     calls = []
 

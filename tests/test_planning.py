@@ -11,11 +11,15 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog, minimize_scalar
 
-from bsf_robust.cli import main
-from bsf_robust.control import EGG, OCPSettings, default_starts, risk_measure, smoothed_cvar
-from bsf_robust.errors import InputError, NumericalError
-from bsf_robust.parameters import Cage
-from bsf_robust.planning import (
+from bsf_robust.core.errors import InputError, NumericalError
+from bsf_robust.decisions.control import (
+    EGG,
+    OCPSettings,
+    default_starts,
+    risk_measure,
+    smoothed_cvar,
+)
+from bsf_robust.decisions.planning import (
     AUTO_SIZES,
     ScenarioPool,
     estimate,
@@ -23,10 +27,12 @@ from bsf_robust.planning import (
     plan,
     validate,
 )
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import BatchSimulator
-from bsf_robust.stages import OptimizeSettings, extrapolation, run_optimize
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.parameters import Cage
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.stages import OptimizeSettings, extrapolation, run_optimize
 
 SHORT = 6  # days: the planning logic does not need the paper's 14
 
@@ -126,7 +132,7 @@ def test_the_gap_drops_failed_batches_and_is_refused_where_it_is_no_bound(paper,
     """A batch whose solve fails is dropped and counted (the sampler's failure is faked);
     for CVaR, worst case and chance-constrained plans the gap is 'not available', with the
     reason."""
-    import bsf_robust.planning as planning
+    import bsf_robust.decisions.planning as planning
 
     settings = OCPSettings(n_days=SHORT, mode="mean")
     pool = ScenarioPool(draws, paper, Cage(), seed=4, held_out=200)
@@ -216,7 +222,7 @@ def test_auto_keeps_the_held_out_set_apart_and_nests_the_scenarios(paper, draws,
                                                                    monkeypatch):
     """Nested scenario sets of growing size, none sharing a draw with the held-out set; the
     held-out figures are an independent re-simulation of the returned schedule."""
-    import bsf_robust.planning as planning
+    import bsf_robust.decisions.planning as planning
 
     monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40))
     settings = OCPSettings(n_days=SHORT, mode="mean")
@@ -235,18 +241,18 @@ def test_auto_keeps_the_held_out_set_apart_and_nests_the_scenarios(paper, draws,
 def test_auto_on_a_small_posterior_grows_until_the_draws_run_out(paper, draws, monkeypatch):
     """600 draws cannot hold the cap of 800 scenarios beside 1,000 held-out cages: half go
     to the held-out set and S grows into the other half (it used to fail at once)."""
-    import bsf_robust.planning as planning
+    import bsf_robust.decisions.planning as planning
 
     monkeypatch.setattr(planning, "AUTO_SIZES", (5, 10, 20, 40, 400, 800))
+    # Never inside the CI (faked): S grows as far as the draws reach.
+    monkeypatch.setattr(planning.Estimate, "contains", lambda self, x: False)
     settings = OptimizeSettings(OCPSettings(n_days=SHORT, mode="mean"), scenarios="auto",
                                 held_out=1000)
     s = run_optimize(settings, paper, draws, {}).summary
     usable = int(draws.valid(paper).sum())
     assert s["held_out"]["draws"] == usable // 2
-    sizes = [g["scenarios"] for g in s["scenario_growth"]]
-    assert sizes == [5, 10, 20, 40][:len(sizes)]
-    if not s["scenario_growth"][-1]["inside_ci"]:
-        assert any("draws run out" in w for w in s["warnings"])
+    assert [g["scenarios"] for g in s["scenario_growth"]] == [5, 10, 20, 40]
+    assert any("draws run out" in w for w in s["warnings"])
     assert any("held-out set reduced" in w for w in s["warnings"])
 
 
@@ -261,6 +267,26 @@ def test_duplicated_draws_never_straddle_scenarios_and_held_out(paper, draws):
     used = resampled.origin[pool.scenario_index(pool.available)]
     assert not set(held) & set(used)
     assert 0 < pool.held_out_size <= 200 and pool.available >= 100
+
+
+def test_the_draw_split_is_fair_to_heavy_draws():
+    """The split by draw takes a draw's copies to the held-out set whatever their number: the
+    held-out rows' share of heavily resampled draws is the pool's, and a scenario prefix of
+    100 holds as many distinct draws as 100 rows picked at random (4,000 rows at an ESS of
+    about 200; ranking draws by their first copy put the heavy ones all in the prefix)."""
+    from bsf_robust.decisions.planning import _split_by_origin
+
+    rng = np.random.default_rng(0)
+    origin = rng.choice(4000, 4000, p=rng.dirichlet(np.full(4000, 0.05)))
+    copies = np.bincount(origin, minlength=4000)
+    order, size = _split_by_origin(np.arange(4000), origin, 1000, seed=5)
+    held, scenarios = origin[order[-size:]], origin[order[:-size]]
+    assert size == 1000 and not set(held) & set(scenarios)
+    heavy = np.mean(copies[origin] >= 10)
+    assert abs(np.mean(copies[held] >= 10) - heavy) < 0.1
+    random_prefix = np.mean([np.unique(rng.choice(scenarios, 100, replace=False)).size
+                             for _ in range(50)])
+    assert np.unique(scenarios[:100]).size > 0.8 * random_prefix
 
 
 def test_worst_case_auto_is_refused_in_one_line(capsys):

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bsf_robust.parameters import Cage
-from bsf_robust.plausibility import LIFETIME_DAYS, PUBLISHED, figures, plausibility
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import reference_trajectory
+from bsf_robust.inference.plausibility import LIFETIME_DAYS, PUBLISHED, figures, plausibility
+from bsf_robust.model.parameters import Cage
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import reference_trajectory
 
 
 def test_figures_match_an_independent_integrator(paper):

@@ -7,8 +7,8 @@ import io
 
 from rich.console import Console
 
-from bsf_robust.cli import main
-from bsf_robust.progress import Reporter, interactive, steps
+from bsf_robust.core.progress import Reporter, interactive, steps
+from bsf_robust.workflow.cli import main
 
 
 def test_without_a_terminal_messages_are_plain_lines(capsys):

@@ -11,16 +11,16 @@ import pytest
 
 from benchmarks.replan_speed import WORLD
 from benchmarks.replan_speed import running_census as benchmark_census
-from bsf_robust import replan as replan_module
-from bsf_robust.cli import main
-from bsf_robust.data import CensusData, World
-from bsf_robust.errors import NumericalError
-from bsf_robust.model import THETA_INDEX
-from bsf_robust.observation import ObservationPairs, measure
-from bsf_robust.parameters import paper_parameters
-from bsf_robust.posterior import ParameterDraws
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import Simulator
+from bsf_robust.core.errors import NumericalError
+from bsf_robust.decisions import replan as replan_module
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.census import CensusData, World
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.model.observation import ObservationPairs, measure
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import Simulator
+from bsf_robust.workflow.cli import main
 from tests.conftest import DATA
 
 LOW = 0.5  # the running cage's fecundity effect (about -3 cage sd of the shipped world)
@@ -150,7 +150,8 @@ def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp
     posterior is the update (the sampler is faked: orchestration only)."""
     import arviz as az
 
-    from bsf_robust import stages
+    from bsf_robust.workflow.stages import calibrate as calibrate_stage
+    from bsf_robust.workflow.stages import replanning as replan_stage
 
     run, _, _ = quick_run
     census = tmp_path / "running.csv"
@@ -174,12 +175,12 @@ def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp
         seen["settings"], seen["names"] = settings, [e.name for e in combined]
         return Fake()
 
-    monkeypatch.setattr(stages, "run_calibrate", fake_calibrate)
+    monkeypatch.setattr(calibrate_stage, "run_calibrate", fake_calibrate)
     running = CensusData.load(census)
     fast = replan_module.Update(earlier, "importance", 1.0, len(earlier))
-    update = replan_module._recalibrate(running.experiments[0], running, idata,
-                                        run / "calibrate", paper_parameters(),
-                                        replan_module.ReplanSettings(), fast, None)
+    update = replan_stage._recalibrate(running.experiments[0], running, idata,
+                                       run / "calibrate", paper_parameters(),
+                                       replan_stage.ReplanSettings(), fast, None)
     k_ovi = earlier.names.index("k_ovi")
     np.testing.assert_allclose(update.draws.values[:, k_ovi], 0.5 * earlier.values[:, k_ovi])
     assert seen["names"] == [*(e.name for e in shipped), "running_cage"]

@@ -9,9 +9,9 @@ import pytest
 from SALib import ProblemSpec
 from SALib.test_functions import Ishigami
 
-from bsf_robust.cli import main
-from bsf_robust.errors import InputError
-from bsf_robust.sensitivity import SCALAR_OUTPUTS, FactorSpace, run_sensitivity
+from bsf_robust.core.errors import InputError
+from bsf_robust.inference.sensitivity import SCALAR_OUTPUTS, FactorSpace, run_sensitivity
+from bsf_robust.workflow.cli import main
 
 
 def test_ishigami_known_indices(paper):

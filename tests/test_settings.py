@@ -7,11 +7,11 @@ import dataclasses
 
 import pytest
 
-from bsf_robust.cli import COMMANDS, _build_parser
-from bsf_robust.errors import InputError
-from bsf_robust.priors import CalibrationSettings
-from bsf_robust.settings import describe, from_args, from_dict, to_dict
-from bsf_robust.stages import OptimizeSettings
+from bsf_robust.core.errors import InputError
+from bsf_robust.core.settings import describe, from_args, from_dict, to_dict
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.workflow.cli import COMMANDS, _build_parser
+from bsf_robust.workflow.stages import OptimizeSettings
 
 WITH_SETTINGS = [c for c in COMMANDS if c.settings is not None]
 REQUIRED = {"fit": ["--data", "x", "--out", "o"], "calibrate": ["--data", "x", "--out", "o"],
@@ -70,7 +70,7 @@ def test_bad_values_name_their_flag(make, message):
 
 
 def test_cli_reports_a_bad_setting_in_one_line(capsys):
-    from bsf_robust.cli import main
+    from bsf_robust.workflow.cli import main
 
     assert main(["optimize", "--mode", "cvar", "--alpha", "0", "--out", "never"]) == 2
     assert capsys.readouterr().err.strip() == "bsf-robust: error: --alpha must be > 0, got 0"

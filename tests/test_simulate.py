@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from hypothesis import example, given, settings
 
-from bsf_robust.model import N_THETA, THETA_INDEX, ModelOptions
-from bsf_robust.parameters import Cage, paper_parameters
-from bsf_robust.schedule import Schedule
-from bsf_robust.simulate import (
+from bsf_robust.model.equations import N_THETA, THETA_INDEX, ModelOptions
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import (
     BatchSimulator,
     Integrator,
     Simulator,
@@ -91,7 +91,7 @@ def test_batch_matches_single_runs(paper, jit, chunk_size):
 
 
 def test_batch_rejects_wrong_shapes(paper):
-    from bsf_robust.errors import InputError
+    from bsf_robust.core.errors import InputError
 
     batch = BatchSimulator(14, jit=False)
     with pytest.raises(InputError):

@@ -1,0 +1,213 @@
+"""Out-of-sample evaluation of schedules on parameter draws held out from the optimisation.
+
+Every schedule (and always the benchmark) is simulated on the same held-out draws, so the
+comparisons are paired: ``prob_beats_benchmark`` is the share of draws on which a schedule lays
+more eggs than the benchmark. The value of the stochastic solution (VSS: robust vs nominal
+schedule) and the expected value of perfect information (EVPI: per-draw optimal vs robust)
+come with Monte Carlo 95 % confidence intervals.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.io import read_text
+from ..core.parallel import SERIAL, Execution, run_units
+from ..inference.posterior import ParameterDraws
+from ..model.parameters import Cage, ParameterSet
+from ..model.schedule import Schedule
+from ..model.simulate import BatchSimulator
+from .control import EGG, ObjectiveWeights, OCPSettings, ScheduleOptimizer, paper_objective
+
+
+@dataclass(frozen=True)
+class NamedSchedule:
+    """A schedule to evaluate, with the draws its optimisation used (to be excluded)."""
+
+    name: str
+    schedule: Schedule
+    used_draws: tuple[int, ...] = ()
+    mode: str | None = None
+
+    @classmethod
+    def load(cls, path: str | Path) -> NamedSchedule:
+        """Read ``schedule.csv`` and, if present, the ``summary.json`` beside it."""
+        path = Path(path)
+        schedule = Schedule.load(path)
+        summary_path = path.with_name("summary.json")
+        if not summary_path.exists():
+            return cls(path.parent.name or path.stem, schedule)
+        try:
+            summary = json.loads(read_text(summary_path))
+        except json.JSONDecodeError as err:
+            raise InputError(f"not valid JSON: {err.msg}", str(summary_path), err.lineno) from None
+        used = summary.get("scenarios_used") or []
+        return cls(plan_label(summary) or path.parent.name, schedule,
+                   tuple(int(i) for i in used), summary.get("mode"))
+
+
+def plan_label(summary: dict) -> str | None:
+    """The name a plan goes by in evaluations and reports, from its ``summary.json``: the
+    mode, ``cvar<alpha>``, or ``chance<M>`` for a chance-constrained plan."""
+    mode = summary.get("mode")
+    if summary.get("chance"):
+        return f"chance{summary['chance']['min_egg_mass_mg']:g}"
+    if mode == "cvar" and summary.get("alpha") is not None:
+        return f"cvar{summary['alpha']:g}"
+    return mode
+
+
+@dataclass(frozen=True)
+class ScheduleStats:
+    """Egg-mass distribution of one schedule on the held-out draws (SPEC section 4)."""
+
+    mean: float
+    sd: float
+    p05: float
+    p50: float
+    p95: float
+    cvar05: float  # mean of the worst 5 % (lowest egg masses)
+    prob_beats_benchmark: float
+    sum_temperature_cd: float
+    sum_light_h: float
+    paper_objective_mean: float
+
+    @classmethod
+    def of(cls, eggs: np.ndarray, benchmark_eggs: np.ndarray, schedule: Schedule,
+           objective: np.ndarray) -> ScheduleStats:
+        final = eggs[:, -1]
+        worst = np.sort(final)[: max(1, int(np.ceil(0.05 * final.size)))]
+        return cls(float(final.mean()), float(final.std(ddof=1)) if final.size > 1 else 0.0,
+                   *(float(np.percentile(final, q)) for q in (5, 50, 95)),
+                   float(worst.mean()), float(np.mean(final > benchmark_eggs[:, -1])),
+                   schedule.sum_temperature_cd, schedule.sum_light_h, float(objective.mean()))
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Mean of paired differences with a normal 95 % confidence interval."""
+
+    mean: float
+    ci_low: float
+    ci_high: float
+    n: int
+
+    @classmethod
+    def of(cls, differences: np.ndarray) -> PairedDifference:
+        d = np.asarray(differences, dtype=float)
+        half = 1.96 * d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
+        return cls(float(d.mean()), float(d.mean() - half), float(d.mean() + half), int(d.size))
+
+
+@dataclass
+class Evaluation:
+    """Results of :func:`evaluate`."""
+
+    stats: dict[str, ScheduleStats]
+    egg_trajectories: dict[str, np.ndarray] = field(repr=False)  # (n_draws, n_days + 1)
+    schedules: dict[str, Schedule] = field(repr=False)
+    held_out: np.ndarray = field(repr=False)
+    vss: dict[str, PairedDifference] = field(default_factory=dict)
+    evpi: dict[str, PairedDifference] = field(default_factory=dict)
+    evpi_draws: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int), repr=False)
+
+    def to_json(self) -> str:
+        """``evaluation.json``: keyed by schedule name, benchmark always present."""
+        return json.dumps({k: v.__dict__ for k, v in self.stats.items()}, indent=2)
+
+    def value_of_information_json(self, source: str) -> str:
+        return json.dumps({
+            "held_out_draws": int(self.held_out.size),
+            "evpi_draw_indices": self.evpi_draws.tolist(),
+            "posterior": source,
+            "vss": {k: v.__dict__ for k, v in self.vss.items()},
+            "evpi": {k: v.__dict__ for k, v in self.evpi.items()},
+            "definitions": {
+                "vss": "paired on held-out draws; egg_mass_mg: robust minus nominal schedule "
+                       "(positive favours robust); paper_objective: nominal minus robust "
+                       "(positive favours robust, lower objective is better)",
+                "evpi": "paper objective of the robust schedule minus that of the per-draw "
+                        "optimal schedule (>= 0 up to solver tolerance), on a subset of draws",
+            },
+        }, indent=2)
+
+
+def held_out_indices(n_draws: int, used: set[int], limit: int | None = None,
+                     seed: int = 0) -> np.ndarray:
+    """Draw indices not used by any optimisation (a seeded random subset if ``limit``)."""
+    free = np.array(sorted(set(range(n_draws)) - used), dtype=int)
+    if free.size == 0:
+        raise InputError("no posterior draws are left after excluding those used in "
+                         "optimisation")
+    if limit is not None and limit < free.size:
+        free = np.sort(np.random.default_rng(seed).choice(free, size=limit, replace=False))
+    return free
+
+
+def perfect_information_optimum(theta: np.ndarray, ocp: OCPSettings,
+                                starts: tuple[Schedule, ...]) -> dict:
+    """The nominal optimum of one draw (the best of ``starts``): one unit of the EVPI."""
+    optimizer = ScheduleOptimizer(ocp, 1)
+    return {"objective": min(optimizer.solve(theta, start).objective for start in starts)}
+
+
+def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: ParameterSet,
+             cage: Cage = Cage(), limit: int | None = None, seed: int = 0,
+             evpi_draws: int = 20, weights: ObjectiveWeights = ObjectiveWeights(),
+             progress=None, execution: Execution = SERIAL) -> Evaluation:
+    """Simulate the benchmark and each schedule on held-out draws; VSS and EVPI (the
+    per-draw optima as independent units, :func:`bsf_robust.core.parallel.run_units`)."""
+    if not schedules:
+        raise InputError("give at least one --schedule to evaluate")
+    n_days = schedules[0].schedule.n_days
+    if any(s.schedule.n_days != n_days for s in schedules):
+        raise InputError("all schedules must have the same number of days")
+    used = {i for s in schedules for i in s.used_draws}
+    if used and max(used) >= len(draws):
+        raise InputError(f"a summary.json names draw {max(used)}, the posterior has "
+                         f"{len(draws)}: was it optimised on another posterior?")
+    valid = draws.valid(base)
+    held_out = held_out_indices(len(draws), used | set(np.flatnonzero(~valid).tolist()),
+                                limit, seed)
+    theta = draws.theta(base, cage, held_out)
+    sim = BatchSimulator(n_days)
+    everything = {"benchmark": Schedule.benchmark(n_days)} | {s.name: s.schedule
+                                                              for s in schedules}
+    if len(everything) != len(schedules) + 1:
+        raise InputError("schedule names must be distinct (and not 'benchmark')")
+    eggs = {name: sim.run(theta, sch)[:, :, EGG] for name, sch in everything.items()}
+    objective = {name: paper_objective(eggs[name], sch, weights)
+                 for name, sch in everything.items()}
+    stats = {name: ScheduleStats.of(eggs[name], eggs["benchmark"], sch, objective[name])
+             for name, sch in everything.items()}
+    result = Evaluation(stats, eggs, everything, held_out)
+    nominal = next((s.name for s in schedules if s.mode == "nominal"), None)
+    robust = [s for s in schedules if s.mode in ("mean", "cvar", "worst")]
+    for r in robust:
+        if nominal is not None:
+            result.vss[f"{r.name}_vs_{nominal}_egg_mass_mg"] = PairedDifference.of(
+                eggs[r.name][:, -1] - eggs[nominal][:, -1])
+            result.vss[f"{r.name}_vs_{nominal}_paper_objective"] = PairedDifference.of(
+                objective[nominal] - objective[r.name])
+    if evpi_draws > 0 and robust:
+        # A seeded random subset of the held-out draws: consecutive draws of one chain are
+        # autocorrelated, and the confidence interval assumes independent ones.
+        positions = np.sort(np.random.default_rng([seed, 1]).choice(
+            held_out.size, size=min(evpi_draws, held_out.size), replace=False))
+        subset = held_out[positions]
+        result.evpi_draws = subset
+        ocp = OCPSettings(n_days=n_days, weights=weights)
+        starts = (everything[robust[0].name], Schedule.benchmark(n_days))
+        units = [(f"draw_{idx}", (draws.theta(base, cage, [idx]), ocp, starts))
+                 for idx in subset]
+        optima = run_units(perfect_information_optimum, units, execution,
+                           progress=progress and (lambda m: progress(f"EVPI: {m}")))
+        perfect = np.array([optima[key]["objective"] for key, _ in units])
+        for r in robust:
+            result.evpi[r.name] = PairedDifference.of(objective[r.name][positions] - perfect)
+    return result

@@ -1,0 +1,549 @@
+"""Bayesian calibration with PyMC: posterior draws of model parameters from census data.
+
+The likelihood runs the model for every experiment through one PyTensor Op over
+:class:`CensusModel`; its gradient is CasADi's exact vector-Jacobian product. Both are
+compiled to C once per machine, with each experiment's climate and start counts as inputs.
+The likelihood is the observation model of :mod:`bsf_robust.model.observation` (SPEC section 3):
+flies alive on day d are Binomial survivors of those counted on the previous observed day,
+with the model's survival ratio; daily egg-mass increments carry multiplicative (lognormal)
+noise with an estimated scale. Missing cells are skipped.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property, lru_cache
+
+import arviz as az
+import casadi as ca
+import numpy as np
+import pymc as pm
+import pytensor.tensor as pt
+from pymc.blocking import DictToArrayBijection, RaveledVars
+from pytensor.graph.basic import Apply
+from pytensor.graph.op import Op
+
+from ..core.errors import NumericalError
+from ..model.census import CensusData
+from ..model.compiled import PortableFunction
+from ..model.equations import (
+    GUARD_TEMPERATURES_C,
+    LOGAN_CURVES,
+    N_THETA,
+    THETA_INDEX,
+    logan10_draws,
+    logan_denominator,
+    logan_t_let_max,
+)
+from ..model.observation import (
+    OBSERVED_COLUMNS,
+    ObservationNoise,
+    ObservationPairs,
+    cell_quantiles,
+    measure,
+)
+from ..model.parameters import ParameterSet, paper_parameters
+from ..model.simulate import BatchSimulator, day_step, horizon_function
+from .posterior import ParameterDraws
+from .priors import (
+    CAGE_EFFECT_NAME,
+    CAGE_EFFECT_ON,
+    CAGE_SD_NAME,
+    EGG_SIGMA_NAME,
+    LIMB_NAMES,
+    LIMB_PRIORS,
+    CalibrationSettings,
+)
+
+
+@lru_cache(maxsize=16)
+def experiment_functions(n_days: int, names: tuple[str, ...]) -> tuple[PortableFunction, ...]:
+    """What one experiment's census records as a function of the calibrated values, and its
+    vector-Jacobian product, compiled to C once per machine.
+
+    ``levels(values, theta, U)``: the 3 observed columns for days 0..n_days, stacked day-major,
+    with ``values`` (the parameters ``names``) written into the experiment's parameter vector
+    ``theta`` (its feed and start counts) and its climate ``U`` (2 x n_days) as inputs, so a
+    new census file compiles nothing. ``vjp(values, theta, U, cotangent)``: the gradient by
+    CasADi's reverse mode.
+    """
+    values = ca.MX.sym("values", len(names))
+    theta = ca.MX.sym("theta", N_THETA)
+    controls = ca.MX.sym("U", 2, n_days)
+    index = {THETA_INDEX[n]: j for j, n in enumerate(names)}
+    full = ca.vertcat(*[values[index[i]] if i in index else theta[i] for i in range(N_THETA)])
+    levels = ca.vec(measure(horizon_function(day_step(), n_days)(controls, full)))
+    cotangent = ca.MX.sym("cotangent", levels.size1())
+    inputs, labels = [values, theta, controls], ["values", "theta", "U"]
+    predict = ca.Function(f"census_levels_{n_days}d", inputs, [levels], labels, ["levels"])
+    vjp = ca.Function(f"census_vjp_{n_days}d", [*inputs, cotangent],
+                      [ca.jtimes(levels, values, cotangent, True)], [*labels, "cotangent"],
+                      ["grad"])
+    return PortableFunction.of(predict), PortableFunction.of(vjp)
+
+
+class CensusModel:
+    """The stacked census measurements of every experiment (experiment-major, then day, then
+    :data:`OBSERVED_COLUMNS`, as :class:`ObservationPairs` indexes them) from per-experiment
+    values, through :func:`experiment_functions` mapped over the experiments of equal length.
+
+    Pickles as the paths of the compiled functions plus the census's numbers, so sampler
+    worker processes reload rather than rebuild or recompile.
+    """
+
+    def __init__(self, census: CensusData, names: Sequence[str], base: ParameterSet):
+        self.names = tuple(names)
+        self.theta = np.stack([base.theta(exp.cage) for exp in census])
+        self.controls = [exp.schedule.controls() for exp in census]
+        self.n_days = [exp.n_days for exp in census]
+        self.offsets = np.cumsum([0] + [3 * (n + 1) for n in self.n_days])
+        self._load()
+
+    def _load(self) -> None:
+        self._groups = []
+        for n in sorted(set(self.n_days)):
+            rows = [e for e, m in enumerate(self.n_days) if m == n]
+            predict, vjp = (f.load().map(len(rows)) for f in
+                            experiment_functions(n, self.names))
+            controls = np.hstack([self.controls[e] for e in rows])
+            self._groups.append((rows, predict, vjp, controls))
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_groups"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._load()
+
+    @property
+    def size(self) -> int:
+        return int(self.offsets[-1])
+
+    def predict(self, values: np.ndarray) -> np.ndarray:
+        """values: (experiments, len(names)) -> the stacked census measurements."""
+        out = np.empty(self.size)
+        for rows, predict, _, controls in self._groups:
+            levels = np.asarray(predict(values[rows].T, self.theta[rows].T, controls))
+            for k, e in enumerate(rows):
+                out[self.offsets[e]:self.offsets[e + 1]] = levels[:, k]
+        return out
+
+    def vjp(self, values: np.ndarray, cotangent: np.ndarray) -> np.ndarray:
+        """Gradient of ``cotangent . predict(values)`` with respect to ``values``."""
+        out = np.empty_like(values)
+        for rows, _, vjp, controls in self._groups:
+            cot = np.stack([cotangent[self.offsets[e]:self.offsets[e + 1]] for e in rows], 1)
+            out[rows] = np.asarray(vjp(values[rows].T, self.theta[rows].T, controls, cot)).T
+        return out
+
+
+class CensusOp(Op):
+    """PyTensor Op: per-experiment values (experiments x parameters) -> stacked census
+    measurements of :class:`CensusModel`; gradient by its compiled VJP."""
+
+    __props__ = ("model",)
+
+    def __init__(self, model: CensusModel):
+        self.model = model
+
+    def make_node(self, values):
+        return Apply(self, [pt.as_tensor_variable(values, dtype="float64")], [pt.dvector()])
+
+    def perform(self, node, inputs, outputs):
+        outputs[0][0] = self.model.predict(inputs[0])
+
+    def grad(self, inputs, output_grads):
+        return [_CensusVJPOp(self.model)(inputs[0], output_grads[0])]
+
+
+class _CensusVJPOp(Op):
+    __props__ = ("model",)
+
+    def __init__(self, model: CensusModel):
+        self.model = model
+
+    def make_node(self, values, cotangent):
+        return Apply(self, [pt.as_tensor_variable(values), pt.as_tensor_variable(cotangent)],
+                     [pt.dmatrix()])
+
+    def perform(self, node, inputs, outputs):
+        outputs[0][0] = self.model.vjp(inputs[0], inputs[1])
+
+
+#: Where T_let's margin is measured from when the curve stays positive for any T_let (no
+#: bound on 15-40 C, e.g. a shallow Logan p under ``curves=True``): above the adults'
+#: critical thermal maxima of 45-51 C, i.e. no fall-off in the model's domain.
+T_LET_CAP_C = 60.0
+
+#: Scale of the half-normal prior of the egg increments' log noise: weakly informative
+#: (the shipped census has 0.1).
+EGG_SIGMA_PRIOR = 0.5
+
+
+@dataclass
+class Calibration:
+    """A PyMC model of a census file, ready to sample."""
+
+    census: CensusData
+    settings: CalibrationSettings
+    base: ParameterSet
+    model: pm.Model = field(init=False)
+    census_model: CensusModel = field(init=False)
+
+    def __post_init__(self):
+        names = self.settings.parameter_names()
+        self.census_model = CensusModel(self.census, names, self.base)
+        self.model = self._build(names)
+
+    def nominal(self, name: str) -> float:
+        """Prior centre of a parameter: its value in the base set."""
+        return float(self.base.theta()[THETA_INDEX[name]])
+
+    def prior(self, name: str) -> tuple[str, float, float]:
+        """(family, mu, sigma) of a parameter's prior: lognormal around the base set for rate
+        constants, :data:`LIMB_PRIORS` for the curve limbs (T_let: its margin below the
+        positivity bound, lognormal), normal for negative values; half-normal for the noise
+        scale and cage_sd."""
+        if name in (EGG_SIGMA_NAME, CAGE_SD_NAME):
+            return "halfnormal", 0.0, (EGG_SIGMA_PRIOR if name == EGG_SIGMA_NAME
+                                       else self.settings.cage_sd_prior)
+        centre = self.nominal(name)
+        limb = next((p for p in LIMB_PRIORS if p.name == name), None)
+        if limb is not None and limb.family == "margin":
+            curve = self.base.curve(name.removeprefix("T_let_"))
+            # The same cap as the model's (_t_let): without a finite positivity bound the
+            # margin is measured from 60 C, not from the 1e6 of "no bound".
+            bound = min(logan_t_let_max(curve.k_L, curve.p, curve.T_R, curve.dT), T_LET_CAP_C)
+            return "margin", math.log(bound - centre), limb.scale
+        if limb is not None:
+            return limb.family, math.log(centre), limb.scale
+        sigma = self.settings.prior_sigma_log
+        if centre > 0:
+            return "lognormal", math.log(centre), sigma
+        return "normal", centre, sigma * abs(centre)  # Logan p: the same relative spread
+
+    def _build(self, names: Sequence[str]) -> pm.Model:
+        s = self.settings
+        pairs = ObservationPairs.of(self.census)
+        experiments = [exp.name for exp in self.census]
+        with pm.Model(coords={"experiment": experiments}) as model:
+            made = {}
+            for name in sorted(names, key=lambda n: n.startswith("T_let_")):  # T_let last
+                family, mu, sigma = self.prior(name)
+                if family == "margin":
+                    made[name] = self._t_let(name, mu, sigma, made)
+                else:
+                    dist = pm.LogNormal if family == "lognormal" else pm.Normal
+                    made[name] = dist(name, mu=mu, sigma=sigma)
+            rvs = [made[name] for name in names]
+            egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=self.prior(EGG_SIGMA_NAME)[2])
+            values = pt.tile(pt.stack(rvs)[None, :], (len(self.census), 1))
+            if s.cage_effects:
+                # Non-centred: the cage effects' scale and their shape are sampled apart, so
+                # NUTS meets no funnel when cage_sd is small.
+                cage_sd = pm.HalfNormal(CAGE_SD_NAME, sigma=self.prior(CAGE_SD_NAME)[2])
+                z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
+                effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(cage_sd * z),
+                                          dims="experiment")
+                j = list(names).index(CAGE_EFFECT_ON)
+                values = pt.set_subtensor(values[:, j], values[:, j] * effect)
+            if not s.fixed_curves or s.curves:
+                pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
+            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma)
+        return model
+
+    def _t_let(self, name: str, mu: float, sigma: float, made: dict):
+        """A curve's lethal temperature: the positivity bound given the curve's other fields
+        (:func:`logan_t_let_max`, sampled or fixed) minus a lognormal margin. A hard guard
+        inside the prior's support is a wall NUTS diverges at (with the paper's egg curve it
+        stands at 40 + 1.5 dT); a prior truncated at the bound removes the wall but leaves its
+        edge, where NUTS needed steps four times smaller than with the margin."""
+        curve = name.removeprefix("T_let_")
+        fixed = self.base.curve(curve)
+        field = {f: made.get(f"{f}_{curve}", getattr(fixed, f)) for f in ("k_L", "p", "T_R", "dT")}
+        upper = pt.minimum(logan_t_let_max(field["k_L"], field["p"], field["T_R"], field["dT"],
+                                           exp=pt.exp, log=pt.log, minimum=pt.min),
+                           T_LET_CAP_C)
+        margin = pm.LogNormal(f"{name}_margin", mu=mu, sigma=sigma)
+        return pm.Deterministic(name, upper - margin)
+
+    def prior_draws(self, n: int, seed: int) -> dict[str, np.ndarray]:
+        """``n`` draws of every sampled scalar (model parameters, noise scale, cage_sd) from
+        the model's own prior, for prior-vs-posterior figures and tables. PyMC's prior
+        sampling skips the guard Potential; the limbs' margins keep the egg and energy curves
+        positive without it (only ``curves=True`` relies on the guard)."""
+        names = [*self.settings.parameter_names(), *self.hyper_names()]
+        with self.model, warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "The effect of Potentials")
+            prior = pm.sample_prior_predictive(n, var_names=names, random_seed=seed).prior
+        return {name: prior[name].values.reshape(-1) for name in names}
+
+    def hyper_names(self) -> tuple[str, ...]:
+        """The scalar variables besides the model parameters: noise scale and cage_sd."""
+        return (EGG_SIGMA_NAME, *((CAGE_SD_NAME,) if self.settings.cage_effects else ()))
+
+    def sample(self, progressbar: bool = True) -> az.InferenceData:
+        """NUTS draws plus the census groups with named dims (SPEC section 4); same seed,
+        same numbers."""
+        s = self.settings
+        self.check_start()
+        with self.model:
+            start = (self._laplace_start() if s.init == "laplace" else
+                     {"init": s.init, "target_accept": s.target_accept})
+            idata = pm.sample(draws=s.draws, tune=s.tune, chains=s.chains,
+                              cores=min(s.cores, s.chains), random_seed=s.seed,
+                              progressbar=progressbar, compute_convergence_checks=False,
+                              **start)
+        return census_inference_data(idata, self.census, self.base,
+                                     self.settings.parameter_names(), s.seed + 1)
+
+    @cached_property
+    def _logp_dlogp(self):
+        """The model's log density and gradient on the sampler's raveled unconstrained
+        coordinates, compiled once for the start check, the Laplace step and the starts."""
+        fn = self.model.logp_dlogp_function(ravel_inputs=True)
+        fn.set_extra_values({})
+        fn.trust_input = True  # called with float64 arrays only, as PyMC's own
+        return fn
+
+    @cached_property
+    def _initial_point(self) -> dict:
+        return self.model.initial_point()
+
+    def laplace(self) -> tuple[np.ndarray, np.ndarray]:
+        """The posterior mode in the sampler's unconstrained coordinates and the inverse of
+        the negative Hessian there (the Laplace approximation), by L-BFGS on the exact
+        gradient and central differences of it. Eigenvalues are floored so a flat direction
+        gets a wide metric rather than a singular one."""
+        from scipy.optimize import minimize
+
+        fn = self._logp_dlogp
+        start = DictToArrayBijection.map(self._initial_point)
+        mode = minimize(lambda x: tuple(-v for v in fn(x)), start.data, jac=True,
+                        method="L-BFGS-B").x
+        step = 1e-5
+        rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
+                         for e in np.eye(mode.size)])
+        eigenvalues, vectors = np.linalg.eigh(-(rows + rows.T) / 2)
+        cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
+        return mode, cov
+
+    def _laplace_start(self) -> dict:
+        """``pm.sample`` arguments for ``init="laplace"``: a NUTS step whose dense mass
+        matrix starts at the Laplace covariance and keeps adapting from the draws (PyMC's
+        dense adaptation alone starts from the identity and, on this posterior, ran at the
+        maximum tree depth), and each chain's start drawn from the Laplace approximation."""
+        from pymc.step_methods.hmc.quadpotential import QuadPotentialFullAdapt
+
+        s = self.settings
+        mode, cov = self.laplace()
+        info = DictToArrayBijection.map(self._initial_point).point_map_info
+        rng = np.random.default_rng([s.seed, 7])
+        chol = np.linalg.cholesky(cov)
+        starts = []
+        for _ in range(s.chains):
+            point = mode
+            for _ in range(20):  # a draw the model can evaluate (the guard may say -inf)
+                candidate = mode + chol @ rng.standard_normal(mode.size)
+                if np.isfinite(self._logp_dlogp(candidate)[0]):
+                    point = candidate
+                    break
+            starts.append(DictToArrayBijection.rmap(RaveledVars(point, info)))
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "QuadPotentialFullAdapt is an experimental")
+            # After its first window PyMC estimates the matrix from that window's draws
+            # alone: fewer draws than dimensions make it singular (step size -> 0), so the
+            # window is at least 4 per dimension; shorter tuning keeps the Laplace matrix
+            # (blended with the draws).
+            potential = QuadPotentialFullAdapt(mode.size, mode, cov, initial_weight=50,
+                                               adaptation_window=max(s.tune // 4, 4 * mode.size))
+        step = pm.NUTS(potential=potential, target_accept=s.target_accept,
+                       logp_dlogp_func=self._logp_dlogp)
+        return {"step": step, "initvals": starts}
+
+    def check_start(self) -> None:
+        """Fail early, naming the experiment, if the likelihood is not finite at the prior
+        centre (e.g. counts the model cannot produce)."""
+        point = self._initial_point
+        if np.isfinite(self._logp_dlogp(DictToArrayBijection.map(point).data)[0]):
+            return
+        logps = self.model.point_logps(point)  # per variable, to name the culprit
+        bad = [k for k, v in logps.items() if not np.isfinite(v)]
+        pairs = ObservationPairs.of(self.census)
+        nominal = [self.nominal(n) for n in self.settings.parameter_names()]
+        levels = self.census_model.predict(np.tile(nominal, (len(self.census), 1)))
+        culprit = pairs.first_impossible(levels)
+        raise NumericalError(f"the likelihood is not finite at the prior centre ({', '.join(bad)})"
+                             + (f"; first impossible observation: {culprit}" if culprit else ""))
+
+
+def _logan_guard(rvs, names: Sequence[str], base: ParameterSet):
+    """0 where every Logan-10 denominator is positive on the guard grid, -inf elsewhere:
+    the same test as :func:`bsf_robust.model.parameters.positive_logan_mask` on the same grid."""
+    by_name = dict(zip(names, rvs, strict=True))
+    penalties = []
+    for c in LOGAN_CURVES:
+        curve = base.curve(c)
+        args = [by_name.get(f"{f}_{c}", getattr(curve, f))
+                for f in ("k_L", "p", "T_let", "T_R", "dT")]
+        den = logan_denominator(GUARD_TEMPERATURES_C, *args, exp=pt.exp)
+        penalties.append(pt.switch(pt.all(den > 0), 0.0, -np.inf))
+    return pt.sum(penalties)
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """Convergence checks of a posterior (R-hat, bulk ESS, divergences)."""
+
+    max_r_hat: float
+    min_ess_bulk: float
+    divergences: int
+    sampling_seconds: float
+    warnings: tuple[str, ...]
+
+    def to_dict(self) -> dict:
+        return self.__dict__ | {"warnings": list(self.warnings)}
+
+
+def diagnose(idata: az.InferenceData, names: Sequence[str], seconds: float,
+             r_hat_max: float = 1.01, ess_min: float = 400) -> tuple[Diagnostics, object]:
+    """ArviZ summary plus the warnings a user must see."""
+    extra = [v for v in (EGG_SIGMA_NAME, CAGE_SD_NAME, CAGE_EFFECT_NAME) if v in idata.posterior]
+    summary = az.summary(idata, var_names=[*names, *extra], round_to="none")
+    divergences = int(idata.sample_stats["diverging"].sum())
+    notes = []
+    high = summary.index[summary["r_hat"] > r_hat_max].tolist()
+    if high:
+        notes.append(f"R-hat > {r_hat_max} for {', '.join(high)}: chains disagree; sample longer")
+    low = summary.index[summary["ess_bulk"] < ess_min].tolist()
+    if low:
+        notes.append(f"bulk ESS < {ess_min:g} for {', '.join(low)}: too few effective draws")
+    if divergences:
+        notes.append(f"{divergences} divergent transitions: the posterior has regions NUTS "
+                     "cannot follow (raise --target-accept or reparameterise)")
+    return Diagnostics(float(summary["r_hat"].max()), float(summary["ess_bulk"].min()),
+                       divergences, seconds, tuple(notes)), summary
+
+
+def data_warnings(census: CensusData, settings: CalibrationSettings) -> tuple[str, ...]:
+    """What the data cannot teach the model being calibrated (not an error)."""
+    temps = np.unique(np.concatenate([e.schedule.temperature_c for e in census]))
+    limbs = [n for n in settings.parameter_names() if n in LIMB_NAMES]
+    if limbs and temps.size == 1:
+        return (f"all experiments run at {temps[0]:g} C: the curve parameters "
+                f"{', '.join(limbs)} stay at their priors (run cages at other temperatures, "
+                "or give --fixed-curves)",)
+    return ()
+
+
+def calibrate(census: CensusData, settings: CalibrationSettings = CalibrationSettings(),
+              base: ParameterSet | None = None, progressbar: bool = True
+              ) -> tuple[az.InferenceData, Diagnostics, object, Calibration]:
+    """Build the model, sample, and diagnose. Returns (idata, diagnostics, summary, model)."""
+    cal = Calibration(census, settings, base or paper_parameters())
+    data_notes = data_warnings(census, settings)
+    for note in data_notes:
+        print(f"warning: {note}", file=sys.stderr)
+    start = time.perf_counter()
+    try:
+        idata = cal.sample(progressbar=progressbar)
+    except pm.exceptions.SamplingError as err:
+        raise NumericalError(f"sampling failed: {str(err).splitlines()[0]}") from None
+    seconds = time.perf_counter() - start
+    diag, summary = diagnose(idata, settings.parameter_names(), seconds)
+    diag = replace(diag, warnings=(*data_notes, *diag.warnings))
+    for note in diag.warnings[len(data_notes):]:
+        print(f"warning: {note}", file=sys.stderr)
+    return idata, diag, summary, cal
+
+
+def census_predictive(census: CensusData, draws: ParameterDraws, base: ParameterSet,
+                      egg_sigma_log: np.ndarray | None, seed: int) -> np.ndarray:
+    """What each draw predicts a census sees: (n_draws, experiment, day, 3) of
+    :data:`OBSERVED_COLUMNS`, NaN after an experiment's last day.
+
+    With ``egg_sigma_log`` (one per draw) the observation noise of
+    :class:`ObservationNoise` is drawn on top (the posterior predictive); without it the
+    values are the model's trajectories (the noise-free band). Each experiment has its own
+    cage effect when the draws carry them.
+    """
+    rng = np.random.default_rng(seed)
+    days = max(exp.n_days for exp in census) + 1
+    out = np.full((len(draws), len(census), days, len(OBSERVED_COLUMNS)), np.nan)
+    noise = ObservationNoise(missing_fraction=0.0)
+    for e, exp in enumerate(census):
+        theta = draws.for_experiment(exp.name).theta(base, exp.cage)
+        levels = measure(BatchSimulator(exp.n_days).run(theta, exp.schedule))
+        if egg_sigma_log is not None:
+            levels = noise.sample(levels, rng, egg_sigma_log, blanks=False)
+        out[:, e, : exp.n_days + 1] = levels
+    return out
+
+
+def census_inference_data(idata: az.InferenceData, census: CensusData, base: ParameterSet,
+                          names: Sequence[str], seed: int) -> az.InferenceData:
+    """``idata`` with observed_data, constant_data and posterior_predictive on the census's
+    dims and coords (``experiment``, ``day``), so ArviZ selects and plots them by name.
+
+    observed_data keeps the likelihood's pair variables and adds the census columns;
+    posterior_predictive is the census a new run of each experiment would record under each
+    draw (model plus observation noise).
+    """
+    import xarray as xr
+
+    experiments = [exp.name for exp in census]
+    days = np.arange(max(exp.n_days for exp in census) + 1)
+    coords = {"experiment": experiments, "day": days}
+    observed = np.full((len(census), days.size, len(OBSERVED_COLUMNS)), np.nan)
+    climate = np.full((len(census), days.size, 2), np.nan)
+    for e, exp in enumerate(census):
+        observed[e, : exp.n_days + 1] = exp.observations().T
+        climate[e, : exp.n_days] = exp.schedule.controls().T
+    draws = ParameterDraws.from_idata(idata, "posterior", tuple(names))
+    sigma = idata.posterior[EGG_SIGMA_NAME].values.reshape(-1)
+    predicted = census_predictive(census, draws, base, sigma, seed)
+    chains, n_draws = idata.posterior.sizes["chain"], idata.posterior.sizes["draw"]
+    dims = ("experiment", "day")
+    pp = xr.Dataset({c: (("chain", "draw", *dims), predicted[..., q].reshape(
+        chains, n_draws, len(census), days.size)) for q, c in enumerate(OBSERVED_COLUMNS)},
+        coords={"chain": idata.posterior.chain, "draw": idata.posterior.draw, **coords})
+    obs = idata.observed_data.assign({c: (dims, observed[..., q]) for q, c in
+                                      enumerate(OBSERVED_COLUMNS)}).assign_coords(coords)
+    const = xr.Dataset({
+        "temperature_c": (dims, climate[..., 0]), "light_h": (dims, climate[..., 1]),
+        "feed": (("experiment",), [exp.cage.feed for exp in census]),
+        "n_female_0": (("experiment",), [exp.cage.n_female_0 for exp in census]),
+        "n_male_0": (("experiment",), [exp.cage.n_male_0 for exp in census])}, coords=coords)
+    return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
+                            observed_data=obs, constant_data=const, posterior_predictive=pp)
+
+
+def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],
+                prior: dict[str, np.ndarray]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Egg and energy responses on :data:`bsf_robust.model.equations.CURVE_GRID_C` under the
+    prior draws (:meth:`Calibration.prior_draws`) of the calibrated limbs and under the
+    posterior draws: curve -> (prior, posterior), each (draws, grid)."""
+    posterior = {n: draws.values[:, draws.names.index(n)] for n in limbs}
+    out = {}
+    for curve in ("egg", "energy"):
+        if any(n.endswith(f"_{curve}") for n in limbs):
+            fixed = cal.base.curve(curve)
+            out[curve] = (logan10_draws(curve, prior, fixed),
+                          logan10_draws(curve, posterior, fixed))
+    return out
+
+
+def band_coverage(observed: np.ndarray, predicted: np.ndarray,
+                  level: float = 0.9) -> float:
+    """Share of observed cells inside the central ``level`` band of the predictive draws
+    (observed: (experiment, day, 3), predicted: (draws, experiment, day, 3))."""
+    lo, hi = cell_quantiles(predicted, [(1 - level) / 2, (1 + level) / 2])
+    seen = np.isfinite(observed) & np.isfinite(lo)
+    seen[:, 0, :] = False  # day 0 is the set-up, not an observation
+    inside = (observed >= lo) & (observed <= hi)
+    return float(inside[seen].mean())

@@ -1,0 +1,111 @@
+"""What Bayesian calibration estimates and how: the parameters, their priors with sources, and
+the sampler settings (light to import: the command line builds its options from these).
+
+SPEC section 7's model adds to the 12 rate constants of Table III the upper limbs of the egg
+and energy Logan-10 curves (where a schedule above the data's temperatures gains or loses)
+and a fecundity effect per cage: the default model (``--fixed-curves`` and
+``--no-cage-effects`` give the smaller ones).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..core.errors import InputError
+from ..core.settings import Settings, option
+from ..model.equations import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
+
+#: Extra parameters with ``curves=True``: Logan-10 alpha and p of each curve, light a1, a2.
+CURVE_PARAMETER_NAMES: tuple[str, ...] = (
+    *(f"{f}_{c}" for c in LOGAN_CURVES for f in ("alpha", "p")), "a1", "a2")
+EGG_SIGMA_NAME = "egg_sigma_log"
+CAGE_SD_NAME = "cage_sd"
+CAGE_EFFECT_NAME = "cage_effect"
+#: The rate constant a cage's fecundity effect multiplies.
+CAGE_EFFECT_ON = "k_ovi"
+
+_LIMITS = ("thermal limits of BSF: immature thermal maxima 37.2-44.0 C (Chia et al. 2018, PLoS "
+           "ONE 13:e0206097); adult critical thermal maxima 45-51 C")
+
+
+@dataclass(frozen=True)
+class LimbPrior:
+    """Prior of a Logan-10 upper-limb parameter around its value in the parameter set.
+
+    ``dT`` (width of the fall-off, C): lognormal, sigma_log ``scale``. ``T_let`` (lethal
+    temperature, C): family ``margin``, ``T_let = T_max - margin`` with ``T_max`` the largest
+    T_let that keeps Eq. (1)'s denominator positive on 15-40 C given the curve's other fields
+    (:func:`bsf_robust.model.equations.logan_t_let_max`) and ``margin`` lognormal with sigma_log
+    ``scale`` around the parameter set's margin. Positivity then holds by construction: a
+    prior truncated at ``T_max`` (the first design) put the density's edge where the curve
+    breaks and made NUTS take four times as many steps (README, calibration).
+    """
+
+    name: str
+    family: str  # "margin" or "lognormal"
+    scale: float
+    source: str
+
+
+#: Curve upper limbs calibrated by default (SPEC section 7). With the paper's values (T_let 40,
+#: dT 2) the egg curve peaks at 36 C and T_max is 43.05 C: the egg margin's 95 % range
+#: 1.1-8.1 C puts T_let at 35-42 C (dT 2), so a fall-off anywhere from about 32-34 C up is
+#: admitted; the energy curve's T_max is 44.3 C (dT 10).
+LIMB_PRIORS: tuple[LimbPrior, ...] = (
+    LimbPrior("T_let_egg", "margin", 0.5, _LIMITS),
+    LimbPrior("dT_egg", "lognormal", 0.4, "width of the paper's fall-off (2 C) uncertain by a "
+              "factor of 1.5"),
+    LimbPrior("T_let_energy", "margin", 0.5, _LIMITS),
+    LimbPrior("dT_energy", "lognormal", 0.4, "width of the paper's fall-off (10 C) uncertain "
+              "by a factor of 1.5"),
+)
+LIMB_NAMES: tuple[str, ...] = tuple(p.name for p in LIMB_PRIORS)
+
+
+@dataclass(frozen=True)
+class CalibrationSettings(Settings):
+    """What to calibrate and how: the defaults of ``bsf-robust calibrate`` (SPEC section 6:
+    4 chains x 1000 draws)."""
+
+    names: tuple[str, ...] = option(DYNAMIC_PARAMETER_NAMES, "comma-separated dynamic "
+                                    "parameters to calibrate", flag="--parameters",
+                                    metavar="NAMES")
+    prior_sigma_log: float = option(0.3, "lognormal prior sigma_log of each rate constant "
+                                    "around its value in the parameter set", above=0.0,
+                                    flag="--prior-sigma")
+    fixed_curves: bool = option(False, "keep the upper limbs of the egg and energy curves "
+                                "(T_let, dT) at the parameter set's values instead of "
+                                "calibrating them (SPEC section 7)")
+    cage_effects: bool = option(True, "a fecundity effect per cage (lognormal multiplier on "
+                                "k_ovi, non-centred, cage_sd estimated); --no-cage-effects "
+                                "pools the cages")
+    cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
+    curves: bool = option(False, "also calibrate Logan alpha/p of the three curves and light "
+                          "a1/a2 (with the positivity guard)")
+    draws: int = option(1000, "draws per chain", minimum=1)
+    tune: int = option(1000, "tuning steps per chain", minimum=0)
+    chains: int = option(4, "chains", minimum=1)
+    cores: int = option(2, "chains sampled in parallel", minimum=1)
+    seed: int = option(0, "random seed of the sampler and the predictive")
+    target_accept: float = option(0.9, "NUTS target acceptance rate", above=0.0, below=1.0)
+    init: str = option("laplace", "NUTS initialisation: 'laplace' starts the chains near "
+                       "the posterior mode with a dense mass matrix from the curvature there "
+                       "(the posterior is strongly correlated), then keeps adapting it",
+                       choices=("laplace", "jitter+adapt_full", "jitter+adapt_diag",
+                                "adapt_diag"))
+
+    def __post_init__(self):
+        super().__post_init__()
+        unknown = [n for n in self.names if n not in DYNAMIC_PARAMETER_NAMES]
+        if unknown or not self.names:
+            raise InputError(f"--parameters: unknown dynamic parameter(s) "
+                             f"{', '.join(unknown) or '(none given)'} (expected "
+                             f"{', '.join(DYNAMIC_PARAMETER_NAMES)})")
+        if self.cage_effects and CAGE_EFFECT_ON not in self.names:
+            raise InputError(f"cage effects multiply {CAGE_EFFECT_ON}: add it to --parameters "
+                             "or give --no-cage-effects")
+
+    def parameter_names(self) -> tuple[str, ...]:
+        """The model parameters sampled (theta names), in the order of the value vector."""
+        return (self.names + (() if self.fixed_curves else LIMB_NAMES)
+                + (CURVE_PARAMETER_NAMES if self.curves else ()))

@@ -1,0 +1,215 @@
+"""The main job: data check -> calibration -> sensitivity -> nominal + robust optimisation ->
+out-of-sample evaluation -> report, reusing fresh artefacts.
+
+Steps are chained in Python: each step is a stage (:mod:`bsf_robust.workflow.stages`) with its
+settings, the files it reads and the steps it builds on. Its key is the manifest key of what it
+would write (stage, settings, the hashes of its input files and the keys of its upstream
+artefacts, and the hash of the package's source). A step is reused only when its folder's
+manifest has that key and every recorded file still has its hash; otherwise it runs, and so does
+every step after it that reads it. A failed step stops the pipeline with the step and the
+original error named; the steps before it, and the failed step's previous outputs, stay as they
+were (artefacts save atomically).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..core.errors import InputError, NumericalError
+from ..core.progress import steps as progress_steps
+from ..core.settings import Settings, option, to_dict
+from ..decisions.control import OCPSettings
+from ..inference.priors import CalibrationSettings
+from .artefacts import Artefact, Manifest, freshness, input_hash
+from .report import ReportSettings
+from .stages import (
+    EvaluateSettings,
+    FitSettings,
+    OptimizeSettings,
+    PlanCageOptions,
+    SensitivitySettings,
+)
+
+
+@dataclass(frozen=True)
+class PipelineSettings(Settings):
+    """``bsf-robust all``: where things are and how big the run is."""
+
+    quick: bool = option(False, "small sample sizes (minutes): 2 chains x 150 draws, Sobol "
+                         "N 256, 30 scenarios, 400 held-out draws, 5 EVPI draws")
+    data: str = option("data/synthetic/census.csv", "census data", metavar="CSV")
+    params: str | None = option(None, "parameter set TOML (default: the paper's)",
+                                metavar="TOML")
+    out: str = option("runs/all", "run folder", metavar="DIR")
+    reports: str = option("reports", "report folder", metavar="DIR")
+    seed: int = option(0, "seed of every random step")
+    min_egg_mass_mg: float = option(200.0, "the chance-constrained plan's target: final egg "
+                                    "mass at least M in --confidence of new cages (the "
+                                    "shipped census's worst tenth of new cages lays about "
+                                    "200-220 mg under the robust plans)",
+                                    minimum=0.0, unit="mg", flag="--min-egg-mass",
+                                    metavar="M")
+    confidence: float = option(0.9, "probability of the chance-constrained plan's target",
+                               above=0.0, below=1.0)
+
+
+#: The scenario plans of ``all`` besides the nominal one.
+PLANS = ("mean", "cvar", "chance")
+#: The operations decisions of ``all`` (SPEC section 8): cycle length, a room, the feed.
+OPERATIONS = ("cycle", "room", "feeds")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One pipeline step: a stage with its settings, input files and upstream steps."""
+
+    name: str
+    stage: str
+    settings: object
+    files: dict[str, str | None] = field(default_factory=dict)
+    after: tuple[str, ...] = ()
+
+
+def pipeline_steps(settings: PipelineSettings) -> list[Step]:
+    """The steps of ``bsf-robust all`` with their settings (quick: minutes; default: more)."""
+    quick, seed = settings.quick, settings.seed
+    files = {"data": settings.data, "params": settings.params}
+    params = {"params": settings.params}
+    scenarios = 30 if quick else 100
+    validation = {"held_out": 200 if quick else 1000, "gap_replications": 2 if quick else 5}
+    calibration = CalibrationSettings(draws=150, tune=150, chains=2, seed=seed) if quick else \
+        CalibrationSettings(seed=seed)
+    return [
+        Step("data", "fit", FitSettings(parameters=("k_ovi", "gamma_f", "gamma_m"), starts=1),
+             files),
+        Step("calibrate", "calibrate", calibration, files),
+        Step("sensitivity", "sensitivity",
+             SensitivitySettings(n=256 if quick else 1024, seed=seed), params),
+        Step("nominal", "optimize", OptimizeSettings(), params),
+        Step("mean", "optimize", OptimizeSettings(OCPSettings(mode="mean"), scenarios,
+                                                  seed=seed, **validation), params, ("calibrate",)),
+        Step("cvar", "optimize", OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1),
+                                                  scenarios, seed=seed + 1, **validation),
+             params, ("calibrate",)),
+        Step("chance", "optimize", OptimizeSettings(
+            OCPSettings(mode="mean", min_egg_mass_mg=settings.min_egg_mass_mg,
+                        confidence=settings.confidence), scenarios, seed=seed + 2,
+            **validation),
+             params, ("calibrate",)),
+        Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
+                                                      evpi_draws=5 if quick else 20, seed=seed),
+             params, ("calibrate", "nominal", *PLANS)),
+        # Quick: the nominal plan of each N (judged on held-out new cages); default: the
+        # mean over the new cages, N up to three weeks.
+        Step("cycle", "optimize", OptimizeSettings(
+            OCPSettings(mode="nominal" if quick else "mean"), scenarios,
+            cycle="4:14" if quick else "4:21", seed=seed + 3,
+            held_out=validation["held_out"]), params, ("calibrate",)),
+        Step("room", "optimize", OptimizeSettings(OCPSettings(cage_starts=(0, 4, 8)),
+                                                  seed=seed + 4,
+                                                  held_out=validation["held_out"]),
+             params, ("calibrate",)),
+        Step("feeds", "optimize", OptimizeSettings(cage=PlanCageOptions(feed="auto"),
+                                                   seed=seed + 5,
+                                                   held_out=validation["held_out"]),
+             params, ("calibrate",)),
+        Step("report", "report", ReportSettings(), {},
+             ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate",
+              *OPERATIONS)),
+    ]
+
+
+def step_folder(step: Step, settings: PipelineSettings) -> Path:
+    return Path(settings.reports) if step.stage == "report" else Path(settings.out) / step.name
+
+
+def provenance(step: Step, settings: PipelineSettings) -> dict[str, str]:
+    """Input name -> hash: input files by content, upstream steps by their manifest's content
+    hash (key and written files)."""
+    out = {name: input_hash(path) for name, path in step.files.items()}
+    for name in step.after:
+        folder = Path(settings.out) / name
+        out[name] = Manifest.read(folder).content if (folder / "manifest.json").exists() \
+            else "missing"
+    return out
+
+
+def step_key(step: Step, settings: PipelineSettings) -> str:
+    return Manifest(step.stage, to_dict(step.settings), provenance(step, settings)).key
+
+
+Runner = Callable[[Step, PipelineSettings, dict[str, str], Callable[[str], None]], Artefact]
+
+
+def run_step(step: Step, settings: PipelineSettings, inputs: dict[str, str],
+             log: Callable[[str], None]) -> Artefact:
+    """Run one step's stage on its inputs (the real runner; tests pass fakes)."""
+    from ..model.census import CensusData
+    from ..model.parameters import ParameterSet, paper_parameters
+    from . import stages
+    from .report import RunArtefacts, render
+
+    params = ParameterSet.load(step.files["params"]) if step.files.get("params") else \
+        paper_parameters()
+    run = Path(settings.out)
+    if step.stage == "fit":
+        return stages.run_fit(step.settings, CensusData.load(step.files["data"]), params,
+                              inputs, log)
+    if step.stage == "calibrate":
+        return stages.run_calibrate(step.settings, CensusData.load(step.files["data"]), params,
+                                    inputs, progressbar=False, progress=log)
+    if step.stage == "sensitivity":
+        return stages.run_sensitivity_stage(step.settings, params, None, inputs, log)
+    draws = (stages.PosteriorArtefact.load(run / "calibrate").draws()
+             if "calibrate" in step.after else None)
+    if step.stage == "optimize":
+        return stages.run_optimize(step.settings, params, draws, inputs, log)
+    if step.stage == "evaluate":
+        plans = [stages.PlanArtefact.load(run / name).named() for name in step.after
+                 if name != "calibrate"]
+        return stages.run_evaluate(step.settings, plans, draws, params, inputs, log)
+    if step.stage == "report":
+        return render(RunArtefacts.load(run), inputs, step.settings)
+    raise ValueError(f"unknown stage {step.stage}")
+
+
+def run_pipeline(settings: PipelineSettings = PipelineSettings(), runner: Runner = run_step,
+                 log: Callable[[str], None] | None = None,
+                 steps: list[Step] | None = None) -> dict[str, str]:
+    """Run every step that is not fresh; returns step -> 'reused' | 'ran'."""
+    log = log or (lambda msg: None)
+    steps = steps if steps is not None else pipeline_steps(settings)
+    outcome = {}
+    with progress_steps(log, len(steps), "pipeline steps") as advance:
+        for number, step in enumerate(steps, start=1):
+            prefix = f"[{number}/{len(steps)}] {step.name}"
+            folder = step_folder(step, settings)
+            inputs = provenance(step, settings)
+            key = step_key(step, settings)
+            fresh, why = freshness(folder, key)
+            if fresh:
+                log(f"{prefix}: reused (fresh artefacts)")
+                outcome[step.name] = "reused"
+                advance()  # the bar counts; the lines above say what happened
+                continue
+            log(f"{prefix}: running ({why}) ...")
+            clock = time.perf_counter()
+            try:
+                artefact = runner(step, settings, inputs, lambda msg, p=prefix: log(f"{p}: {msg}"))
+            except InputError as err:
+                raise InputError(f"pipeline stopped at step '{step.name}': {err.one_line()}; "
+                                 "earlier artefacts are intact") from None
+            except NumericalError as err:
+                raise NumericalError(f"pipeline stopped at step '{step.name}': {err}; earlier "
+                                     "artefacts are intact") from None
+            manifest = artefact.save(folder, time.perf_counter() - clock)
+            if manifest.key != key:
+                raise RuntimeError(f"step '{step.name}' wrote a manifest of other inputs or "
+                                   "settings")
+            log(f"{prefix}: done in {time.perf_counter() - clock:.0f} s")
+            outcome[step.name] = "ran"
+            advance()
+    return outcome

@@ -1,0 +1,622 @@
+"""The report of a pipeline run: ``render(artefacts)`` -> HTML (self-contained) and Markdown.
+
+Every number and setting in the text comes from the run's artefacts (their content and their
+manifests), so a run on your own census, priors or sample sizes is described as it was run.
+The only fixed numbers are the paper's own (Table III), quoted as such.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import platform
+import re
+from dataclasses import dataclass, field
+from importlib.metadata import version
+from pathlib import Path
+
+from ..core.errors import InputError
+from ..core.settings import Settings, describe, from_dict, option, to_dict
+from ..decisions.control import Economics, OCPSettings
+from ..inference.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
+from ..model.parameters import paper_parameters
+from ..model.schedule import Schedule
+from ..model.simulate import Integrator, Simulator
+from .artefacts import Artefact, Manifest
+from .plots import plot_schedule_drivers, plot_trajectories, png
+from .stages import (
+    EvaluateSettings,
+    EvaluationArtefact,
+    FitArtefact,
+    FitSettings,
+    OptimizeSettings,
+    PlanArtefact,
+    PosteriorArtefact,
+    SensitivityArtefact,
+    SensitivitySettings,
+)
+
+#: Table III of the paper, quoted (not computed): benchmark and optimal control.
+PAPER_TABLE_III = {"benchmark": (350, 224, 447.6, "> 10"), "optimal control": (370, 72, 506.5, 6)}
+SETTINGS_OF = {"fit": FitSettings, "calibrate": CalibrationSettings,
+               "sensitivity": SensitivitySettings, "optimize": OptimizeSettings,
+               "evaluate": EvaluateSettings}
+
+
+@dataclass(frozen=True)
+class ReportSettings(Settings):
+    """What the report shows."""
+
+    top_factors: int = option(8, "factors in the sensitivity table", minimum=1)
+
+
+@dataclass(frozen=True)
+class RunArtefacts:
+    """The artefacts of one pipeline run, found by their manifests' stages."""
+
+    folder: str
+    data_check: FitArtefact
+    posterior: PosteriorArtefact
+    sensitivity: SensitivityArtefact
+    plans: dict[str, PlanArtefact]  # by mode label: nominal, mean, cvar0.1, ...
+    evaluation: EvaluationArtefact
+    operations: dict[str, PlanArtefact] = field(default_factory=dict)  # by PlanArtefact.kind
+
+    @classmethod
+    def load(cls, run: str | Path) -> RunArtefacts:
+        run = Path(run)
+        found: dict[str, list[Path]] = {}
+        for manifest in sorted(run.glob("*/manifest.json")):
+            found.setdefault(Manifest.read(manifest.parent).stage, []).append(manifest.parent)
+
+        def one(kind: type[Artefact]):
+            folders = found.get(kind.STAGE, [])
+            if len(folders) != 1:
+                raise InputError(f"expected one {kind.STAGE} artefact, found {len(folders)} "
+                                 "(run 'bsf-robust all' first)", str(run))
+            return kind.load(folders[0])
+
+        every = [PlanArtefact.load(f) for f in found.get("optimize", [])]
+        plans = [p for p in every if p.kind == "plan"]
+        if not any(p.mode == "nominal" for p in plans):
+            raise InputError("no nominal plan among the artefacts", str(run))
+        return cls(str(run), one(FitArtefact), one(PosteriorArtefact), one(SensitivityArtefact),
+                   {p.label: p for p in sorted(plans, key=lambda p: p.label != "nominal")},
+                   one(EvaluationArtefact), {p.kind: p for p in every if p.kind != "plan"})
+
+
+@dataclass(frozen=True, eq=False)
+class ReportArtefact(Artefact):
+    """``report.html`` and ``report.md`` with its figures in ``figures/``."""
+
+    STAGE = "report"
+    FILES = (("html_text", "report.html"), ("markdown", "report.md"))
+    html_text: str = ""
+    markdown: str = ""
+
+
+@dataclass
+class _Doc:
+    """Sections of HTML and Markdown built side by side."""
+
+    html: list[str] = field(default_factory=list)
+    md: list[str] = field(default_factory=list)
+    figures: dict[str, bytes] = field(default_factory=dict)
+    nav: list[tuple[str, str]] = field(default_factory=list)
+
+    def section(self, key: str, title: str, text: str) -> None:
+        self.nav.append((key, title))
+        self.html.append(f"<h2 id='{key}'>{html.escape(title)}</h2><p>{text}</p>")
+        plain = html.unescape(re.sub(r"<[^>]+>", "", text)).replace("\n", " ").strip()
+        self.md += [f"## {title}", "", re.sub(r" +", " ", plain), ""]
+
+    def paragraph(self, text: str) -> None:
+        """Plain text, escaped for HTML, as is in Markdown."""
+        self.html.append(f"<p>{html.escape(text)}</p>")
+        self.md += [text, ""]
+
+    def table(self, header: list[str], rows: list[list]) -> None:
+        head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row)
+                       + "</tr>" for row in rows)
+        self.html.append(f"<table><tr>{head}</tr>{body}</table>")
+        self.md += ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
+        self.md += ["| " + " | ".join(str(c).replace("|", "/") for c in row) + " |"
+                    for row in rows]
+        self.md.append("")
+
+    def figure(self, name: str, data: bytes, caption: str) -> None:
+        b64 = base64.b64encode(data).decode()
+        self.html.append(f"<figure><img src='data:image/png;base64,{b64}' "
+                         f"alt='{html.escape(caption)}'><figcaption>{html.escape(caption)}"
+                         "</figcaption></figure>")
+        self.figures[f"figures/{name}"] = data
+        self.md += [f"![{caption}](figures/{name})", "", f"*{caption}*", ""]
+
+
+def _f(value, digits: int = 1) -> str:
+    return "never" if value is None else f"{value:.{digits}f}"
+
+
+def _n(value, spec: str = ".6g") -> str:
+    """A number of a table, "-" where there is none (a failed cycle length or feed)."""
+    return "-" if value is None else format(value, spec)
+
+
+def _ci(d: dict, digits: int = 4) -> str:
+    return f"{d['ci_low']:.{digits}g} .. {d['ci_high']:.{digits}g}"
+
+
+def render(run: RunArtefacts, provenance: dict[str, str] | None = None,
+           settings: ReportSettings = ReportSettings()) -> ReportArtefact:
+    """The report of a run, every number and setting from its artefacts."""
+    doc = _Doc()
+    post, sens, evaluation = run.posterior, run.sensitivity, run.evaluation
+    nominal = run.plans["nominal"]
+    cal = from_dict(CalibrationSettings, post.manifest.settings)
+    sens_settings = from_dict(SensitivitySettings, sens.manifest.settings)
+    eval_settings = from_dict(EvaluateSettings, evaluation.manifest.settings)
+    plan_settings = {k: from_dict(OptimizeSettings, p.manifest.settings)
+                     for k, p in run.plans.items()}
+    ocp: OCPSettings = plan_settings["nominal"].ocp
+    integrator: Integrator = ocp.integrator
+    diag = post.diagnostics
+    const = post.idata.constant_data
+    voi = evaluation.value_of_information
+
+    doc.section("model", "The model and its assumptions", f"""
+The adult black soldier fly life-cycle model of Kobelski et al.: young, active, mating,
+fertilised and old flies of both sexes, energy reserves, and temperature (Logan-10), light and
+feed effects; 11 states, daily piecewise-constant temperature and light. Decisions where the
+paper is ambiguous (SPEC section 2): mating pairs are counted once in each sex; ageing
+<code>mu = 1 - E/E0</code> with <code>E0 = N0</code>; stage rates normalised at 25 C; the other
+curves as printed. Integration: fixed-step {html.escape(integrator.method)} with
+{integrator.steps_per_day} steps per day. Plans are for a cage of N0 =
+{plan_settings['nominal'].cage.n0:g} pupae per sex with {html.escape(
+        plan_settings['nominal'].cage.feed)}.""")
+    sim, paper = Simulator(integrator=integrator), paper_parameters()
+    cage = plan_settings["nominal"].cage.cage()
+    bench = sim.simulate(Schedule.benchmark(ocp.n_days), paper, cage)
+    opt = sim.simulate(nominal.schedule, paper, cage)
+    doc.figure("benchmark_vs_optimum.png", png(
+        plot_trajectories, {"benchmark": bench, "nominal optimum": opt},
+        title="benchmark vs nominal optimum (paper parameters)"),
+        "Benchmark (25 C, 16 h) and the nominal optimum of the paper's OCP, simulated with "
+        "the paper's parameters.")
+
+    synthetic = any(line.startswith("generator: bsf-robust") for line in diag["provenance"])
+    temps, lights = const["temperature_c"].values, const["light_h"].values
+    banner = ("<b>Synthetic data</b>: this census was made by the project's own generator "
+              f"({html.escape('; '.join(diag['provenance']))}). " if synthetic else "")
+    doc.section("data", "Data used", f"""{banner}Calibration data:
+<code>{html.escape(str(diag['data']))}</code>, {len(diag['experiments'])} experiments
+({html.escape(', '.join(diag['experiments']))}); temperatures
+{float(temps[temps == temps].min()):g}-{float(temps[temps == temps].max()):g} C, light
+{float(lights[lights == lights].min()):g}-{float(lights[lights == lights].max()):g} h, feeds
+{html.escape(', '.join(sorted(set(map(str, const['feed'].values)))))}. Data check (least
+squares of {html.escape(', '.join(run.data_check.report['parameters']))}): egg noise (log sd)
+{run.data_check.report['egg_sigma_log']:.3f}, count dispersion
+{run.data_check.report['count_dispersion']:.2f} (1 if the Binomial survival model holds).""")
+    doc.table(["experiment", "RMSE females", "RMSE males", "RMSE egg mass (mg)"],
+              [[e["name"], _f(e["rmse_females"], 2), _f(e["rmse_males"], 2),
+                _f(e["rmse_egg_mass_mg"], 2)] for e in run.data_check.report["experiments"]])
+
+    warnings = diag["warnings"]
+    priors = diag.get("priors", {})
+    model = ("the curve upper limbs fixed at the parameter set" if cal.fixed_curves else
+             "the upper limbs of the egg and energy curves around the parameter set (" +
+             "; ".join(f"{n}: " + (f"its positivity bound minus a lognormal margin, "
+                                  f"sigma_log {priors[n]['sigma']:g}"
+                                  if priors[n]["family"] == "margin" else
+                                  f"{priors[n]['family']}, sigma_log {priors[n]['sigma']:g}")
+                       for n in LIMB_NAMES if n in priors) + ")")
+    cages = (f"a fecundity effect per cage (lognormal multiplier on k_ovi; cage_sd half-normal, "
+             f"scale {cal.cage_sd_prior:g})" if cal.cage_effects else "no cage effects (pooled)")
+    doc.section("calibrate", "Bayesian calibration", f"""
+PyMC NUTS on {html.escape(', '.join(diag['parameter_names']))}: lognormal priors (sigma_log
+{cal.prior_sigma_log:g}) on the rate constants around the parameter set, {model}, and
+{cages}; the likelihood runs the model for every experiment (Binomial survival from the
+previous count, lognormal egg increments).
+{cal.chains} chains x {cal.draws} draws after {cal.tune} tuning steps, target acceptance
+{cal.target_accept:g}: {diag['sampling_seconds']:.0f} s of sampling; worst R-hat
+{diag['max_r_hat']:.3f}, lowest bulk ESS {diag['min_ess_bulk']:.0f}, {diag['divergences']}
+divergences. {'Warnings: ' + html.escape('; '.join(warnings)) if warnings else
+                  'No convergence warnings.'} Posterior predictive check:
+{diag['predictive_coverage_90']:.0%} of the observations lie inside the 90 % band of the
+predictive with observation noise (the noise-free model band holds
+{diag['model_band_coverage_90']:.0%}).""")
+    taught = _prior_posterior_rows(post)
+    if taught:
+        low, high = diag["data_temperature_range_c"]
+        doc.paragraph(f"What the data teach (temperatures {low:g}-{high:g} C): a posterior "
+                      "sd far below the prior's means the data identify the parameter; near "
+                      "1, it stays at its prior and a plan must hedge.")
+        doc.table(["parameter", "prior mean", "prior sd", "posterior mean", "posterior sd",
+                   "90 % interval", "sd ratio"], taught)
+        doc.figure("calibrate_curve_bands.png", post.figures["curve_bands.png"],
+                   "Egg and energy temperature responses under prior and posterior draws "
+                   "(5-95 % bands); grey: the temperatures in the data.")
+    summary = post.summary
+    doc.table(["parameter", "mean", "sd", "hdi 3%", "hdi 97%", "bulk ESS", "R-hat"], [
+        [name, *(f"{row[c]:.4g}" for c in ("mean", "sd", "hdi_3%", "hdi_97%")),
+         f"{row['ess_bulk']:.0f}", f"{row['r_hat']:.3f}"] for name, row in summary.iterrows()])
+    for name, caption in (
+            ("posterior_predictive.png", "Posterior predictive (model plus observation "
+             "noise): median and 5-95 % band over the census data."),
+            ("model_band.png", "Model trajectories under posterior draws, without observation "
+             "noise (the mean trajectory band, narrower than what a census records)."),
+            ("prior_posterior.png", "Prior (line) against posterior (histogram) of each "
+             "parameter."),
+            ("trace_rank.png", "Trace and rank plots: flat, overlapping rank bars mean the "
+             "chains mix."),
+            ("pair.png", "Pair plot of the most correlated parameters.")):
+        doc.figure(f"calibrate_{name}", post.figures[name], caption)
+
+    if "plausibility" in diag:  # runs calibrated before it was recorded have none
+        _plausibility(doc, diag["plausibility"])
+
+    key = "ST" if sens.method == "sobol" else "mu_star"
+    space = (f"each of the 12 dynamic parameters uniform on &plusmn;{sens_settings.spread:.0%} "
+             "of its value" if sens_settings.space == "parameters" else
+             html.escape(sens.details["space"]))
+    doc.section("sensitivity", "Sensitivity ranking", f"""
+{sens.method.capitalize()} indices of the final egg mass, N = {sens_settings.n}
+({sens.details['simulations']} simulations), over {space}, at the benchmark climate (top
+{settings.top_factors} by {key}).""")
+    if sens.method == "sobol":
+        doc.table(["factor", "S1", "+-", "ST", "+-"], [
+            [r["parameter"], *(f"{float(r[c]):.3f}" for c in ("S1", "S1_conf", "ST", "ST_conf"))]
+            for r in sens.rows()[:settings.top_factors]])
+    else:
+        doc.table(["factor", "mu*", "+-", "sigma"], [
+            [r["parameter"], *(f"{float(r[c]):.3f}" for c in ("mu_star", "mu_star_conf",
+                                                                "sigma"))]
+            for r in sens.rows()[:settings.top_factors]])
+    doc.figure("sensitivity_indices.png", sens.figures[f"{sens.method}_indices.png"],
+               "Indices with 95 % confidence intervals per output.")
+    doc.figure("sensitivity_time_resolved.png", sens.figures["time_resolved.png"],
+               f"{key} of cumulative egg mass on each day.")
+
+    doc.section("reproduction", "Paper reproduction",
+                "Table III of the paper (quoted) against this implementation (paper "
+                "parameters, the run's integrator).")
+    doc.table(["", "Sum T (C*d)", "Sum tau (h)", f"m_e({ocp.n_days} d) (mg)", "day 400 mg"], [
+        *[[f"paper: {k}", *v] for k, v in PAPER_TABLE_III.items()],
+        ["ours: benchmark", _f(bench.schedule.sum_temperature_cd),
+         _f(bench.schedule.sum_light_h), _f(bench.egg_mass_mg_final),
+         bench.day_egg_mass_reaches(400)],
+        ["ours: nominal optimum", _f(nominal.schedule.sum_temperature_cd),
+         _f(nominal.schedule.sum_light_h), _f(opt.egg_mass_mg_final),
+         opt.day_egg_mass_reaches(400)]])
+
+    econ = Economics(**nominal.summary["economics"])
+    modes = "; ".join(f"<code>{html.escape(k)}</code>: {_describe_plan(p)}"
+                      for k, p in run.plans.items())
+    doc.section("plan", "The plans", f"""
+One {ocp.n_days}-day schedule per mode ({modes}). In-sample egg mass is what each plan was
+optimised on; the held-out columns simulate every schedule on the same
+{voi['held_out_draws']} posterior draws that no optimisation used, so they compare like with
+like. Energy and cost with <code>Economics</code>: {econ.ua_w_per_k:g} W/K cage, cooling COP
+{econ.cop_cooling:g}, {econ.light_w:g} W light, {econ.price_eur_per_kwh:.2f} EUR/kWh, ambient
+{econ.T_amb:g} C.""")
+    rows = []
+    for label, plan in run.plans.items():
+        s, held = plan.summary, evaluation.stats.get(label, {})
+        energy = econ.report(plan.schedule, held.get("mean", s["egg_mass_mg"]))
+        rows.append([label, s["solver_status"], _f(plan.schedule.sum_temperature_cd),
+                     _f(plan.schedule.sum_light_h), _f(s["egg_mass_mg"]),
+                     s["n_scenarios"] if s["mode"] != "nominal" else "parameter set",
+                     _f(held.get("mean")), _f(held.get("p05")),
+                     _f(energy["heating_cooling_kwh"], 2), _f(energy["lighting_kwh"], 2),
+                     _f(energy["energy_cost_eur"], 2), _f(s["solve_seconds"], 2)])
+    doc.table(["schedule", "IPOPT", "Sum T", "Sum tau", "egg mass in sample (mg)",
+               "optimised on", "held-out mean (mg)", "held-out p05 (mg)", "heat/cool kWh",
+               "light kWh", "energy cost EUR", "solve s"], rows)
+    doc.figure("evaluate_schedules.png", evaluation.figures["schedules.png"],
+               "Benchmark, nominal and robust schedules.")
+    _plan_validation(doc, run)
+    _plan_drivers(doc, run, paper)
+    _daily_table(doc, run, econ)
+
+    evpi_n = len(voi.get("evpi_draw_indices", []))
+    doc.section("evaluation", "Out of sample: egg mass against the benchmark", f"""
+Every schedule simulated on {voi['held_out_draws']} posterior draws not used by any
+optimisation (a paired comparison; seed {eval_settings.seed}). VSS: robust minus nominal on
+those draws; EVPI: on {evpi_n} of them chosen at random (seeded), the per-draw optimum against
+the robust schedule, with 95 % confidence intervals.""")
+    doc.table(["schedule", "mean", "sd", "p05", "p50", "p95", "cvar05", "P(beats benchmark)",
+               "Sum T", "Sum tau"], [
+        [k, *(_f(v[c]) for c in ("mean", "sd", "p05", "p50", "p95", "cvar05")),
+         _f(v["prob_beats_benchmark"], 2), _f(v["sum_temperature_cd"], 0),
+         _f(v["sum_light_h"], 0)] for k, v in evaluation.stats.items()])
+    doc.table(["quantity", "estimate", "95 % CI", "draws"], [
+        [f"{label.upper()} {k}", f"{d['mean']:.4g}", _ci(d), d["n"]]
+        for label in ("vss", "evpi") for k, d in voi[label].items()])
+    doc.figure("evaluate_egg_mass_distributions.png",
+               evaluation.figures["egg_mass_distributions.png"],
+               "Final egg mass on held-out posterior draws.")
+    doc.figure("evaluate_egg_mass_fan.png", evaluation.figures["egg_mass_fan.png"],
+               "Egg mass over time on held-out draws (median, 25-75 % and 5-95 % bands).")
+
+    _operations(doc, run)
+
+    versions = {p: version(p) for p in ("bsf-robust", "casadi", "numpy", "scipy", "pymc",
+                                        "arviz", "SALib", "matplotlib")}
+    doc.section("settings", "Settings and versions", f"""
+Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v in
+                                                      versions.items()))}; source hash
+<code>{post.manifest.source[:12]}</code>. Every setting of every step:""")
+    steps = [("data check", run.data_check), ("calibrate", post), ("sensitivity", sens),
+             *((f"optimize {k}", p) for k, p in run.plans.items()), ("evaluate", evaluation),
+             *((f"optimize {k}", p) for k, p in run.operations.items())]
+    doc.table(["step", "setting", "value", "meaning"], [
+        [step, name, value, meaning] for step, artefact in steps
+        for name, value, meaning in describe(from_dict(SETTINGS_OF[artefact.manifest.stage],
+                                                       artefact.manifest.settings))])
+    return _assemble(doc, provenance or {}, settings)
+
+
+def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
+    """Prior against posterior of the curve limbs and cage_sd (what the data teach)."""
+    import numpy as np
+
+    rows = []
+    for name, prior in post.diagnostics.get("priors", {}).items():
+        if name not in (*LIMB_NAMES, CAGE_SD_NAME) or name not in post.idata.posterior:
+            continue
+        values = post.idata.posterior[name].values.reshape(-1)
+        lo, hi = np.quantile(values, [0.05, 0.95])
+        rows.append([name, f"{prior['mean']:.3g}", f"{prior['sd']:.3g}", f"{values.mean():.3g}",
+                     f"{values.std():.3g}", f"{lo:.3g} .. {hi:.3g}",
+                     f"{values.std() / prior['sd']:.2f}"])
+    return rows
+
+
+def _plausibility(doc: _Doc, found: dict) -> None:
+    """The model's adult-fly figures next to the published ranges (from diagnostics.json)."""
+    paper, median = found["parameter set"], found["posterior median"]
+    feeds = list(paper["model"])
+    water, none = paper["model"]["water"], paper["model"]["none"]
+    eggs = paper["published"][0]
+    doc.section("plausibility", "Plausibility against the literature", f"""
+The model's adult-fly figures at {paper['climate']['temperature_c']:g} C and
+{paper['climate']['light_h']:g} h light over a lifetime ({paper['lifetime_days']} days), per
+feed, with the parameter set and with the posterior median, next to published figures (eggs
+per female: m_e / N_f0; longevity: the mean female lifespan; pre-oviposition: the first day by
+which 1 % of the lifetime's eggs are laid). The parameter set lays
+{water['eggs_per_female_cycle_mg']:.2f} mg per female with water in a 14-day cycle, where
+{html.escape(eggs['source'])} found {eggs['low']:g}-{eggs['high']:g} mg: absolute yields, and the
+money of the profit objective and of the daily table, are off by that factor; comparisons
+between plans scale with the same fecundity. A census of your own cages recalibrates it
+(bsf-robust calibrate). Table II makes a cage without feed ("none") lay more than one with
+water ({none['eggs_per_female_mg']:.3f} against {water['eggs_per_female_mg']:.3f} mg per
+female): its egg production multiplier k_fed2 is the larger, as printed in the paper.""")
+    rows = []
+    for pub in paper["published"]:
+        key = pub["key"]
+        rows.append([f"{pub['label']} ({pub['unit']})",
+                     f"{pub['low']:g}-{pub['high']:g} ({pub['conditions']}; {pub['source']})",
+                     *(f"{paper['model'][f][key]:.2f}" for f in feeds),
+                     f"{median['model']['water'][key]:.2f}"])
+    doc.table(["figure", "published", *(f"model, {f}" for f in feeds),
+               "posterior median, water"], rows)
+
+
+def _operations(doc: _Doc, run: RunArtefacts) -> None:
+    """What a producer runs (SPEC section 8): the cycle length, a room, the feed."""
+    ops = run.operations
+    if not ops:
+        return
+    doc.section("operations", "Operations: cycle length, a room of cages, the feed", """
+A producer clears a cage after N days and needs D days to clean and restock it, so a cage
+lays m_e(t_N) every N + D days; a room holds several cages under one climate; the feed is
+bought. Each is a decision below, planned as the other plans and judged on held-out new cages
+where a posterior is at hand.""")
+    cycle = ops.get("cycle")
+    if cycle is not None:
+        s, d = cycle.summary, cycle.summary["turnaround_days"]
+        best = next(r for r in s["cycle_search"] if r["best"])
+        bench, held = s["benchmark_cycle"], best.get("held_out")
+        on = (f"{s['n_scenarios']} new cages" if s["mode"] != "nominal" else
+              "the parameter set")
+        held_text = "" if held is None else (
+            f"; on {s['held_out']['draws']} held-out new cages {held['egg_mass_per_cage_day']:.1f}"
+            f" (95 % CI {held['egg_mass_per_cage_day_ci'][0]:.1f} .. "
+            f"{held['egg_mass_per_cage_day_ci'][1]:.1f}; 5-95 % of cages "
+            f"{held['egg_mass_per_cage_day_band'][0]:.1f} .. "
+            f"{held['egg_mass_per_cage_day_band'][1]:.1f}) against the benchmark climate's best "
+            f"cycle ({bench['held_out']['cycle_days']} days) "
+            f"{bench['held_out']['egg_mass_per_cage_day']:.1f}")
+        doc.paragraph(
+            f"Cycle length: {s['mode']} plans for N = {s['cycle_search'][0]['cycle_days']}.."
+            f"{s['cycle_search'][-1]['cycle_days']} days with a turnaround of {d} day(s), each "
+            f"N warm-started from its neighbour; the objective per cage-day is the N-day "
+            f"objective without the running egg term (Q = 0: it rewards eggs kept in the cage) "
+            f"divided by N + D. Best: {s['cycle_days']} days, "
+            f"{s['egg_mass_per_cage_day']:.1f} mg eggs per cage-day on {on} against "
+            f"{bench['egg_mass_per_cage_day']:.1f} for the 25 C / 16 h benchmark climate "
+            f"cleared at its best, {bench['cycle_days']} days "
+            f"(x{s['egg_mass_per_cage_day'] / bench['egg_mass_per_cage_day']:.2f})"
+            f"{held_text}.")
+        for warning in s.get("warnings", []):
+            doc.paragraph(f"Note: {warning}.")
+        doc.figure("operations_cycle.png", cycle.figures["cycle.png"],
+                   f"Eggs per cage-day against the cycle length N, m_e(N) / (N + {d}).")
+        doc.table(["N (days)", "egg mass (mg)", "per cage-day, plan", "held out (5-95 %)",
+                   "per cage-day, 25 C / 16 h", "IPOPT", "solve s"], [
+            [r["cycle_days"], _n(r["egg_mass_mg"], ".1f"), _n(r["egg_mass_per_cage_day"], ".2f"),
+             "-" if r.get("held_out", {}).get("egg_mass_per_cage_day") is None else
+             f"{r['held_out']['egg_mass_per_cage_day']:.2f} "
+             f"({r['held_out']['egg_mass_per_cage_day_band'][0]:.1f} .. "
+             f"{r['held_out']['egg_mass_per_cage_day_band'][1]:.1f})",
+             _f(r["benchmark_egg_mass_per_cage_day"], 2), html.escape(r["solver_status"]),
+             _n(r["solve_seconds"], ".2f")] for r in s["cycle_search"]])
+    room = ops.get("room")
+    if room is not None:
+        s, r = room.summary, room.summary["room"]
+        held = "" if "held_out_egg_mass_mg" not in r else (
+            f"; on held-out new cages {r['held_out_egg_mass_mg']:.0f} against "
+            f"{r['held_out_benchmark_egg_mass_mg']:.0f} mg")
+        doc.paragraph(
+            f"A room of {r['cages']} cages stocked on days "
+            f"{', '.join(map(str, s['cage_starts']))} of a {room.schedule.n_days}-day horizon "
+            f"under one climate ({s['mode']} plan), each laying until the horizon's end: "
+            f"{s['egg_mass_mg']:.0f} mg in all (per cage "
+            f"{', '.join(f'{e:.0f}' for e in r['egg_mass_mg_per_cage'])}) against "
+            f"{r['benchmark_egg_mass_mg']:.0f} mg under the 25 C / 16 h benchmark climate "
+            f"(x{s['egg_mass_mg'] / r['benchmark_egg_mass_mg']:.2f}){held}.")
+    feeds = ops.get("feeds")
+    if feeds is not None:
+        s = feeds.summary
+        doc.paragraph(
+            f"Feed as a decision: each feed planned ({s['mode']}), each feed's cost per "
+            f"stocked cage-day added to its objective (EUR, converted to the paper objective at "
+            f"the egg value); chosen: {html.escape(s['feed'])}. Table II's feed factors decide "
+            "this ranking, and plainly: they make a cage without feed lay more eggs than one "
+            "with water at the benchmark climate (k_fed2; see the plausibility section), "
+            "where starved adults live 5 days against 11-14 with water (Chia et al. 2018).")
+        doc.table(["feed", "egg mass (mg)", "held-out egg mass (mg)", "feed cost (EUR)",
+                   "objective", "with feed cost"], [
+            [f + (" (chosen)" if f == s["feed"] else "" if row["success"] else " (failed)"),
+             _n(row["egg_mass_mg"], ".1f"), _n(row.get("held_out_egg_mass_mg"), ".1f"),
+             _n(row["feed_cost_eur"], ".3f"), _n(row["objective"]),
+             _n(row["objective_with_feed_cost"])]
+            for f, row in s["feeds"].items()])
+
+
+def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
+    """In sample against held out, with CIs; how S was chosen; the optimality gap; how far
+    each plan leaves the data's temperatures (SPEC sections 4 and 7)."""
+    rows, growth = [], []
+    for label, plan in run.plans.items():
+        s = plan.summary
+        if "held_out" not in s:
+            continue
+        out, ext, gap = s["held_out"], s["extrapolation"], s.get("optimality_gap")
+        inside = out["objective_ci"][0] <= s["in_sample"]["objective"] <= out["objective_ci"][1]
+        rows.append([label, s["n_scenarios"] if s["mode"] != "nominal" else "parameter set",
+                     f"{s['in_sample']['objective']:.6g}",
+                     f"{out['objective']:.6g} ({out['objective_ci'][0]:.6g} .. "
+                     f"{out['objective_ci'][1]:.6g})", "yes" if inside else "no",
+                     _f(s["in_sample"]["egg_mass_mg"]),
+                     f"{out['egg_mass_mg']:.1f} ({out['egg_mass_mg_ci'][0]:.1f} .. "
+                     f"{out['egg_mass_mg_ci'][1]:.1f})",
+                     "-" if not gap else "n/a" if not gap["available"] else
+                     f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
+                     "-" if ext["days_outside"] is None else ext["days_outside"],
+                     "-" if ext["max_excess_c"] is None else _f(ext["max_excess_c"])])
+        growth += [[label, g["scenarios"], f"{g['in_sample_objective']:.6g}",
+                    f"{g['held_out_objective']:.6g} ({g['held_out_objective_ci'][0]:.6g} .. "
+                    f"{g['held_out_objective_ci'][1]:.6g})", "yes" if g["inside_ci"] else "no",
+                    _f(g["solve_seconds"], 1)] for g in s.get("scenario_growth", [])]
+        chance = s.get("chance")
+        if chance:
+            doc.paragraph(f"Chance constraint of {label}: P(egg mass >= "
+                          f"{chance['min_egg_mass_mg']:g} mg) >= {chance['confidence']:g}; "
+                          f"achieved {chance['achieved_in_sample']:.2f} in sample, "
+                          f"{chance['achieved_held_out']:.3f} on held-out new cages.")
+    if not rows:
+        return
+    doc.paragraph("Each plan judged on its own scenarios (in sample, optimistic) and on "
+                  "held-out new cages it never saw, with 95 % confidence intervals; the gap is "
+                  "the multiple-replication estimate of how far the plan is from the best plan "
+                  "for the predictive (with its one-sided 95 % bound), valid for the "
+                  "expected-value objective without a chance constraint only (n/a: the "
+                  "sample CVaR and maximum are biased low, and a chance-constrained plan "
+                  "may be infeasible in a batch).")
+    doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
+               "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
+               "optimality gap", "days beyond data", "max excess (C)"], rows)
+    if len(growth) > len(rows):
+        doc.table(["plan", "S", "in sample", "held out (95 % CI)", "inside", "solve s"],
+                  growth)
+
+
+def _plan_drivers(doc: _Doc, run: RunArtefacts, base) -> None:
+    """What drives each schedule: the curves' posterior peaks against its temperatures."""
+    import numpy as np
+
+    from ..model.equations import CURVE_GRID_C, logan10_draws
+
+    post, diag = run.posterior, run.posterior.diagnostics
+    span = diag.get("data_temperature_range_c")
+    if not span:
+        return
+    curves, peaks = {}, {}
+    values = {name: var.values.reshape(-1) for name, var in post.idata.posterior.items()
+              if var.ndim == 2}  # one value per draw: parameters, not cage effects
+    for curve in ("egg", "energy"):
+        curves[curve] = logan10_draws(curve, values, base.curve(curve))
+        peaks[curve] = np.quantile(CURVE_GRID_C[np.argmax(curves[curve], axis=1)],
+                                   [0.05, 0.5, 0.95])
+    schedules = {label: p.schedule for label, p in run.plans.items()}
+    priors = diag.get("priors", {})
+    width = ""
+    if "T_let_egg" in priors:
+        sd = float(post.idata.posterior["T_let_egg"].values.std())
+        width = (f" The egg curve's lethal temperature has posterior sd {sd:.2f} C against "
+                 f"the prior's {priors['T_let_egg']['sd']:.2f} C: "
+                 + ("the data barely teach it, so a plan above the data hedges against a "
+                    "fall-off anywhere in that range." if sd > 0.5 * priors["T_let_egg"]["sd"]
+                    else "the data identify it."))
+    plans = "; ".join(f"{label}: up to {p.schedule.temperature_c.max():.1f} C, "
+                      f"{int(np.sum(p.schedule.temperature_c > span[1] + 1e-6))} day(s) above "
+                      f"{span[1]:g} C" for label, p in run.plans.items())
+    text = (f"The posterior egg curve peaks at {peaks['egg'][1]:.1f} C (5-95 % of draws: "
+            f"{peaks['egg'][0]:.1f}-{peaks['egg'][2]:.1f} C), the energy curve at "
+            f"{peaks['energy'][1]:.1f} C; the census data run at {span[0]:g}-{span[1]:g} C."
+            f"{width} Schedules: {plans}.")
+    doc.paragraph(text)
+    doc.figure("plan_drivers.png", png(plot_schedule_drivers, CURVE_GRID_C, curves,
+                                       tuple(span), schedules),
+               "What drives the schedules: posterior curves (scaled to their median's peak), "
+               "the data's temperatures (grey) and the days each plan spends at each "
+               "temperature.")
+
+
+def _daily_table(doc: _Doc, run: RunArtefacts, econ: Economics) -> None:
+    """The daily climate of the plan to run (the CVaR plan if there is one, else the
+    first scenario plan, else the nominal), with its energy and cost."""
+    import numpy as np
+
+    label = next((k for k in run.plans if k.startswith("cvar")),
+                 next((k for k in run.plans if k != "nominal"), "nominal"))
+    sch = run.plans[label].schedule
+    heat, light = econ.heating_kwh(sch.temperature_c), econ.lighting_kwh(sch.light_h)
+    cost = (heat + light) * econ.price_eur_per_kwh
+    text = (f"Daily climate of the {label} plan, as a climate controller takes it (heating or "
+            f"cooling and light energy per day, {econ.price_eur_per_kwh:.2f} EUR/kWh): "
+            f"{heat.sum():.2f} kWh heat/cool, {light.sum():.2f} kWh light, "
+            f"{cost.sum():.2f} EUR in all.")
+    doc.paragraph(text)
+    doc.table(["day", "temperature (C)", "light (h)", "heat/cool kWh", "light kWh", "EUR"],
+              [[d, f"{t:.1f}", f"{h:.1f}", f"{q:.3f}", f"{w:.3f}", f"{c:.3f}"]
+               for d, t, h, q, w, c in zip(np.arange(sch.n_days), sch.temperature_c,
+                                           sch.light_h, heat, light, cost, strict=True)])
+
+
+def _describe_plan(plan: PlanArtefact) -> str:
+    s = plan.summary
+    if s["mode"] == "nominal":
+        return "the paper's OCP for the parameter set"
+    what = {"mean": "expected value", "worst": "worst case"}.get(s["mode"]) or \
+        f"CVaR at alpha {s['alpha']:g} (the mean of the worst {s['alpha']:.0%})"
+    return f"{what} of the egg-related loss over {s['n_scenarios']} posterior draws"
+
+
+def _assemble(doc: _Doc, provenance: dict[str, str], settings: ReportSettings) -> ReportArtefact:
+    css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;"
+           "line-height:1.45}table{border-collapse:collapse;margin:1em 0;font-size:90%}"
+           "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+           "th{background:#eee}img{max-width:100%;border:1px solid #ddd}figure{margin:1em 0}"
+           "figcaption{font-size:90%;color:#444}nav a{margin-right:1em}")
+    nav = " ".join(f'<a href="#{key}">{html.escape(title)}</a>' for key, title in doc.nav)
+    head = (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>bsf-robust "
+            f"report</title><style>{css}</style></head><body><h1>bsf-robust report</h1>"
+            f"<p>Planning black soldier fly egg production under uncertainty.</p><nav>{nav}</nav>")
+    text_html = "\n".join([head, *doc.html, "</body></html>"])
+    text_md = "\n".join(["# bsf-robust report", "",
+                         "Planning black soldier fly egg production under uncertainty.", "",
+                         *doc.md])
+    return ReportArtefact(Manifest("report", to_dict(settings), provenance), doc.figures,
+                          text_html, text_md)

@@ -1,0 +1,141 @@
+"""The Bayesian calibration stage: NUTS on a census, diagnostics and figures."""
+
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...core.progress import Progress, say
+from ...core.settings import to_dict
+from ...inference.plausibility import plausibility
+from ...inference.posterior import ParameterDraws
+from ...inference.priors import CAGE_SD_NAME, LIMB_NAMES
+from ...model.census import CensusData
+from ...model.equations import (
+    CURVE_GRID_C,
+)
+from ...model.observation import OBSERVED_COLUMNS
+from ...model.parameters import ParameterSet
+from ..artefacts import Artefact, Manifest
+from ..plots import (
+    most_correlated,
+    plot_curve_bands,
+    plot_pair,
+    plot_predictive_bands,
+    plot_prior_posterior,
+    plot_rank,
+    png,
+)
+
+
+@dataclass(frozen=True, eq=False)
+class PosteriorArtefact(Artefact):
+    """``posterior.nc`` (ArviZ InferenceData), its summary table and diagnostics."""
+
+    STAGE = "calibrate"
+    FILES = (("diagnostics", "diagnostics.json"),)
+    diagnostics: dict
+    idata: object
+    summary: object  # pandas DataFrame of az.summary
+
+    def write_files(self, out: Path) -> None:
+        super().write_files(out)
+        self.idata.to_netcdf(str(out / "posterior.nc"), engine="h5netcdf")
+        self.summary.to_csv(out / "summary.csv")
+
+    @classmethod
+    def read_files(cls, folder, manifest, figures):
+        import arviz as az
+        import pandas as pd
+
+        return cls(manifest, figures, **cls.read_declared(folder),
+                   idata=az.from_netcdf(folder / "posterior.nc"),
+                   summary=pd.read_csv(folder / "summary.csv", index_col=0))
+
+    def draws(self) -> ParameterDraws:
+        return ParameterDraws.from_idata(self.idata, "posterior")
+
+
+def run_calibrate(settings, census: CensusData, params: ParameterSet,
+                  provenance: dict[str, str], progressbar: bool = True,
+                  progress: Progress = None) -> PosteriorArtefact:
+    """NUTS on the census, then diagnostics and the figures a user checks a posterior with:
+    rank plots, pairs, prior against posterior, the model band without observation noise
+    and the posterior predictive with it (with the share of observations inside its 90 %
+    band)."""
+    from ...inference.calibrate import band_coverage, calibrate, census_predictive, curve_bands
+
+    say(progress, f"{len(census)} experiments; building the model (compiles C once per "
+                   "machine) ...")
+    idata, diag, summary, cal = calibrate(census, settings, params, progressbar=progressbar)
+    names = settings.parameter_names()
+    draws = ParameterDraws.from_idata(idata, census.source or "census", names)
+    rng = np.random.default_rng([settings.seed, 2])
+    subset = draws.subset(np.sort(rng.choice(len(draws), min(200, len(draws)), replace=False)))
+    model_band = census_predictive(census, subset, params, None, settings.seed)
+    predictive = np.stack([idata.posterior_predictive[c].values.reshape(
+        -1, len(census), idata.posterior_predictive.sizes["day"])
+        for c in OBSERVED_COLUMNS], axis=-1)
+    observed = np.stack([idata.observed_data[c].values for c in OBSERVED_COLUMNS], axis=-1)
+    coverage = band_coverage(observed, predictive, 0.9)
+    coverage_model = band_coverage(observed, model_band, 0.9)
+    diagnostics = diag.to_dict() | {
+        "data": census.source, "provenance": list(census.provenance),
+        "experiments": [e.name for e in census],
+        "parameter_names": list(names),
+        "predictive_coverage_90": coverage, "model_band_coverage_90": coverage_model,
+        "plausibility": {"parameter set": plausibility(params), "posterior median":
+                         plausibility(params.with_values(dict(zip(
+                             names, np.median(draws.values, axis=0).tolist(), strict=True))))}}
+    figures = {
+        "trace_rank.png": png(plot_rank, idata, [*names, *cal.hyper_names()]),
+        "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),
+        "model_band.png": png(plot_predictive_bands, census, model_band,
+                              title="model trajectories under posterior draws (no "
+                                    f"observation noise): median and 5-95 % band; "
+                                    f"{coverage_model:.0%} of observations inside"),
+        "posterior_predictive.png": png(plot_predictive_bands, census, predictive,
+                                        title="posterior predictive (model plus observation "
+                                              "noise): median and 5-95 % band; "
+                                              f"{coverage:.0%} of observations inside (90 % "
+                                              "expected)"),
+    }
+    # Prior against posterior from the model's own prior draws: the limbs' T_let is a
+    # derived quantity (bound minus margin) with no closed-form density.
+    prior = cal.prior_draws(4000, settings.seed + 3)
+    shown = [*names, *([CAGE_SD_NAME] if draws.cage_sd is not None else [])]
+    values = np.column_stack([draws.values, *([draws.cage_sd] if draws.cage_sd is not None
+                                              else [])])
+    prior_values = np.column_stack([prior[n] for n in shown])
+    figures["prior_posterior.png"] = png(plot_prior_posterior, values, shown, prior_values)
+    diagnostics["priors"] = {
+        name: dict(zip(("family", "mu", "sigma"), cal.prior(name), strict=True))
+        | {"mean": float(prior[name].mean()), "sd": float(prior[name].std()),
+           "q05": float(np.quantile(prior[name], 0.05)),
+           "q95": float(np.quantile(prior[name], 0.95))} for name in shown}
+    limbs = [n for n in LIMB_NAMES if n in names]
+    if limbs:
+        span = draws.data_temperature_range_c  # from the census climates in posterior.nc
+        diagnostics["data_temperature_range_c"] = list(span)
+        figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs, prior),
+                                         CURVE_GRID_C, span)
+    return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
+                             figures, diagnostics, idata, summary)
+
+
+def calibrated_folder(folder: Path, census: Path, params: ParameterSet,
+                      quick: Path = Path("quick_posterior")) -> Path:
+    """The folder of a calibration to plan with: ``folder`` (``make run``'s, say) if it
+    holds one, else ``quick``, calibrated there first if need be (the census, 2 chains of
+    100 draws: a minute) and reused after."""
+    from ...inference.priors import CalibrationSettings
+
+    for candidate in (folder, quick):
+        if (candidate / "posterior.nc").exists():
+            return candidate
+    run_calibrate(CalibrationSettings(draws=100, tune=100, chains=2, seed=0),
+                  CensusData.load(census), params, {}, progressbar=False).save(quick)
+    return quick

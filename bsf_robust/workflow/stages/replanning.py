@@ -1,0 +1,145 @@
+"""The replanning stage (SPEC section 9): the running cage's update
+(:mod:`bsf_robust.decisions.replan`), the full update by recalibration where the fast one
+is too thin, then the remaining days re-optimised by the planning stage
+(:func:`bsf_robust.workflow.stages.optimize.run_optimize`) with the observed days applied
+(:class:`bsf_robust.decisions.control.ControlBox`): every scenario's state at day d is its
+own simulation through the observed days, i.e. the updated predictive, not a reset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ...core.errors import InputError, NumericalError
+from ...core.progress import Progress, say
+from ...core.settings import from_dict, group, option, to_dict
+from ...decisions.control import MODES, OCPSettings
+from ...decisions.replan import (
+    Update,
+    band,
+    census_of,
+    final_egg_mass,
+    importance_update,
+    load_posterior,
+    running_cage,
+    updated_centre,
+)
+from ...inference.priors import CalibrationSettings
+from ...model.census import CensusData, Experiment
+from ...model.parameters import CageOptions, ParameterSet
+from ..artefacts import MANIFEST, Manifest
+from .optimize import OptimizeSettings, PlanArtefact, run_optimize
+
+
+@dataclass(frozen=True)
+class ReplanOCPSettings(OCPSettings):
+    """The OCP of a replan: a scenario mode by default, since the point of the update is
+    the running cage's own predictive (its spread included)."""
+
+    mode: str = option("cvar", "cvar (at --alpha), mean, worst: one schedule over S new "
+                       "cages of the updated posterior; nominal: its centre (the updated "
+                       "draws' mean), never the parameter set", choices=MODES)
+
+
+@dataclass(frozen=True)
+class ReplanSettings(OptimizeSettings):
+    """Replan the remaining days of a running cage (SPEC section 9): the plan's options as
+    ``optimize`` (the cage's feed and N0 come from its census), and the update's."""
+
+    ocp: ReplanOCPSettings = group(ReplanOCPSettings, "problem")
+    experiment: str | None = option(None, "the running cage in the census file (needed when "
+                                    "it holds several)", metavar="NAME")
+    cage_effect_samples: int = option(32, "cage effects per posterior draw over which the "
+                                      "fast update integrates", minimum=1, metavar="M")
+    min_ess: float = option(200.0, "effective sample size of the fast update below which "
+                            "the posterior is recalibrated with this cage (NUTS)",
+                            minimum=1.0, metavar="ESS")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.cycle is not None or self.ocp.cage_starts != (0,):
+            raise InputError("replan plans the running cage's remaining days: --cycle and "
+                             "--cage-starts are for optimize")
+
+
+def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
+           params: ParameterSet, provenance: dict[str, str],
+           progress: Progress = None) -> PlanArtefact:
+    """Update the posterior with the running cage, then re-optimise its remaining days on
+    the updated posterior (its new cages in a scenario mode, its centre in nominal mode)."""
+    exp = running_cage(census, settings.experiment, settings.ocp.n_days)
+    if exp.cage.n_female_0 != exp.cage.n_male_0:
+        raise InputError(f"experiment '{exp.name}' starts with {exp.cage.n_female_0:g} "
+                         f"females and {exp.cage.n_male_0:g} males: replanning needs equal "
+                         "numbers (the plan's --n0)", census.source)
+    draws, sigma, idata = load_posterior(posterior)
+    if exp.name in [e.name for e in census_of(idata)]:
+        # Its census would count twice: once in the posterior, once in the update.
+        raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
+                         "name the running cage differently", census.source)
+    valid = np.flatnonzero(draws.valid(params))
+    draws, sigma = draws.subset(valid), sigma[valid]
+    say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
+                   f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
+    try:
+        update = importance_update(exp, draws, sigma, params, settings.cage_effect_samples,
+                                   settings.seed)
+        say(progress, f"importance reweighting: effective sample size "
+                       f"{update.effective_sample_size:.0f} of {len(draws)}")
+    except NumericalError as err:  # no draw can produce the census: the full update may
+        say(progress, f"importance reweighting failed ({err})")
+        update = Update(draws, "importance", 0.0, len(draws))
+    if update.effective_sample_size < settings.min_ess:
+        say(progress, f"below --min-ess {settings.min_ess:g}: recalibrating with this "
+                       "cage (NUTS) ...")
+        update = _recalibrate(exp, census, idata, posterior, params, settings, update,
+                              progress)
+    plan_settings = replace(settings, cage=CageOptions(exp.cage.feed, exp.cage.n_female_0))
+    # The updated centre stands in for the parameter set everywhere a plan uses one: the
+    # nominal plan and the nominal warm start of a scenario plan (the draws override the
+    # rest of it in the scenarios). Only the nominal plan needs it valid.
+    try:
+        centre = updated_centre(update.draws, params)
+    except NumericalError:
+        if settings.ocp.mode == "nominal":
+            raise
+        centre = params
+    artefact = run_optimize(plan_settings, centre, update.draws, provenance, progress,
+                            applied=exp.schedule)
+    schedule = artefact.schedule
+    updated = final_egg_mass(update.draws, params, exp.cage, schedule)
+    before = final_egg_mass(draws.new_cages(settings.seed, stream=4), params, exp.cage,
+                             schedule)
+    summary = artefact.summary | {
+        "replanned_from_day": exp.n_days, "experiment": exp.name,
+        "predicted_egg_mass_mg": band(updated),
+        "prior_predicted_egg_mass_mg": band(before),
+        "update": update.summary()}
+    if settings.ocp.mode == "nominal":
+        summary["scenario_source"] = f"centre (mean) of {update.draws.source}"
+    manifest = Manifest("replan", to_dict(settings), provenance)
+    return PlanArtefact(manifest, artefact.figures, summary, schedule)
+
+
+def _recalibrate(exp: Experiment, census: CensusData, idata, posterior: Path,
+                 params: ParameterSet, settings: ReplanSettings, fast: Update,
+                 progress: Progress) -> Update:
+    """The full update: the earlier calibration rerun on its census plus this cage."""
+    from .calibrate import run_calibrate
+
+    folder = posterior if posterior.is_dir() else posterior.parent
+    earlier = CalibrationSettings()
+    if (folder / MANIFEST).exists():
+        earlier = from_dict(CalibrationSettings, Manifest.read(folder).settings)
+    history = census_of(idata)
+    combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
+    result = run_calibrate(replace(earlier, seed=settings.seed), combined, params,
+                           {}, progressbar=False, progress=progress)
+    draws = result.draws().for_experiment(exp.name)
+    draws = replace(draws, source=f"recalibrated with '{exp.name}' days 0..{exp.n_days} "
+                                  f"(fast update's effective sample size "
+                                  f"{fast.effective_sample_size:.0f})")
+    return Update(draws, "calibration", fast.effective_sample_size, len(draws))
