@@ -252,3 +252,48 @@ def test_curve_limb_prior_stays_where_the_curves_are_positive(small_census, pape
         assert np.median(np.log(margin)) == pytest.approx(mu, abs=0.05)
         assert np.log(margin).std() == pytest.approx(sigma, rel=0.06)
         assert np.exp(mu) == pytest.approx(logan_t_let_max(c.k_L, c.p, c.T_R, c.dT) - c.T_let)
+
+
+def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_census, paper):
+    """An egg curve whose denominator stays positive for any T_let (k_L > 0): the model
+    measures T_let's margin from the 60 C cap, and so does the prior's centre (it was
+    measured from the 1e6 that stands for "no bound")."""
+    from dataclasses import replace
+
+    from bsf_robust.inference.calibrate import T_LET_CAP_C
+    from bsf_robust.model.equations import logan_t_let_max
+
+    egg = replace(paper.logan_egg, k_L=0.2342)
+    assert logan_t_let_max(egg.k_L, egg.p, egg.T_R, egg.dT) > 1e5  # no bound
+    cal = Calibration(small_census, TINY, replace(paper, logan_egg=egg))
+    family, mu, _ = cal.prior("T_let_egg")
+    assert family == "margin" and np.exp(mu) == pytest.approx(T_LET_CAP_C - egg.T_let)
+    prior = cal.prior_draws(500, seed=2)
+    margin = T_LET_CAP_C - prior["T_let_egg"]
+    assert np.median(np.log(margin)) == pytest.approx(mu, abs=0.1)
+
+
+
+@pytest.mark.slow
+def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
+    """The shipped census plus one cage of its world at 35 C (the experiment the design step
+    recommends): from the prior centre the gradient is about 1e4 and L-BFGS's first step
+    overflowed the states, so the Laplace step stopped where it started and NUTS ran from the
+    prior centre's metric (benchmarks/calibration_geometry.py). Damped steps first: the mode
+    is found (its gradient small) and it beats the start by hundreds of log units."""
+    from pymc.blocking import DictToArrayBijection
+
+    from benchmarks.calibration_geometry import with_hot_cage
+    from bsf_robust.inference.calibrate import LAPLACE_GRADIENT_TOLERANCE
+    from bsf_robust.model.census import CensusData
+    from bsf_robust.model.parameters import paper_parameters
+    from tests.conftest import DATA
+
+    cal = Calibration(with_hot_cage(CensusData.load(DATA), 35.0), CalibrationSettings(),
+                      paper_parameters())
+    start = DictToArrayBijection.map(cal._initial_point).data
+    mode, cov = cal.laplace()
+    value, grad = cal._logp_dlogp(mode)
+    assert np.abs(grad).max() < LAPLACE_GRADIENT_TOLERANCE
+    assert value > cal._logp_dlogp(start)[0] + 500
+    assert np.all(np.linalg.eigvalsh(cov) > 0)

@@ -180,6 +180,12 @@ class _CensusVJPOp(Op):
 #: critical thermal maxima of 45-51 C, i.e. no fall-off in the model's domain.
 T_LET_CAP_C = 60.0
 
+#: Damped gradient steps before L-BFGS in the Laplace step (each at most 0.1 per coordinate).
+LAPLACE_DAMPED_STEPS = 200
+#: Largest |d logp / dx| at which the Laplace step's optimum counts as a mode (the shipped
+#: census ends at about 0.2; a failed search stays at about 1e4).
+LAPLACE_GRADIENT_TOLERANCE = 10.0
+
 #: Scale of the half-normal prior of the egg increments' log noise: weakly informative
 #: (the shipped census has 0.1).
 EGG_SIGMA_PRIOR = 0.5
@@ -315,17 +321,59 @@ class Calibration:
     def _initial_point(self) -> dict:
         return self.model.initial_point()
 
+    def _negative_logp(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """``(-logp, -gradient)`` on the raveled coordinates, +inf where either is not finite
+        (states that overflow, the positivity guard), so a line search backs off there."""
+        value, grad = self._logp_dlogp(x)
+        if not (np.isfinite(value) and np.all(np.isfinite(grad))):
+            return np.inf, np.zeros_like(x)
+        return -value, -grad
+
+    def _damped_ascent(self, x: np.ndarray, steps: int = LAPLACE_DAMPED_STEPS,
+                       cap: float = 0.1) -> np.ndarray:
+        """Gradient steps of at most ``cap`` per coordinate, halved until the density rises:
+        from the prior centre a census with a cage above the data's temperatures has
+        gradients of ~1e4, and L-BFGS's first step along one lands where the states overflow
+        and its line search gives up at the start (benchmarks/calibration_geometry.py)."""
+        value, grad = self._negative_logp(x)
+        for _ in range(steps):
+            step = -grad * min(1.0, cap / max(np.abs(grad).max(), 1e-300))
+            for _ in range(30):
+                trial, trial_grad = self._negative_logp(x + step)
+                if trial < value:
+                    break
+                step /= 2
+            else:
+                break
+            x, value, grad = x + step, trial, trial_grad
+        return x
+
     def laplace(self) -> tuple[np.ndarray, np.ndarray]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
-        the negative Hessian there (the Laplace approximation), by L-BFGS on the exact
-        gradient and central differences of it. Eigenvalues are floored so a flat direction
-        gets a wide metric rather than a singular one."""
+        the negative Hessian there (the Laplace approximation): L-BFGS on the exact gradient
+        from the prior centre, again after damped gradient steps (:meth:`_damped_ascent`)
+        where that finds no mode, and central differences of the gradient at the mode.
+        Eigenvalues are floored so a flat direction gets a wide metric rather than a singular
+        one. Warns when no mode is found (the chains then start from a poor metric and NUTS
+        takes many more steps)."""
         from scipy.optimize import minimize
 
         fn = self._logp_dlogp
-        start = DictToArrayBijection.map(self._initial_point)
-        mode = minimize(lambda x: tuple(-v for v in fn(x)), start.data, jac=True,
-                        method="L-BFGS-B").x
+        start = DictToArrayBijection.map(self._initial_point).data
+
+        def search(x):
+            return minimize(self._negative_logp, x, jac=True, method="L-BFGS-B",
+                            options={"maxiter": 5000})
+
+        result = search(start)
+        if not np.isfinite(result.fun) or np.abs(result.jac).max() > LAPLACE_GRADIENT_TOLERANCE:
+            result = search(self._damped_ascent(start))
+        mode = result.x
+        worst = float(np.abs(result.jac).max())
+        if not np.isfinite(result.fun) or worst > LAPLACE_GRADIENT_TOLERANCE:
+            print(f"warning: the Laplace step found no mode (largest gradient {worst:.3g} "
+                  f"after {result.nit} L-BFGS iterations: {result.message}): NUTS starts "
+                  "from a poor metric (try --init jitter+adapt_full)", file=sys.stderr)
         step = 1e-5
         rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
                          for e in np.eye(mode.size)])
