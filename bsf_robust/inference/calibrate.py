@@ -365,12 +365,16 @@ class Calibration:
             return minimize(self._negative_logp, x, jac=True, method="L-BFGS-B",
                             options={"maxiter": 5000})
 
+        def found(result) -> bool:
+            return bool(np.isfinite(result.fun)
+                        and np.abs(result.jac).max() <= LAPLACE_GRADIENT_TOLERANCE)
+
         result = search(start)
-        if not np.isfinite(result.fun) or np.abs(result.jac).max() > LAPLACE_GRADIENT_TOLERANCE:
+        if not found(result):
             result = search(self._damped_ascent(start))
         mode = result.x
         worst = float(np.abs(result.jac).max())
-        if not np.isfinite(result.fun) or worst > LAPLACE_GRADIENT_TOLERANCE:
+        if not found(result):
             print(f"warning: the Laplace step found no mode (largest gradient {worst:.3g} "
                   f"after {result.nit} L-BFGS iterations: {result.message}): NUTS starts "
                   "from a poor metric (try --init jitter+adapt_full)", file=sys.stderr)
