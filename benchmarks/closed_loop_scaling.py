@@ -41,8 +41,10 @@ def main() -> None:
                                     draws, sigma, params, truths, {})
         seconds[name] = time.perf_counter() - clock
         print(f"{name}: {seconds[name]:.1f} s", flush=True)
-    same = results["serial"].cages == results["2 workers"].cages
-    print(f"speed-up x{seconds['serial'] / seconds['2 workers']:.2f}; identical cages: {same}")
+    differences = relative_differences(results["serial"].cages, results["2 workers"].cages)
+    print(f"speed-up x{seconds['serial'] / seconds['2 workers']:.2f}; cages agree to 1e-9: "
+          f"{max(differences, default=0.0) < 1e-9} ({len(differences)} values differ, by at "
+          f"most {max(differences, default=0.0):.2g} relative: rounding between processes)")
     s = results["serial"].summary
     print(f"truth: {s['truth']}; {s['cages']} cages, replanning every day, mode {s['mode']}")
     for policy, dist in s["final_egg_mass_mg"].items():
@@ -57,6 +59,20 @@ def main() -> None:
     for c in results["serial"].cages:
         print(f"cage {c['cage']:>2}: k_ovi {c['k_ovi']:.3f}, " + ", ".join(
             f"{p} {c[p]['egg_mass_mg']:.1f}" for p in ("benchmark", "open_loop", "replanned")))
+
+
+def relative_differences(a, b) -> list[float]:
+    """Relative differences of the numbers that differ between two nested results (inf
+    where anything else differs)."""
+    if isinstance(a, dict) and isinstance(b, dict) and a.keys() == b.keys():
+        return [d for k in a for d in relative_differences(a[k], b[k])]
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [d for x, y in zip(a, b, strict=True) for d in relative_differences(x, y)]
+    if a == b:
+        return []
+    if isinstance(a, float) and isinstance(b, float):
+        return [abs(a - b) / max(abs(a), abs(b))]
+    return [float("inf")]
 
 
 if __name__ == "__main__":
