@@ -33,6 +33,7 @@ from scipy import stats
 
 from ..core.errors import InputError
 from ..core.parallel import Execution, run_units
+from ..core.progress import say
 from ..core.settings import Settings, group, option, to_dict
 from ..inference.posterior import ParameterDraws
 from ..inference.priors import CAGE_EFFECT_ON
@@ -191,15 +192,13 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, egg_sigma_log: np
     valid = np.flatnonzero(draws.valid(params))
     keep = planner_draws(valid, truths, settings.draws, settings.seed)
     notes = _notes(truths, keep.size, valid.size, settings)
-    if progress:
-        for note in notes:
-            progress(f"note: {note}")
+    for note in notes:
+        say(progress, f"note: {note}")
     draws, egg_sigma_log = draws.subset(keep), egg_sigma_log[keep]
     scenarios = draws.new_cages(settings.seed, stream=1).theta(params, cage)
     scenarios = scenarios[open_loop_scenarios(len(scenarios), settings.scenarios,
                                               settings.seed)]
-    if progress:
-        progress(f"open-loop {settings.ocp.mode} plan over {len(scenarios)} new cages")
+    say(progress, f"open-loop {settings.ocp.mode} plan over {len(scenarios)} new cages")
     open_loop = optimize(scenarios, settings.ocp).schedule
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, settings, open_loop, draws,
                                 egg_sigma_log, params)) for k in range(settings.cages)]

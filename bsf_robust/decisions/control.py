@@ -65,10 +65,16 @@ def chance_units(min_egg_mass_mg: float, final_mg: np.ndarray) -> float:
     return max(min_egg_mass_mg, mean, 1.0)
 
 
+def chance_shortfall(settings: OCPSettings, final_mg, unit):
+    """The chance constraint's shortfall ``(M - m_e) / unit`` per scenario (numpy, or the
+    NLP's CasADi row with a symbolic unit)."""
+    return (settings.min_egg_mass_mg - final_mg) / unit
+
+
 def chance_excess(settings: OCPSettings, final_mg: np.ndarray, unit: float) -> float:
     """The exact conservative form of the chance constraint, ``CVaR_{1-P}((M - m_e) /
     unit)``: <= 0 where it holds (it implies P(m_e >= M) >= P)."""
-    shortfall = (settings.min_egg_mass_mg - np.asarray(final_mg, dtype=float)) / unit
+    shortfall = chance_shortfall(settings, np.asarray(final_mg, dtype=float), unit)
     return risk_measure(shortfall, "cvar", 1 - settings.confidence)
 
 
@@ -413,7 +419,7 @@ class ScheduleOptimizer:
             # P(m_e >= M) >= P, conservatively: CVaR at 1 - P of the scaled shortfall
             # (M - m_e) / scale is <= 0 (Rockafellar-Uryasev, as the cvar mode; the smoothing
             # only over-estimates the CVaR, so the constraint stays conservative).
-            shortfall = (s.min_egg_mass_mg - final_mg) / chance_scale
+            shortfall = chance_shortfall(s, final_mg, chance_scale)
             cvar_c = self._cvar(shortfall, 1 - s.confidence, "_c", extra, g_parts, lbg, ubg)
             g_parts.append(cvar_c)
             lbg.append(np.full(1, -np.inf))
@@ -528,7 +534,7 @@ class ScheduleOptimizer:
         short0, chance_scale = np.zeros(len(theta)), 1.0
         if s.min_egg_mass_mg is not None:
             chance_scale = chance_units(s.min_egg_mass_mg, final0)
-            short0 = (s.min_egg_mass_mg - final0) / chance_scale
+            short0 = chance_shortfall(s, final0, chance_scale)
         var_c = np.quantile(short0, s.confidence)
         warm = {"eta": np.full(1, var),  # eta at the alpha-quantile of the losses (VaR)
                 "z": np.maximum(loss0 - var, 0.0),  # excess over VaR: the tightest feasible z

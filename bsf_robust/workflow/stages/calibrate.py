@@ -69,7 +69,7 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     from ...inference.calibrate import band_coverage, calibrate, census_predictive, curve_bands
 
     say(progress, f"{len(census)} experiments; building the model (compiles C once per "
-                   "machine) ...")
+                  "machine) ...")
     idata, diag, summary, cal = calibrate(census, settings, params, progressbar=progressbar)
     names = settings.parameter_names()
     draws = ParameterDraws.from_idata(idata, census.source or "census", names)

@@ -83,18 +83,18 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     valid = np.flatnonzero(draws.valid(params))
     draws, sigma = draws.subset(valid), sigma[valid]
     say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
-                   f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
+                  f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
     try:
         update = importance_update(exp, draws, sigma, params, settings.cage_effect_samples,
                                    settings.seed)
         say(progress, f"importance reweighting: effective sample size "
-                       f"{update.effective_sample_size:.0f} of {len(draws)}")
-    except NumericalError as err:  # no draw can produce the census: the full update may
+                      f"{update.effective_sample_size:.0f} of {len(draws)}")
+    except NumericalError as err:  # no draw can produce the census: recalibrate (ESS 0)
         say(progress, f"importance reweighting failed ({err})")
         update = Update(draws, "importance", 0.0, len(draws))
     if update.effective_sample_size < settings.min_ess:
         say(progress, f"below --min-ess {settings.min_ess:g}: recalibrating with this "
-                       "cage (NUTS) ...")
+                      "cage (NUTS) ...")
         update = _recalibrate(exp, census, idata, posterior, params, settings, update,
                               progress)
     plan_settings = replace(settings, cage=CageOptions(exp.cage.feed, exp.cage.n_female_0))
