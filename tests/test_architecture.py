@@ -23,21 +23,35 @@ def module_name(path: Path) -> str:
 
 def imports(function_level: bool) -> dict[str, set[str]]:
     """Module (dotted, below bsf_robust) -> the package modules it imports (at module level,
-    or anywhere); a name imported from a package counts as its submodule when it is one."""
+    or anywhere), relative or absolute (``import bsf_robust.x``, ``from bsf_robust.x import
+    y``); a name imported from a package counts as its submodule when it is one."""
     modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
     graph = {}
     for name, path in modules.items():
-        package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        package = [] if name == "__init__" else (
+            name.split(".") if path.name == "__init__.py" else name.split(".")[:-1])
         tree = ast.parse(path.read_text())
         nodes = ast.walk(tree) if function_level else iter(tree.body)
         deps = set()
         for node in nodes:
+            targets = []  # (module below bsf_robust, the names imported from it)
             if isinstance(node, ast.ImportFrom) and node.level:
                 base = package[:len(package) - node.level + 1]
-                target = ".".join(base + ([node.module] if node.module else []))
-                for alias in node.names:
-                    sub = f"{target}.{alias.name}" if target else alias.name
-                    deps.add(sub if sub in modules else target or "__init__")
+                targets.append((".".join(base + ([node.module] if node.module else [])),
+                                [a.name for a in node.names]))
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == \
+                    PACKAGE.name:
+                targets.append((node.module.partition(".")[2], [a.name for a in node.names]))
+            elif isinstance(node, ast.Import):
+                targets += [(a.name.partition(".")[2], []) for a in node.names
+                            if a.name.split(".")[0] == PACKAGE.name]
+            for target, names in targets:
+                deps.add(target or "__init__")
+                for alias in names:
+                    sub = f"{target}.{alias}" if target else alias
+                    if sub in modules:
+                        deps.add(sub)
+                        deps.discard(target or "__init__")
         graph[name] = deps - {name}
     return graph
 
