@@ -8,9 +8,10 @@ constants, curve limbs, cage effects), side by side in one run: wall time, leapf
 draw, step size, divergences, the largest R-hat, the smallest bulk ESS (and that of T_let_egg,
 dT_egg and the hot cage's effect), and the posterior geometry in the sampler's coordinates:
 correlations of the egg limb, k_ovi, cage_sd and the hot cage's effect, how much of each one a
-quadratic in the others explains beyond a straight line (a curved ridge), and, through one
-posterior draw, the log density's curvature along each coordinate over +-0.05 (the narrowest
-coordinates, and how much their curvature changes: what a fixed mass matrix cannot follow).
+quadratic in the others explains beyond a straight line (a curved ridge), and the log density's
+Hessian at posterior draws whitened by their covariance (the largest eigenvalue's spread over the
+draws: the curvature a fixed mass matrix cannot follow). ``--coordinates log,softplus`` runs
+the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates).
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pymc.blocking import DictToArrayBijection
 
 from bsf_robust.inference.calibrate import calibrate
+from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
 from bsf_robust.model.parameters import Cage
@@ -73,31 +76,80 @@ def geometry(idata) -> dict:
     return out
 
 
-def curvatures(cal, idata) -> dict:
-    """d^2 logp / dx^2 along each scalar coordinate of the sampler, through the first draw
-    of chain 0, at 21 points over +-0.05: (smallest, largest) per coordinate."""
-    from pymc.blocking import DictToArrayBijection
+#: The sampler's transforms of positive variables, on numbers.
+FORWARD = {"log": np.log, "softplus": lambda v: np.log(np.expm1(v))}
 
-    point = dict(cal._initial_point)
+
+def sampler_point(cal, post, chain: int, draw: int) -> np.ndarray:
+    """A posterior draw in the sampler's raveled unconstrained coordinates."""
+    point = {}
+    for value in cal.model.value_vars:
+        rv = cal.model.values_to_rvs[value]
+        x = post[rv.name].values[chain, draw]
+        transform = cal.model.rvs_to_transforms.get(rv)
+        point[value.name] = FORWARD[transform.name](x) if transform is not None else x
+    return DictToArrayBijection.map(point).data
+
+
+def whitened_curvature(cal, idata, points: int = 16, seed: int = 0) -> dict:
+    """The log density's Hessian at ``points`` posterior draws, whitened by the draws'
+    covariance (what an ideal fixed dense mass matrix sees): NUTS's step size is set by the
+    largest eigenvalue where it is largest, so the spread of lambda_max over the draws is
+    the curvature no fixed metric follows. Also the coordinates of the top eigenvector at
+    the worst draw."""
     post = idata.posterior
-    for name in point:
-        base = name.removesuffix("_log__")
-        if base in post:
-            value = post[base].values[0, 0]
-            point[name] = np.log(value) if name.endswith("_log__") else value
-    raveled = DictToArrayBijection.map(point)
-    out, offset = {}, 0
-    for name, _, size, _ in raveled.point_map_info:
-        if size == 1:
-            grads = []
-            for t in np.linspace(-0.05, 0.05, 21):
-                x = raveled.data.copy()
-                x[offset] += t
-                grads.append(cal._logp_dlogp(x)[1][offset])
-            curvature = np.gradient(np.array(grads), 0.005)
-            out[name] = [round(float(curvature.min()), 1), round(float(curvature.max()), 1)]
-        offset += size
-    return dict(sorted(out.items(), key=lambda kv: kv[1][0]))
+    chains, draws = post.sizes["chain"], post.sizes["draw"]
+    every = [(c, d) for c in range(chains) for d in range(0, draws, max(draws // 250, 1))]
+    x = np.array([sampler_point(cal, post, c, d) for c, d in every])
+    w, v = np.linalg.eigh(np.cov(x.T))
+    half = v @ np.diag(np.sqrt(np.maximum(w, 0))) @ v.T
+    info = DictToArrayBijection.map(cal._initial_point).point_map_info
+    labels = [f"{name}[{i}]" if size > 1 else name for name, _, size, _ in info
+              for i in range(size)]
+    rng = np.random.default_rng(seed)
+    largest, smallest, tops = [], [], []
+    for k in rng.choice(len(x), points, replace=False):
+        h = 1e-5
+        rows = np.array([(cal._logp_dlogp(x[k] + h * e)[1] - cal._logp_dlogp(x[k] - h * e)[1])
+                         / (2 * h) for e in np.eye(x.shape[1])])
+        values, vectors = np.linalg.eigh(-half @ ((rows + rows.T) / 2) @ half)
+        largest.append(values[-1])
+        smallest.append(values[0])
+        tops.append(vectors[:, -1])
+    worst = tops[int(np.argmax(largest))]
+    return {"lambda_max_median": round(float(np.median(largest)), 1),
+            "lambda_max_range": [round(float(min(largest)), 1), round(float(max(largest)), 1)],
+            "lambda_min_median": round(float(np.median(smallest)), 2),
+            "worst_direction": {labels[i]: round(float(worst[i]), 2)
+                                for i in np.argsort(-np.abs(worst))[:4]}}
+
+
+def plan_and_band(idata) -> dict:
+    """What the posterior decides: the CVaR(0.1) plan over 100 new cages of the shipped
+    census's posterior, judged on 1,000 held-out new cages (mean egg mass with its 95 % CI),
+    and the egg curve's 5/50/95 % band at 33, 35, 37 and 39 C."""
+    from bsf_robust.decisions.control import OCPSettings, optimize
+    from bsf_robust.decisions.planning import ScenarioPool, nominal_starts, plan
+    from bsf_robust.model.equations import logan10_draws
+    from bsf_robust.model.parameters import Cage, paper_parameters
+
+    params, cage = paper_parameters(), Cage("water", 500, 500)
+    draws = ParameterDraws.from_idata(idata)
+    ocp = OCPSettings(mode="cvar", alpha=0.1)
+    nominal = optimize(params.theta(cage)[None, :], OCPSettings()).schedule
+    pool = ScenarioPool(draws, params, cage, 0, 1000, 100)
+    chosen = plan(pool, ocp, 100, 100, nominal_starts(ocp.n_days, nominal))
+    held = chosen.validation.held_out_egg_mass_mg
+    grid = np.array([33.0, 35.0, 37.0, 39.0])
+    values = {n: draws.values[:, draws.names.index(n)] for n in ("T_let_egg", "dT_egg")}
+    curve = logan10_draws("egg", values, params.curve("egg"), grid)
+    return {"cvar_plan_held_out_egg_mass_mg": [round(held.value, 1),
+                                               [round(float(c), 1) for c in held.ci]],
+            "cvar_plan_temperature_c": [round(float(t), 2)
+                                        for t in chosen.result.schedule.temperature_c],
+            "egg_curve_band": {f"{t:g}": [round(float(q), 3) for q in
+                                          np.quantile(curve[:, k], [0.05, 0.5, 0.95])]
+                               for k, t in enumerate(grid)}}
 
 
 def run(census: CensusData, settings: CalibrationSettings) -> dict:
@@ -120,7 +172,8 @@ def run(census: CensusData, settings: CalibrationSettings) -> dict:
             "dT_egg": [round(float(idata.posterior["dT_egg"].mean()), 2),
                        round(float(idata.posterior["dT_egg"].std()), 2)],
             "step_size": round(float(stats["step_size"].mean()), 4),
-            "geometry": geometry(idata), "curvature": curvatures(cal, idata)}
+            "geometry": geometry(idata), "curvature": whitened_curvature(cal, idata),
+            "decision": plan_and_band(idata)}
 
 
 def main() -> None:
@@ -130,22 +183,27 @@ def main() -> None:
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--hot-c", type=float, default=35.0)
     parser.add_argument("--cases", default="plain,hot")
+    parser.add_argument("--coordinates", default="log,softplus",
+                        help="limb coordinates to compare (CalibrationSettings.limb_coordinates)")
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
     census = CensusData.load(DATA)
     data = {"plain": census, "hot": with_hot_cage(census, args.hot_c)}
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
-    for which in args.cases.split(","):
-        settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains)
-        key = f"{which}:{args.chains}x{args.tune}+{args.draws}"
+    runs = [(which, coords) for which in args.cases.split(",")
+            for coords in args.coordinates.split(",")]
+    for which, coords in runs:
+        settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
+                                       limb_coordinates=coords)
+        key = f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "
               f"divergences of {r['draws']}, max R-hat {r['max_r_hat']}, min bulk ESS "
               f"{r['min_ess_bulk']:.0f} {r['ess_bulk']}; T_let_egg {r['T_let_egg']}, dT_egg "
-              f"{r['dT_egg']}; step size {r['step_size']}; narrowest coordinates "
-              f"{list(r['curvature'].items())[:3]}", flush=True)
+              f"{r['dT_egg']}; step size {r['step_size']}; whitened curvature {r['curvature']}",
+              flush=True)
         out.write_text(json.dumps(results, indent=1) + "\n")
 
 

@@ -14,6 +14,7 @@ processes, `--scheduler ADDRESS` a Dask cluster, `--store DIR` keeps finished on
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -57,6 +58,10 @@ def main() -> None:
     parser.add_argument("--replicates", type=int, default=20)
     parser.add_argument("--draws", type=int, default=150)
     parser.add_argument("--init", default=CalibrationSettings().init)
+    parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
+                        choices=("softplus", "log"))
+    parser.add_argument("--out", default="benchmarks/sbc_curves.json",
+                        help="coverage per parameter, added under the run's settings")
     parser.add_argument("--workers", type=int, default=1,
                         help="replicates on N local processes (chains then run one by one)")
     parser.add_argument("--scheduler", help="Dask scheduler address for the replicates")
@@ -65,7 +70,8 @@ def main() -> None:
     paper = paper_parameters()
     spread = args.workers > 1 or args.scheduler
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2,
-                                   cores=1 if spread else 2, init=args.init)
+                                   cores=1 if spread else 2, init=args.init,
+                                   limb_coordinates=args.limb_coordinates)
     with Calibration(synthesize(default_designs(), paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,
@@ -94,6 +100,17 @@ def main() -> None:
         print(f"{name:>14} {in50[:, j].mean():>10.0%} {in90[:, j].mean():>10.0%} "
               f"{ranks[:, j].mean():>9.2f}")
     print(f"{'all':>14} {in50.mean():>10.0%} {in90.mean():>10.0%}")
+    out = Path(args.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results[f"{args.limb_coordinates}:{args.replicates}x2x{args.draws}"] = {
+        "seconds": round(time.perf_counter() - start, 1),
+        "cover50": {n: float(in50[:, j].mean()) for j, n in enumerate(WATCHED)},
+        "cover90": {n: float(in90[:, j].mean()) for j, n in enumerate(WATCHED)},
+        "rank_mean": {n: round(float(ranks[:, j].mean()), 3) for j, n in enumerate(WATCHED)},
+        "all": [float(in50.mean()), float(in90.mean())],
+        "divergences": [row["divergences"] for row in rows],
+        "max_r_hat": round(max(row["max_r_hat"] for row in rows), 3)}
+    out.write_text(json.dumps(results, indent=1) + "\n")
 
 
 if __name__ == "__main__":

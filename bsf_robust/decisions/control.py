@@ -436,6 +436,9 @@ class ScheduleOptimizer:
         options = {"ipopt.tol": s.tol, "ipopt.max_iter": s.max_iter, "ipopt.print_level": 0,
                    "ipopt.sb": "yes",  # no banner: it showed even with --quiet
                    "print_time": False, "ipopt.acceptable_tol": 1e-6,
+                   # A scenario whose states overflow at a trial point is IPOPT's to back off
+                   # from (it does); CasADi's line per such evaluation flooded the output.
+                   "show_eval_warnings": False,
                    # 60 > the 28 controls: quasi-Newton with a full-rank memory (IPOPT's
                    # default of 6 needs three times the iterations, and on heavy-tailed
                    # scenario sets ends at the iteration limit: benchmarks/ocp_heavy_tails.py).
@@ -661,20 +664,26 @@ def smoothed_cvar(losses, eta, alpha: float, width: float):
     return eta + width * ca.sum2(softplus) / (alpha * losses.shape[1])
 
 
-def risk_measure(objectives, mode: str, alpha: float = 0.1) -> float:
+def risk_measure(objectives, mode: str, alpha: float = 0.1, weights=None) -> float:
     """The OCP's risk measure of per-scenario objectives (lower is better): the mean
     (``nominal``, ``mean``), CVaR at ``alpha`` (``cvar``: the mean of the worst alpha share,
     the boundary scenario weighted by its fraction, which is the minimum of Rockafellar and
-    Uryasev's ``eta + E[(L - eta)+] / alpha``) or the maximum (``worst``)."""
-    worst_first = np.sort(np.asarray(objectives, dtype=float).ravel())[::-1]
+    Uryasev's ``eta + E[(L - eta)+] / alpha``) or the maximum (``worst``). ``weights``
+    (normalised here): the same of a weighted sample, e.g. importance-weighted draws; the
+    worst case is then the largest objective of positive weight."""
+    values = np.asarray(objectives, dtype=float).ravel()
+    w = (np.full(values.size, 1.0 / values.size) if weights is None
+         else np.asarray(weights, dtype=float).ravel() / np.sum(weights))
+    order = np.argsort(-values, kind="stable")
+    worst_first, w = values[order], w[order]
     if mode in ("nominal", "mean"):
-        return float(worst_first.mean())
+        return float(w @ worst_first)
     if mode == "worst":
-        return float(worst_first[0])
-    k = alpha * worst_first.size
-    full = int(np.floor(k))
-    part = (k - full) * worst_first[full] if full < worst_first.size else 0.0
-    return float((worst_first[:full].sum() + part) / k)
+        return float(worst_first[w > 0][0])
+    # The worst scenarios until their weight reaches alpha, the boundary one by its fraction.
+    before = np.concatenate([[0.0], np.cumsum(w)[:-1]])
+    share = np.clip(alpha - before, 0.0, w)
+    return float(share @ worst_first / alpha)
 
 
 def _final(stats: dict, key: str) -> float:

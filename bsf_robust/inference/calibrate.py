@@ -25,6 +25,7 @@ import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
 from pymc.blocking import DictToArrayBijection, RaveledVars
+from pymc.distributions.transforms import LogExpM1
 from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 
@@ -191,6 +192,17 @@ LAPLACE_GRADIENT_TOLERANCE = 10.0
 EGG_SIGMA_PRIOR = 0.5
 
 
+class _Softplus(LogExpM1):
+    """PyMC's inverse-softplus transform under a name without underscores: PyMC recovers a
+    variable's name from its value variable's (``x_log_exp_m1__``) by the last underscores,
+    and fails on this transform's own name when initial values are given by name."""
+
+    name = "softplus"
+
+
+_SOFTPLUS = _Softplus()
+
+
 @dataclass
 class Calibration:
     """A PyMC model of a census file, ready to sample."""
@@ -243,9 +255,11 @@ class Calibration:
                 family, mu, sigma = self.prior(name)
                 if family == "margin":
                     made[name] = self._t_let(name, mu, sigma, made)
+                elif family == "lognormal":
+                    made[name] = pm.LogNormal(name, mu=mu, sigma=sigma,
+                                              **self._limb_transform(name))
                 else:
-                    dist = pm.LogNormal if family == "lognormal" else pm.Normal
-                    made[name] = dist(name, mu=mu, sigma=sigma)
+                    made[name] = pm.Normal(name, mu=mu, sigma=sigma)
             rvs = [made[name] for name in names]
             egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=self.prior(EGG_SIGMA_NAME)[2])
             values = pt.tile(pt.stack(rvs)[None, :], (len(self.census), 1))
@@ -275,8 +289,21 @@ class Calibration:
         upper = pt.minimum(logan_t_let_max(field["k_L"], field["p"], field["T_R"], field["dT"],
                                            exp=pt.exp, log=pt.log, minimum=pt.min),
                            T_LET_CAP_C)
-        margin = pm.LogNormal(f"{name}_margin", mu=mu, sigma=sigma)
+        margin = pm.LogNormal(f"{name}_margin", mu=mu, sigma=sigma,
+                              **self._limb_transform(name))
         return pm.Deterministic(name, upper - margin)
+
+    def _limb_transform(self, name: str) -> dict:
+        """The sampler's coordinate of a curve limb's margin or width (same prior): with
+        ``limb_coordinates="softplus"`` the inverse softplus (``x = log(exp(v) - 1)``, linear
+        in C above about 2 C). A cage above the data's temperatures pins the fall-off at its
+        temperature, ``T_let - s dT`` for one s: a straight line in (margin, dT), so the
+        likelihood's curvature is the same all along it; on the log scale the line bends
+        and its curvature scales with the margin squared, which no fixed mass matrix follows
+        (benchmarks/calibration_geometry.py)."""
+        if name not in LIMB_NAMES or self.settings.limb_coordinates == "log":
+            return {}
+        return {"default_transform": _SOFTPLUS}
 
     def prior_draws(self, n: int, seed: int) -> dict[str, np.ndarray]:
         """``n`` draws of every sampled scalar (model parameters, noise scale, cage_sd) from
@@ -384,6 +411,40 @@ class Calibration:
         eigenvalues, vectors = np.linalg.eigh(-(rows + rows.T) / 2)
         cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
         return mode, cov
+
+    def laplace_draws(self, n: int, seed: int) -> tuple[ParameterDraws, np.ndarray]:
+        """``n`` draws of the Laplace approximation (:meth:`laplace`) as parameter draws, and
+        each one's log importance weight against the exact posterior, ``log p(x) - log q(x)``
+        in the sampler's coordinates (Pareto-smooth them before use: the approximation is
+        Gaussian where the posterior bends). The refit of the design step: seconds, not the
+        minutes of NUTS."""
+        mode, cov = self.laplace()
+        chol = np.linalg.cholesky(cov)
+        z = np.random.default_rng([seed, 11]).standard_normal((n, mode.size))
+        x = mode + z @ chol.T
+        log_p = np.array([-self._negative_logp(row)[0] for row in x])
+        log_w = log_p + 0.5 * (z ** 2).sum(axis=1)  # log q up to a constant
+        return self.draws_at(x, f"Laplace approximation ({n} draws, seed {seed})"), log_w
+
+    def draws_at(self, x: np.ndarray, source: str) -> ParameterDraws:
+        """The model parameters (and cage_sd, the cages' effects) at raveled sampler points
+        ``x`` (n, dim), through the model's own transforms and deterministics."""
+        names = self.settings.parameter_names()
+        outputs = [self.model[n] for n in names]
+        if self.settings.cage_effects:
+            outputs += [self.model[CAGE_SD_NAME], self.model[CAGE_EFFECT_NAME]]
+        fn = self.model.compile_fn(outputs, inputs=self.model.value_vars,
+                                   on_unused_input="ignore")
+        info = DictToArrayBijection.map(self._initial_point).point_map_info
+        rows = [fn(DictToArrayBijection.rmap(RaveledVars(row, info))) for row in x]
+        values = np.array([[float(v) for v in row[:len(names)]] for row in rows])
+        temps = np.concatenate([e.schedule.temperature_c for e in self.census])
+        span = (float(temps.min()), float(temps.max()))
+        if not self.settings.cage_effects:
+            return ParameterDraws(names, values, source, data_temperature_range_c=span)
+        return ParameterDraws(names, values, source, np.array([float(r[-2]) for r in rows]),
+                              np.array([np.asarray(r[-1], dtype=float) for r in rows]),
+                              tuple(e.name for e in self.census), span)
 
     def _laplace_start(self) -> dict:
         """``pm.sample`` arguments for ``init="laplace"``: a NUTS step whose dense mass

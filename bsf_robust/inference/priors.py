@@ -88,6 +88,12 @@ class CalibrationSettings(Settings):
     cores: int = option(2, "chains sampled in parallel", minimum=1)
     seed: int = option(0, "random seed of the sampler and the predictive")
     target_accept: float = option(0.9, "NUTS target acceptance rate", above=0.0, below=1.0)
+    limb_coordinates: str = option(
+        "softplus", "the sampler's coordinates of the curve limbs' margins and widths (the "
+        "prior is the same): 'softplus' is linear in C away from 0, where a cage above the "
+        "data pins T_let - s dT, a straight ridge of constant curvature; 'log' (the first "
+        "design, kept as the check) bends that ridge and its curvature grows with the margin "
+        "squared", choices=("softplus", "log"))
     init: str = option("laplace", "NUTS initialisation: 'laplace' starts the chains near "
                        "the posterior mode with a dense mass matrix from the curvature there "
                        "(the posterior is strongly correlated), then keeps adapting it",

@@ -22,6 +22,7 @@ from ..core.io import atomic_write_text, read_text
 from ..core.progress import Reporter
 from ..core.settings import add_options, from_args
 from ..decisions.closedloop import ClosedLoopSettings
+from ..decisions.design import DesignSettings
 from ..inference.priors import CalibrationSettings
 from ..model.parameters import ParameterSet, paper_parameters
 from ..model.schedule import Schedule
@@ -53,6 +54,9 @@ INPUTS: dict[str, tuple[str, str, str]] = {
     "world": ("--world", "TOML", "the world to draw from: parameters, cage-to-cage sd, noise "
               "and experiments (data/worlds/reference.toml made the shipped census); "
               "without it the parameter set, no cage effects, the default design"),
+    "candidates": ("--candidates", "CSV", "candidate experiments in the census schema (their "
+                   "days, climate, feed and N0; observation cells ignored; default: constant "
+                   "and two-phase climates from the data's range to above it)"),
     "out": ("--out", "DIR", "output folder (written atomically)"),
 }
 
@@ -321,6 +325,27 @@ def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
           f"{value['mean']:.4g}{ci} (paper objective); wrote {args.out}/")
 
 
+def _design(settings: DesignSettings, args, say) -> None:
+    from ..model.census import CensusData
+    from .stages import design_store, discard_design_store, run_design
+
+    clock = time.perf_counter()
+    candidates = CensusData.load(args.candidates) if args.candidates else None
+    store = design_store(Path(args.out), settings)
+    artefact = run_design(settings, Path(args.posterior), _params(args), candidates,
+                          _provenance(args, "params", "posterior",
+                                      *(["candidates"] if args.candidates else [])),
+                          store, say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    discard_design_store(store)
+    for row in artefact.summary["candidates"]:
+        value = row["evsi_egg_mass_mg"]
+        print(f"{row['name']:>28}: EVSI {value['mean']:8.2f} mg per future cage (95 % CI "
+              f"{value['ci'][0]:.2f} .. {value['ci'][1]:.2f}); k-hat max "
+              f"{row['max_khat']:.2f}, {row['refits']} refits of {row['outcomes']}")
+    print(f"recommended: {artefact.summary['recommended'] or 'none'}; wrote {args.out}/")
+
+
 def _evaluate(settings: EvaluateSettings, args, say) -> None:
     from ..decisions.evaluate import NamedSchedule
     from .stages import run_evaluate
@@ -454,6 +479,22 @@ COMMANDS: tuple[Command, ...] = (
             "Example:\n  bsf-robust closed-loop --posterior runs/posterior --world "
             "data/worlds/reference.toml --cages 20 --replan-every 1 --workers 2 --out "
             "runs/closed-loop"),
+    Command("design", "which experiment next: the value of sample information (EVSI)",
+            "Rank candidate experiments (one cage each: a climate schedule, feed and N0) by "
+            "the expected value of sample information for the plan: outcomes of each drawn "
+            "from the posterior predictive of a new cage, the posterior given each by "
+            "Pareto-smoothed importance weights (a Laplace refit where k-hat says they "
+            "cannot be trusted), the plan re-optimised and valued against the current one "
+            "on cages it was not fitted to. Writes design.json (EVSI with 95 % CIs, "
+            "information gain, cost and net value per candidate; recommended), design.csv "
+            "(the recommended experiment as the census sheet a lab fills in) and design.png "
+            "(SPEC section 10). Units run serially, on --workers or on --scheduler; finished "
+            "ones wait in <out>.partial/ so an interrupted study resumes.",
+            DesignSettings, {"posterior": True, "candidates": False, "params": False},
+            _design,
+            "Example:\n  bsf-robust design --posterior runs/posterior --outcomes 32 "
+            "--workers 2 --out runs/design\n  then run design.csv's cage, append it to the "
+            "census, calibrate and optimize"),
     Command("evaluate", "compare schedules out of sample on held-out posterior draws",
             "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
             "the optimisations (read from the summary.json beside each schedule.csv): mean, "

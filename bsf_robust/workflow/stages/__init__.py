@@ -13,6 +13,9 @@ stage. This package's namespace is the stages' public API.
 from .calibrate import PosteriorArtefact, calibrated_folder, run_calibrate
 from .closedloop import ClosedLoopArtefact, closed_loop
 from .commands import SimulateSettings, SynthSettings
+from .design import DesignArtefact, run_design
+from .design import discard as discard_design_store
+from .design import partial_store as design_store
 from .evaluate import EvaluateSettings, EvaluationArtefact, run_evaluate
 from .fit import CurveFitArtefact, FitArtefact, FitSettings, run_curve_fit, run_fit
 from .optimize import (
@@ -32,11 +35,11 @@ from .sensitivity import (
 )
 
 __all__ = [
-    "ClosedLoopArtefact", "CurveFitArtefact", "EvaluateSettings", "EvaluationArtefact",
-    "FitArtefact", "FitSettings", "OptimizeSettings", "PlanArtefact", "PlanCageOptions",
-    "PosteriorArtefact", "ReplanOCPSettings", "ReplanSettings", "SensitivityArtefact",
-    "SensitivitySettings", "SimulateSettings", "SynthSettings", "calibrated_folder",
-    "closed_loop", "extrapolation", "factor_space", "replan", "run_calibrate",
-    "run_curve_fit", "run_evaluate", "run_fit", "run_optimize", "run_sensitivity_stage",
-    "trust_region",
+    "ClosedLoopArtefact", "CurveFitArtefact", "DesignArtefact", "EvaluateSettings",
+    "EvaluationArtefact", "FitArtefact", "FitSettings", "OptimizeSettings", "PlanArtefact",
+    "PlanCageOptions", "PosteriorArtefact", "ReplanOCPSettings", "ReplanSettings",
+    "SensitivityArtefact", "SensitivitySettings", "SimulateSettings", "SynthSettings",
+    "calibrated_folder", "closed_loop", "design_store", "discard_design_store", "extrapolation",
+    "factor_space", "replan", "run_calibrate", "run_curve_fit", "run_design", "run_evaluate",
+    "run_fit", "run_optimize", "run_sensitivity_stage", "trust_region",
 ]

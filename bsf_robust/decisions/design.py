@@ -1,0 +1,443 @@
+"""The value of the next experiment (SPEC section 10): which cage to run so the plan learns
+what its data never reached, and what that is worth.
+
+For a candidate experiment (a cage with its climate schedule, feed and N0) the expected
+value of sample information for the decision is
+
+    EVSI = E_y[ max_u E(J(u) | data, y) ] - max_u E(J(u) | data),
+
+y the experiment's census drawn from the predictive of a new cage (a posterior draw, a fresh
+cage effect, the observation noise). Since ``E_y[E(J(u0) | data, y)] = E(J(u0) | data)`` for
+the current plan u0, EVSI is the mean over outcomes of the paired difference
+``E(J(u_y) | data, y) - E(J(u0) | data, y)``, u_y the plan re-optimised under the posterior
+given y (warm from u0). Per outcome:
+
+* The posterior given y: the posterior draws weighted by the experiment's likelihood
+  (:class:`~bsf_robust.model.observation.ObservationPairs`), its own cage effect integrated
+  out (:class:`EffectIntegral`: the log-likelihood at a few simulated effects, interpolated
+  in the effect and integrated on a fine grid, since 14 days of eggs pin a cage's effect
+  to a tenth of its prior sd and Monte Carlo over the prior misses that peak), Pareto-
+  smoothed (:func:`arviz.psislw`; k-hat and the effective sample size reported). Where k-hat
+  exceeds ``max_khat`` the weights cannot be trusted and the census plus y is refitted by
+  the calibration's Laplace approximation, importance-corrected to the exact posterior
+  (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`).
+* The draws are split, seeded, into a planning half (S new cages resampled by weight) and a
+  valuation half (new cages of fixed effects, weighted): a plan is never valued on the
+  cages it was fitted to, so EVSI carries the small negative bias of re-optimising on a
+  finite sample (its noise floor) rather than an optimistic one. The outcomes' own draws are
+  a third, disjoint part (held out means disjoint draws).
+
+EVSI is reported in the plan's objective and in egg mass per future cage, with a 95 % CI
+over the outcomes (Student's t), beside the information gain on the curve parameters (the
+expected log ratio of their sd before and after, Gaussian: nats), the experiment cage's
+own expected eggs against a production cage's (its cost) and the net value for K future
+cages. Units (candidate x outcome) run on :func:`bsf_robust.core.parallel.run_units`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import stats
+from scipy.interpolate import CubicSpline
+from scipy.special import logsumexp
+
+from ..core.errors import InputError, NumericalError
+from ..core.parallel import Execution, run_units
+from ..core.settings import Settings, group, option, to_dict
+from ..inference.posterior import ParameterDraws
+from ..inference.priors import LIMB_NAMES, CalibrationSettings
+from ..model.census import CensusData, Experiment, ExperimentDesign
+from ..model.equations import TEMPERATURE_BOUNDS_C
+from ..model.observation import ObservationNoise, ObservationPairs, measure
+from ..model.parameters import CageOptions, ParameterSet
+from ..model.schedule import Schedule
+from ..model.simulate import BatchSimulator
+from .control import MODES, OCPSettings, ScheduleOptimizer, optimize, risk_measure
+
+
+@dataclass(frozen=True)
+class DesignOCPSettings(OCPSettings):
+    """The plan the experiment informs: a scenario plan (CVaR by default, as ``replan``),
+    over ``--plan-days`` (``--days`` is the experiment's)."""
+
+    n_days: int = option(14, "the plan's horizon in days", minimum=1, maximum=366,
+                         flag="--plan-days", metavar="N")
+    mode: str = option("cvar", "mean, cvar (at --alpha) or worst: the plan over S new cages "
+                       "whose value the experiment may raise", choices=MODES[1:])
+
+
+@dataclass(frozen=True)
+class DesignSettings(Settings):
+    """Rank candidate experiments by their EVSI for the plan (SPEC section 10)."""
+
+    ocp: DesignOCPSettings = group(DesignOCPSettings, "the plan")
+    days: int = option(14, "days each candidate experiment runs", minimum=2, maximum=60,
+                       metavar="N")
+    light_h: float = option(12.0, "light of the default candidates", unit="h", minimum=2.0,
+                            maximum=24.0, flag="--light", metavar="H")
+    cage: CageOptions = group(CageOptions, "the experiment's cage (and the production cage "
+                              "it costs)")
+    outcomes: int = option(32, "experiment outcomes drawn from the predictive per candidate",
+                           minimum=2, metavar="J")
+    future_cages: int = option(100, "future production cages the better plan serves (the "
+                               "net value's K)", minimum=1, metavar="K")
+    scenarios: int = option(100, "new cages each plan is optimised over", minimum=1,
+                            metavar="S")
+    draws: int = option(2000, "posterior draws weighted per outcome (half plan, half "
+                        "value; the outcomes come from others)", minimum=20)
+    effect_nodes: int = option(9, "cage effects simulated per draw, between which the "
+                               "experiment's likelihood is interpolated", minimum=5)
+    max_khat: float = option(0.7, "Pareto k-hat above which an outcome's weights are not "
+                             "trusted and its posterior is refitted (Laplace, corrected)",
+                             above=0.0)
+    refit_draws: int = option(1000, "draws of a refit", minimum=50)
+    seed: int = option(0, "seed of the outcomes, the split and the cages")
+    execution: Execution = group(Execution, "execution")
+
+    def unit_key(self) -> str:
+        """Hash of what a unit's result depends on (not where it runs)."""
+        doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def default_candidates(settings: DesignSettings,
+                       data_range_c: tuple[float, float] | None) -> tuple[ExperimentDesign, ...]:
+    """One cage each: constant climates inside the data's temperatures (25 C), at their
+    hottest and above it in 2 C steps to the model's bound, and two-phase ones (the first
+    half at 25 C, then hot: a cage that lays before it is stressed)."""
+    hottest = data_range_c[1] if data_range_c is not None else 32.0
+    top = TEMPERATURE_BOUNDS_C[1]
+    temps = [25.0, hottest, *np.arange(hottest + 2.0, top - 1.0, 2.0)]
+    cage, n, light = settings.cage.cage(), settings.days, settings.light_h
+    out = [ExperimentDesign(f"constant_{t:g}C", cage, Schedule.constant(float(t), light, n))
+           for t in dict.fromkeys(round(t, 1) for t in temps)]
+    half = n // 2
+    for t in (hottest + 4.0,):
+        if t < top:
+            out.append(ExperimentDesign(
+                f"two_phase_25C_then_{t:g}C", cage,
+                Schedule(np.r_[np.full(half, 25.0), np.full(n - half, t)],
+                         np.full(n, light))))
+    return tuple(out)
+
+
+def candidates_of(census: CensusData) -> tuple[ExperimentDesign, ...]:
+    """Candidate experiments from a file in the census schema (observation cells ignored)."""
+    return tuple(ExperimentDesign(e.name, e.cage, e.schedule) for e in census)
+
+
+@dataclass(frozen=True)
+class EffectIntegral:
+    """The experiment's census likelihood under each draw with its own cage effect
+    integrated out: ``log int L(y | theta_i, exp(sd_i z)) phi(z) dz``.
+
+    The census is simulated at ``nodes`` effects z in [-4.5, 4.5] per draw (once per
+    candidate, whatever the outcome); for an outcome the log-likelihood at the nodes is
+    interpolated by a cubic spline in z (it is close to a parabola: the eggs scale with the
+    effect) and integrated with the normal density on a grid of 0.01.
+    """
+
+    design: ExperimentDesign
+    levels: np.ndarray  # (draws, nodes, stacked census measurements)
+    z: np.ndarray  # (nodes,)
+
+    @classmethod
+    def of(cls, design: ExperimentDesign, draws: ParameterDraws, params: ParameterSet,
+           nodes: int) -> EffectIntegral:
+        z = np.linspace(-4.5, 4.5, nodes)
+        each = np.repeat(np.arange(len(draws)), nodes)
+        cages = draws.subset(each).with_cage_effects(np.tile(z, len(draws)), draws.source)
+        states = BatchSimulator(design.schedule.n_days).run(cages.theta(params, design.cage),
+                                                            design.schedule)
+        return cls(design, measure(states).reshape(len(draws), nodes, -1), z)
+
+    def log_likelihood(self, observed: np.ndarray, egg_sigma_log: np.ndarray) -> np.ndarray:
+        """(draws,) for one outcome ``observed`` (days + 1, 3)."""
+        exp = experiment_of(self.design, observed)
+        pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
+        nodes = self.levels.shape[1]
+        at_nodes = pairs.log_likelihood(self.levels, np.repeat(egg_sigma_log[:, None], nodes, 1))
+        # A node the model cannot produce (-inf) would break the spline: floor it far below
+        # the others (its weight is nil either way).
+        finite = np.where(np.isfinite(at_nodes), at_nodes, np.nan)
+        floor = np.nanmin(finite, axis=1, keepdims=True) - 1e3
+        at_nodes = np.where(np.isfinite(finite), finite, np.nan_to_num(floor, nan=-1e300))
+        grid = np.arange(self.z[0], self.z[-1] + 1e-9, 0.01)
+        fine = CubicSpline(self.z, at_nodes, axis=1)(grid)
+        log_prior = stats.norm.logpdf(grid) + np.log(0.01)
+        out = logsumexp(fine + log_prior, axis=1)
+        return np.where(np.isfinite(out), out, -np.inf)
+
+
+def experiment_of(design: ExperimentDesign, observed: np.ndarray) -> Experiment:
+    """The census a design records: ``observed`` (days + 1, 3) or NaN (the blank sheet)."""
+    return Experiment(design.name, design.cage, design.schedule, *np.asarray(observed).T)
+
+
+def psis(log_weights: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Pareto-smoothed normalised importance weights, their k-hat and effective sample
+    size (Vehtari et al. 2024, via :func:`arviz.psislw`)."""
+    import arviz as az
+
+    log_w = np.where(np.isfinite(log_weights), log_weights, -np.inf)
+    if not np.isfinite(log_w).any():
+        return np.full(log_w.size, np.nan), np.inf, 0.0
+    smoothed, khat = az.psislw(log_w - log_w.max())
+    w = np.exp(smoothed - logsumexp(smoothed))
+    return w, float(khat), float(1.0 / np.sum(w ** 2))
+
+
+@dataclass(frozen=True)
+class Context:
+    """What every unit of a design study shares (pickled to the workers): the posterior's
+    draws split into the weighted set (plan and value halves) and the outcomes' draws, the
+    current plan and its valuation cages."""
+
+    settings: DesignSettings
+    params: ParameterSet
+    weighted: ParameterDraws
+    sigma: np.ndarray  # egg noise of the weighted draws
+    plan_rows: np.ndarray  # rows of `weighted` that plans are optimised over
+    value_rows: np.ndarray  # rows of `weighted` that plans are valued on
+    outcome_draws: ParameterDraws
+    outcome_sigma: np.ndarray
+    current: Schedule  # u0
+    census: CensusData | None  # the posterior's census (for refits), or None
+    calibration: CalibrationSettings | None
+    key: str  # what the units' results depend on: the settings and the draws
+
+    @classmethod
+    def of(cls, settings: DesignSettings, draws: ParameterDraws, sigma: np.ndarray,
+           params: ParameterSet, census: CensusData | None,
+           calibration: CalibrationSettings | None, progress=None) -> Context:
+        """Split the valid draws (seeded), and plan u0 on the unweighted planning half."""
+        valid = np.flatnonzero(draws.valid(params))
+        _, first = np.unique(draws.origin[valid], return_index=True)
+        distinct = valid[np.sort(first)]  # one row per source draw: halves never share one
+        if distinct.size < 40:
+            raise InputError(f"{distinct.size} distinct usable posterior draws: too few to "
+                             "weigh outcomes and value plans (sample more draws)")
+        order = np.random.default_rng([settings.seed, 21]).permutation(distinct)
+        used = min(settings.draws, (2 * order.size) // 3)
+        weighted, rest = order[:used], order[used:]
+        half = used // 2
+        digest = hashlib.sha256(settings.unit_key().encode())
+        digest.update(np.ascontiguousarray(draws.values[order]).tobytes())
+        ctx = cls(settings, params, draws.subset(weighted), sigma[weighted],
+                  np.arange(half), np.arange(half, used), draws.subset(rest), sigma[rest],
+                  Schedule.benchmark(settings.ocp.n_days), census, calibration,
+                  digest.hexdigest()[:16])
+        uniform = np.full(half, 1.0 / half)
+        current = ctx.plan(uniform, (Schedule.benchmark(settings.ocp.n_days),), progress)
+        return replace(ctx, current=current)
+
+    def scenario_theta(self, draws: ParameterDraws, weights: np.ndarray, stream: int
+                       ) -> np.ndarray:
+        """S new cages resampled by weight (seeded), each with a fresh effect."""
+        rng = np.random.default_rng([self.settings.seed, 22, stream])
+        pick = rng.choice(len(draws), size=self.settings.scenarios, p=weights)
+        cages = draws.subset(pick).with_cage_effects(
+            rng.standard_normal(pick.size), draws.source)
+        return cages.theta(self.params, self.settings.cage.cage())
+
+    def plan(self, weights: np.ndarray, starts: tuple[Schedule, ...], progress=None,
+             draws: ParameterDraws | None = None, stream: int = 0) -> Schedule:
+        """The plan over S new cages of the planning half (or of ``draws``) by weight: the
+        OCP's own multistart (:func:`optimize`)."""
+        draws = self.weighted.subset(self.plan_rows) if draws is None else draws
+        theta = self.scenario_theta(draws, weights, stream)
+        return optimize(theta, self.settings.ocp, starts, progress).schedule
+
+    def replan(self, weights: np.ndarray, draws: ParameterDraws, stream: int) -> Schedule:
+        """An outcome's plan: one solve warm from the current plan (where the re-optimised
+        plan lies close to it, as for most outcomes, a few iterations), on a solver built
+        once per process; the full multistart only where that solve fails."""
+        theta = self.scenario_theta(draws, weights, stream)
+        key = (self.key, theta.shape[0])
+        if key not in _OPTIMIZERS:
+            _OPTIMIZERS.clear()
+            _OPTIMIZERS[key] = ScheduleOptimizer(self.settings.ocp, theta.shape[0])
+        result = _OPTIMIZERS[key].solve(theta, self.current)
+        if result.success:
+            return result.schedule
+        return optimize(theta, self.settings.ocp, (self.current,)).schedule
+
+    def value_theta(self, draws: ParameterDraws | None = None) -> np.ndarray:
+        """The valuation cages: each draw a new cage with a seeded fresh effect."""
+        draws = self.weighted.subset(self.value_rows) if draws is None else draws
+        return draws.new_cages(self.settings.seed, stream=23).theta(
+            self.params, self.settings.cage.cage())
+
+    def judge(self, schedule: Schedule, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per valuation cage: the plan's objective (lower is better) and final egg mass."""
+        return self.settings.ocp.judge(schedule, theta, BatchSimulator(
+            self.settings.ocp.n_days).run)
+
+
+#: Each process's scenario OCP solver, by context key and S (one at a time).
+_OPTIMIZERS: dict[tuple[str, int], ScheduleOptimizer] = {}
+#: Each process's :class:`EffectIntegral` of the candidates it has met, by context key.
+_INTEGRALS: dict[tuple[str, str], EffectIntegral] = {}
+
+
+def _integral(ctx: Context, design: ExperimentDesign) -> EffectIntegral:
+    """A candidate's :class:`EffectIntegral`, simulated once per process (a worker meets
+    many outcomes of one candidate)."""
+    key = (ctx.key, design.name)
+    if key not in _INTEGRALS:
+        if len(_INTEGRALS) >= 4:
+            _INTEGRALS.pop(next(iter(_INTEGRALS)))
+        _INTEGRALS[key] = EffectIntegral.of(design, ctx.weighted, ctx.params,
+                                            ctx.settings.effect_nodes)
+    return _INTEGRALS[key]
+
+
+def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dict:
+    """One unit: outcome j of candidate c, its posterior, the re-optimised plan and the
+    paired difference of the two plans' values under that posterior."""
+    s = ctx.settings
+    rng = np.random.default_rng([s.seed, 24, c, j])
+    k = rng.integers(len(ctx.outcome_draws))
+    truth = ctx.outcome_draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
+    states = BatchSimulator(design.schedule.n_days).run(truth.theta(ctx.params, design.cage),
+                                                        design.schedule)
+    observed = ObservationNoise(missing_fraction=0.0).sample(
+        measure(states), rng, ctx.outcome_sigma[[k]], blanks=False)[0]
+    log_w = _integral(ctx, design).log_likelihood(observed, ctx.sigma)
+    w, khat, ess = psis(log_w)
+    refit = bool(khat > s.max_khat)
+    if refit:
+        draws, w_all, refit_khat = _refit(ctx, design, observed, j)
+        half = len(draws) // 2
+        plan_draws, value_draws = draws.subset(np.arange(half)), draws.subset(
+            np.arange(half, len(draws)))
+        w_plan, w_value = _normalised(w_all[:half]), _normalised(w_all[half:])
+        before = draws
+        w_before = w_all
+    else:
+        refit_khat = None
+        plan_draws = ctx.weighted.subset(ctx.plan_rows)
+        value_draws = ctx.weighted.subset(ctx.value_rows)
+        w_plan, w_value = _normalised(w[ctx.plan_rows]), _normalised(w[ctx.value_rows])
+        before, w_before = ctx.weighted, w
+    try:
+        plan, failed = ctx.replan(w_plan, plan_draws, stream=1 + j), None
+    except NumericalError as err:
+        # Keeping the current plan is what a user whose re-optimisation fails does: this
+        # outcome then adds 0, so EVSI stays a lower bound rather than an unknown.
+        plan, failed = ctx.current, str(err)
+    theta = ctx.value_theta(value_draws)
+    (obj_new, eggs_new), (obj_old, eggs_old) = (ctx.judge(u, theta) for u in (plan, ctx.current))
+    mode, alpha = s.ocp.mode, s.ocp.alpha
+    gain = {}
+    for name in LIMB_NAMES:
+        if name in ctx.weighted.names:
+            prior = ctx.weighted.values[:, ctx.weighted.names.index(name)]
+            after = before.values[:, before.names.index(name)]
+            mean = w_before @ after
+            var_after = w_before @ (after - mean) ** 2
+            gain[name] = float(0.5 * np.log(prior.var() / max(var_after, 1e-300)))
+    return {"candidate": design.name, "outcome": j,
+            "evsi_objective": risk_measure(obj_old, mode, alpha, w_value)
+            - risk_measure(obj_new, mode, alpha, w_value),
+            "evsi_egg_mass_mg": float(w_value @ (eggs_new - eggs_old)),
+            "khat": khat, "ess": ess, "refit": refit, "refit_khat": refit_khat,
+            "failed_plan": failed,
+            "information_gain": gain,
+            "experiment_egg_mass_mg": float(observed[-1, 2]),
+            "plan_temperature_c": plan.temperature_c.tolist()}
+
+
+def _normalised(w: np.ndarray) -> np.ndarray:
+    total = w.sum()
+    if not total > 0:
+        return np.full(w.size, 1.0 / w.size)
+    return w / total
+
+
+def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, j: int
+           ) -> tuple[ParameterDraws, np.ndarray, float]:
+    """The posterior given the census plus this outcome, by the calibration's Laplace
+    approximation corrected by Pareto-smoothed importance weights."""
+    from ..inference.calibrate import Calibration
+
+    if ctx.census is None:
+        raise InputError("a refit needs the posterior's census (its observed_data)")
+    exp = experiment_of(design, observed)
+    census = CensusData((*ctx.census.experiments, exp), ctx.census.provenance,
+                        f"{ctx.census.source} + outcome {j} of {design.name}")
+    cal = Calibration(census, ctx.calibration, ctx.params)
+    draws, log_w = cal.laplace_draws(ctx.settings.refit_draws, ctx.settings.seed + j)
+    w, khat, _ = psis(log_w)
+    return draws, w, khat
+
+
+def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettings,
+              production_egg_mass_mg: float, posterior_sd: dict[str, float]) -> dict:
+    """A candidate's line of ``design.json``: EVSI with 95 % CIs over its outcomes (t)."""
+    def mean_ci(values) -> dict:
+        v = np.asarray(values, dtype=float)
+        half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
+        return {"mean": float(v.mean()), "ci": [float(v.mean() - half), float(v.mean() + half)]}
+
+    egg = mean_ci([r["evsi_egg_mass_mg"] for r in rows])
+    expected = float(np.mean([r["experiment_egg_mass_mg"] for r in rows]))
+    cost = production_egg_mass_mg - expected
+    k = settings.future_cages
+    gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
+             for n in rows[0]["information_gain"]}
+    return {"name": design.name, "temperature_c": design.schedule.temperature_c.tolist(),
+            "light_h": design.schedule.light_h.tolist(), "feed": design.cage.feed,
+            "n0": [design.cage.n_female_0, design.cage.n_male_0],
+            "days": design.schedule.n_days,
+            "evsi_egg_mass_mg": egg,
+            "evsi_objective": mean_ci([r["evsi_objective"] for r in rows]),
+            "information_gain": gains,
+            "posterior_sd_before": posterior_sd,
+            "expected_egg_mass_mg": expected, "cost_egg_mass_mg": cost,
+            "future_cages": k,
+            "net_value_egg_mass_mg": {"mean": k * egg["mean"] - cost,
+                                      "ci": [k * egg["ci"][0] - cost, k * egg["ci"][1] - cost]},
+            "outcomes": len(rows),
+            "min_ess": float(min(r["ess"] for r in rows)),
+            "median_ess": float(np.median([r["ess"] for r in rows])),
+            "max_khat": float(max(r["khat"] for r in rows)),
+            "refits": int(sum(r["refit"] for r in rows)),
+            "failed_plans": int(sum(r["failed_plan"] is not None for r in rows))}
+
+
+def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
+          draws: ParameterDraws, sigma: np.ndarray, params: ParameterSet,
+          census: CensusData | None, calibration: CalibrationSettings | None,
+          store=None, progress=None) -> dict:
+    """EVSI of every candidate (``design.json``'s content): ``candidates`` and
+    ``recommended`` (the largest EVSI in egg mass whose CI lies above 0; None if none
+    does), plus the current plan and its production cage's expected eggs."""
+    if not candidates:
+        raise InputError("no candidate experiments")
+    names = [d.name for d in candidates]
+    if len(set(names)) != len(names):
+        raise InputError("candidate experiments need distinct names")
+    ctx = Context.of(settings, draws, sigma, params, census, calibration, progress)
+    units = [(f"{d.name}_{j:03d}", (ctx, c, d, j)) for c, d in enumerate(candidates)
+             for j in range(settings.outcomes)]
+    done = run_units(outcome_value, units, settings.execution, store, progress)
+    _, eggs = ctx.judge(ctx.current, ctx.value_theta())
+    production = float(eggs.mean())
+    sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
+          for n in LIMB_NAMES if n in ctx.weighted.names}
+    rows = [summarise(d, [done[f"{d.name}_{j:03d}"] for j in range(settings.outcomes)],
+                      settings, production, sd) for d in candidates]
+    positive = [r for r in rows if r["evsi_egg_mass_mg"]["ci"][0] > 0]
+    best = max(positive, key=lambda r: r["evsi_egg_mass_mg"]["mean"], default=None)
+    return {"candidates": rows, "recommended": best["name"] if best else None,
+            "current_plan_temperature_c": ctx.current.temperature_c.tolist(),
+            "current_plan_light_h": ctx.current.light_h.tolist(),
+            "production_egg_mass_mg": production,
+            "weighted_draws": len(ctx.weighted), "outcome_draws": len(ctx.outcome_draws),
+            "mode": settings.ocp.mode, "alpha": settings.ocp.alpha,
+            "outcomes": list(done.values())}

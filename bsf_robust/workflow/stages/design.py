@@ -1,0 +1,96 @@
+"""The design stage (SPEC section 10): the EVSI of candidate experiments
+(:mod:`bsf_robust.decisions.design`) as an artefact: ``design.json``, ``design.csv`` (the
+recommended experiment as the sheet a lab fills in) and ``design.png``."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ...core.errors import InputError
+from ...core.progress import Progress, say
+from ...core.settings import from_dict, to_dict
+from ...decisions.design import (
+    DesignSettings,
+    candidates_of,
+    default_candidates,
+    experiment_of,
+    study,
+)
+from ...decisions.replan import census_of, load_posterior
+from ...inference.priors import CalibrationSettings
+from ...model.census import CensusData
+from ...model.equations import CURVE_GRID_C, logan10_draws
+from ...model.parameters import ParameterSet
+from ..artefacts import MANIFEST, Artefact, Manifest
+from ..plots import plot_design, png
+
+
+@dataclass(frozen=True, eq=False)
+class DesignArtefact(Artefact):
+    """``design.json`` (every candidate, ``recommended``), ``design.csv`` (the recommended
+    experiment in the census schema, observation cells empty) and ``design.png``."""
+
+    STAGE = "design"
+    FILES = (("summary", "design.json"), ("sheet", "design.csv"))
+    summary: dict
+    sheet: str
+
+
+def partial_store(out: Path, settings: DesignSettings) -> Path:
+    """Where finished units wait until the study is written: beside the output folder,
+    keyed by the settings (changed settings start afresh)."""
+    return out.parent / f"{out.name}.partial" / settings.unit_key()
+
+
+def discard(store: Path) -> None:
+    shutil.rmtree(store.parent, ignore_errors=True)
+
+
+def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
+               candidates: CensusData | None, provenance: dict[str, str],
+               store: Path | None = None, progress: Progress = None) -> DesignArtefact:
+    """EVSI of the candidates (default: :func:`default_candidates` around the posterior's
+    data) for the plan of ``settings.ocp``; refits use the posterior's calibration
+    settings (from its manifest, else the defaults)."""
+    draws, sigma, idata = load_posterior(posterior)
+    census = census_of(idata) if "observed_data" in idata.groups() else None
+    folder = posterior if posterior.is_dir() else posterior.parent
+    calibration = CalibrationSettings()
+    if (folder / MANIFEST).exists():
+        try:
+            calibration = from_dict(CalibrationSettings, Manifest.read(folder).settings)
+        except InputError as err:
+            say(progress, f"warning: refits use the default calibration settings: the "
+                f"posterior's manifest does not give this version's ({err.problem})")
+    designs = (candidates_of(candidates) if candidates is not None
+               else default_candidates(settings, draws.data_temperature_range_c))
+    for design in designs:
+        if design.schedule.n_days < 2:
+            raise InputError(f"candidate '{design.name}' runs {design.schedule.n_days} day(s): "
+                             "an experiment needs at least 2", candidates.source)
+    say(progress, f"{len(designs)} candidates x {settings.outcomes} outcomes")
+    summary = study(settings, designs, draws, sigma, params, census, calibration, store,
+                    progress)
+    best = summary["recommended"]
+    chosen = next((d for d in designs if d.name == best), None)
+    sheet = ""
+    if chosen is not None:
+        row = next(r for r in summary["candidates"] if r["name"] == best)
+        blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
+        sheet = CensusData((experiment_of(chosen, blank),), (
+            f"recommended by bsf-robust design: EVSI {row['evsi_egg_mass_mg']['mean']:.3g} mg "
+            f"per future cage (95 % CI {row['evsi_egg_mass_mg']['ci'][0]:.3g} .. "
+            f"{row['evsi_egg_mass_mg']['ci'][1]:.3g})",
+            "fill in females_alive, males_alive and egg_mass_mg each day, append to the "
+            "census and calibrate")).to_csv_text()
+    limbs = {n: draws.values[:, draws.names.index(n)] for n in ("T_let_egg", "dT_egg")
+             if n in draws.names}
+    band = logan10_draws("egg", limbs, params.curve("egg"))
+    figure = png(plot_design, summary, CURVE_GRID_C, band, draws.data_temperature_range_c)
+    say(progress, f"recommended: {best or 'none (no EVSI CI lies above 0)'}")
+    return DesignArtefact(Manifest("design", to_dict(settings), provenance),
+                          {"design.png": figure}, summary, sheet)

@@ -1,0 +1,151 @@
+"""The design step (SPEC section 10): the experiment's integrated likelihood against brute
+force, Pareto smoothing against a known tail, weighted risk, the blank sheet, and EVSI in
+worlds where the answer is known (slow: real OCP solves)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from bsf_robust.decisions.control import risk_measure
+from bsf_robust.decisions.design import (
+    DesignSettings,
+    EffectIntegral,
+    default_candidates,
+    experiment_of,
+    psis,
+    study,
+)
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.model.census import CensusData, ExperimentDesign
+from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator
+
+NAMES = ("k_ovi", "T_let_egg", "dT_egg")
+
+
+def toy_draws(n: int, seed: int, t_let_sd: float = 1.5, dt_sd: float = 0.3) -> ParameterDraws:
+    """Draws of a toy posterior: k_ovi +-10 %, the egg limb's T_let and dT as uncertain as
+    asked (0: known), cage sd 0.2 (the paper's other parameters fixed)."""
+    rng = np.random.default_rng(seed)
+    paper = paper_parameters()
+    k_ovi = paper.theta()[list(paper_parameters().theta_names()).index("k_ovi")] \
+        if hasattr(paper, "theta_names") else None
+    from bsf_robust.model.equations import THETA_INDEX
+
+    centre = paper.theta()
+    k_ovi = centre[THETA_INDEX["k_ovi"]]
+    values = np.column_stack([k_ovi * np.exp(0.1 * rng.standard_normal(n)),
+                              39.5 + t_let_sd * rng.standard_normal(n),
+                              2.0 * np.exp(dt_sd * rng.standard_normal(n))])
+    draws = ParameterDraws(NAMES, values, "toy", np.full(n, 0.2), np.ones((n, 1)), ("c",),
+                           (20.0, 32.0))
+    return draws.subset(np.flatnonzero(draws.valid(paper)))
+
+
+def outcome(design: ExperimentDesign, draws: ParameterDraws, row: int, z: float, seed: int
+            ) -> np.ndarray:
+    cage = draws.subset([row]).with_cage_effects(np.array([z]), "truth")
+    states = BatchSimulator(design.schedule.n_days).run(
+        cage.theta(paper_parameters(), design.cage), design.schedule)
+    return ObservationNoise(missing_fraction=0.0).sample(
+        measure(states), np.random.default_rng(seed), np.array([0.1]), blanks=False)[0]
+
+
+@pytest.mark.parametrize("z", [0.3, -3.0])
+def test_the_integrated_likelihood_is_the_brute_force_quadrature(z):
+    """Each draw's likelihood of a hot cage's census with its effect integrated out: the
+    spline over 9 simulated effects against the census simulated at 2,401 effects and
+    integrated directly, for a typical cage and an outlying one (z = -3, where Monte Carlo
+    over the prior's effects is worst)."""
+    design = ExperimentDesign("hot", Cage(), Schedule.constant(35.0, 12.0, 8))
+    draws = toy_draws(6, 1)
+    observed = outcome(design, draws, 2, z, 5)
+    sigma = np.full(len(draws), 0.1)
+    fast = EffectIntegral.of(design, draws, paper_parameters(), 9).log_likelihood(observed,
+                                                                                sigma)
+    grid = np.linspace(-6.0, 6.0, 2401)
+    pairs = ObservationPairs.of(CensusData((experiment_of(design, observed),)))
+    exact = []
+    for i in range(len(draws)):
+        cages = draws.subset(np.full(grid.size, i)).with_cage_effects(grid, "grid")
+        states = BatchSimulator(8).run(cages.theta(paper_parameters(), design.cage),
+                                       design.schedule)
+        log_l = pairs.log_likelihood(measure(states).reshape(grid.size, -1),
+                                     np.full(grid.size, 0.1))
+        exact.append(np.log(np.trapezoid(np.exp(log_l - log_l.max()) * stats.norm.pdf(grid),
+                                         grid)) + log_l.max())
+    exact = np.array(exact)
+    w_fast, w_exact = (np.exp(v - v.max()) / np.exp(v - v.max()).sum() for v in (fast, exact))
+    np.testing.assert_allclose(w_fast, w_exact, atol=1e-3)
+    np.testing.assert_allclose(fast, exact, atol=0.01)
+
+
+def test_pareto_smoothing_finds_the_known_tail():
+    """Importance weights of a normal target of sd s under a standard normal proposal have a
+    Pareto tail of shape k = 1 - 1/s^2 (s > 1), none for s < 1: k-hat below 0.5 for s = 0.8,
+    about 0.75 (over the 0.7 that triggers a refit) for s = 2; the ESS of the light case is
+    near its analytic value n / E[w^2] (normalised w)."""
+    x = np.random.default_rng(3).standard_normal(20_000)
+    for s, low, high in ((0.8, -np.inf, 0.5), (2.0, 0.7, 0.85)):
+        log_w = stats.norm.logpdf(x, scale=s) - stats.norm.logpdf(x)
+        w, khat, ess = psis(log_w)
+        assert low < khat < high, (s, khat)
+        assert w.sum() == pytest.approx(1.0)
+    # s = 0.8: E_q[w^2] = 1 / (s^2 sqrt(2 - 1/s^2)) for a N(0, s^2) target
+    s = 0.8
+    w, _, ess = psis(stats.norm.logpdf(x, scale=s) - stats.norm.logpdf(x))
+    assert ess == pytest.approx(x.size * s ** 2 * np.sqrt(2 / s ** 2 - 1), rel=0.05)
+
+
+def test_a_weighted_risk_is_the_risk_of_the_replicated_sample():
+    rng = np.random.default_rng(0)
+    losses = rng.normal(size=41)
+    counts = rng.integers(1, 5, size=41)
+    for mode, alpha in (("mean", 0.1), ("cvar", 0.1), ("cvar", 0.37), ("worst", 0.1)):
+        assert risk_measure(losses, mode, alpha, counts) == pytest.approx(
+            risk_measure(np.repeat(losses, counts), mode, alpha), rel=1e-12)
+    zero = counts.copy()
+    zero[np.argmax(losses)] = 0
+    assert risk_measure(losses, "worst", weights=zero) == np.sort(losses)[-2]
+
+
+def test_the_blank_sheet_reads_back_as_the_design(tmp_path):
+    """design.csv's form: the census schema with the observation cells empty, which the
+    census reader takes (as --candidates does) with the climate, feed and N0 intact."""
+    designs = default_candidates(DesignSettings(days=10), (20.0, 32.0))
+    temps = [max(d.schedule.temperature_c) for d in designs]
+    assert min(temps) <= 32.0 and max(temps) > 32.0 and len(set(d.name for d in designs)) == \
+        len(designs)
+    design = designs[-1]
+    path = tmp_path / "design.csv"
+    path.write_text(CensusData((experiment_of(design, np.full((11, 3), np.nan)),)).to_csv_text())
+    back = CensusData.load(path).experiments[0]
+    np.testing.assert_array_equal(back.schedule.temperature_c, design.schedule.temperature_c)
+    np.testing.assert_array_equal(back.schedule.light_h, design.schedule.light_h)
+    assert back.cage == design.cage and np.isnan(back.egg_mass_mg).all()
+
+
+@pytest.mark.slow
+def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
+    """Two toy posteriors. With the egg limb known (T_let and dT fixed), no experiment can
+    change the plan: EVSI's 95 % CI includes 0 for a hot cage. With the limb uncertain
+    (T_let sd 1.5 C), a cage at 36 C is worth more than one at 25 C, inside the data."""
+    settings = DesignSettings(outcomes=8, scenarios=30, draws=400, days=8)
+    cage = Cage()
+    hot = ExperimentDesign("hot_36C", cage, Schedule.constant(36.0, 12.0, 8))
+    mild = ExperimentDesign("mild_25C", cage, Schedule.constant(25.0, 12.0, 8))
+    sigma = np.full(700, 0.1)
+    known = toy_draws(700, 2, t_let_sd=0.0, dt_sd=0.0)
+    result = study(settings, (hot,), known, sigma[:len(known)], paper_parameters(), None, None)
+    lo, hi = result["candidates"][0]["evsi_egg_mass_mg"]["ci"]
+    assert lo <= 0.0 <= hi, (lo, hi)
+    uncertain = toy_draws(700, 2)
+    result = study(settings, (hot, mild), uncertain, sigma[:len(uncertain)],
+                   paper_parameters(), None, None)
+    value = {r["name"]: r["evsi_egg_mass_mg"]["mean"] for r in result["candidates"]}
+    assert value["hot_36C"] > value["mild_25C"] + 1.0, value
+    assert result["recommended"] == "hot_36C"
