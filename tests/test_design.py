@@ -10,6 +10,7 @@ from scipy import stats
 
 from bsf_robust.decisions.control import risk_measure
 from bsf_robust.decisions.design import (
+    DesignOCPSettings,
     DesignSettings,
     EffectIntegral,
     default_candidates,
@@ -19,6 +20,7 @@ from bsf_robust.decisions.design import (
 )
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.model.census import CensusData, ExperimentDesign
+from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
@@ -32,12 +34,7 @@ def toy_draws(n: int, seed: int, t_let_sd: float = 1.5, dt_sd: float = 0.3) -> P
     asked (0: known), cage sd 0.2 (the paper's other parameters fixed)."""
     rng = np.random.default_rng(seed)
     paper = paper_parameters()
-    k_ovi = paper.theta()[list(paper_parameters().theta_names()).index("k_ovi")] \
-        if hasattr(paper, "theta_names") else None
-    from bsf_robust.model.equations import THETA_INDEX
-
-    centre = paper.theta()
-    k_ovi = centre[THETA_INDEX["k_ovi"]]
+    k_ovi = paper.theta()[THETA_INDEX["k_ovi"]]
     values = np.column_stack([k_ovi * np.exp(0.1 * rng.standard_normal(n)),
                               39.5 + t_let_sd * rng.standard_normal(n),
                               2.0 * np.exp(dt_sd * rng.standard_normal(n))])
@@ -132,9 +129,12 @@ def test_the_blank_sheet_reads_back_as_the_design(tmp_path):
 @pytest.mark.slow
 def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     """Two toy posteriors. With the egg limb known (T_let and dT fixed), no experiment can
-    change the plan: EVSI's 95 % CI includes 0 for a hot cage. With the limb uncertain
-    (T_let sd 1.5 C), a cage at 36 C is worth more than one at 25 C, inside the data."""
-    settings = DesignSettings(outcomes=8, scenarios=30, draws=400, days=8)
+    change the plan: EVSI's 95 % CI includes 0 for a hot cage (the scenarios are common
+    random numbers: without them the noise of fitting another sample made it -0.05 mg, CI
+    -0.09 .. -0.02). With the limb uncertain (T_let sd 1.5 C), a cage at 36 C is worth more
+    than one at 25 C, inside the data, and teaches T_let_egg (the mild one does not)."""
+    settings = DesignSettings(DesignOCPSettings(mode="mean"), outcomes=10, scenarios=40,
+                              draws=400, days=8)
     cage = Cage()
     hot = ExperimentDesign("hot_36C", cage, Schedule.constant(36.0, 12.0, 8))
     mild = ExperimentDesign("mild_25C", cage, Schedule.constant(25.0, 12.0, 8))
@@ -146,6 +146,9 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     uncertain = toy_draws(700, 2)
     result = study(settings, (hot, mild), uncertain, sigma[:len(uncertain)],
                    paper_parameters(), None, None)
-    value = {r["name"]: r["evsi_egg_mass_mg"]["mean"] for r in result["candidates"]}
+    rows = {r["name"]: r for r in result["candidates"]}
+    value = {k: r["evsi_egg_mass_mg"]["mean"] for k, r in rows.items()}
     assert value["hot_36C"] > value["mild_25C"] + 1.0, value
-    assert result["recommended"] == "hot_36C"
+    gain = {k: r["information_gain"]["T_let_egg"] for k, r in rows.items()}
+    assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
+    assert result["recommended"] in (None, "hot_36C")

@@ -71,8 +71,9 @@ def fake_run(tmp_path):
 
 
 ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "chance", "evaluate",
-       "cycle", "room", "feeds", "report"]
-OPERATIONS = ["cycle", "room", "feeds"]
+       "cycle", "room", "feeds", "design", "report"]
+#: The steps after the evaluation that read the posterior: operations and the design step.
+OPERATIONS = ["cycle", "room", "feeds", "design"]
 
 
 def test_every_step_runs_once_then_is_reused(fake_run):
@@ -358,8 +359,8 @@ def test_markdown_report_links_exist(quick_run):
 NOTEBOOKS = sorted((REPO / "notebooks").glob("0*.ipynb"))
 
 
-def test_the_seven_tutorials_are_there():
-    assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06", "07"]
+def test_the_eight_tutorials_are_there():
+    assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06", "07", "08"]
 
 
 def _execute(notebook: Path, root: Path) -> tuple[object, float]:

@@ -17,7 +17,8 @@ WITH_SETTINGS = [c for c in COMMANDS if c.settings is not None]
 REQUIRED = {"fit": ["--data", "x", "--out", "o"], "calibrate": ["--data", "x", "--out", "o"],
             "evaluate": ["--schedule", "s", "--out", "o"], "synth": ["--out", "o"],
             "replan": ["--census", "c", "--posterior", "p", "--out", "o"],
-            "closed-loop": ["--posterior", "p", "--out", "o"]}
+            "closed-loop": ["--posterior", "p", "--out", "o"],
+            "design": ["--posterior", "p", "--out", "o"]}
 
 
 def parse(name: str, *extra: str):

@@ -671,19 +671,31 @@ def risk_measure(objectives, mode: str, alpha: float = 0.1, weights=None) -> flo
     Uryasev's ``eta + E[(L - eta)+] / alpha``) or the maximum (``worst``). ``weights``
     (normalised here): the same of a weighted sample, e.g. importance-weighted draws; the
     worst case is then the largest objective of positive weight."""
-    values = np.asarray(objectives, dtype=float).ravel()
-    w = (np.full(values.size, 1.0 / values.size) if weights is None
-         else np.asarray(weights, dtype=float).ravel() / np.sum(weights))
+    if weights is not None:
+        return _weighted_risk(np.asarray(objectives, dtype=float).ravel(),
+                              np.asarray(weights, dtype=float).ravel(), mode, alpha)
+    worst_first = np.sort(np.asarray(objectives, dtype=float).ravel())[::-1]
+    if mode in ("nominal", "mean"):
+        return float(worst_first.mean())
+    if mode == "worst":
+        return float(worst_first[0])
+    k = alpha * worst_first.size
+    full = int(np.floor(k))
+    part = (k - full) * worst_first[full] if full < worst_first.size else 0.0
+    return float((worst_first[:full].sum() + part) / k)
+
+
+def _weighted_risk(values: np.ndarray, weights: np.ndarray, mode: str, alpha: float) -> float:
+    """:func:`risk_measure` of a weighted sample: the worst scenarios until their weight
+    reaches alpha, the boundary one by its fraction (equal weights give the same)."""
     order = np.argsort(-values, kind="stable")
-    worst_first, w = values[order], w[order]
+    worst_first, w = values[order], weights[order] / weights.sum()
     if mode in ("nominal", "mean"):
         return float(w @ worst_first)
     if mode == "worst":
         return float(worst_first[w > 0][0])
-    # The worst scenarios until their weight reaches alpha, the boundary one by its fraction.
     before = np.concatenate([[0.0], np.cumsum(w)[:-1]])
-    share = np.clip(alpha - before, 0.0, w)
-    return float(share @ worst_first / alpha)
+    return float(np.clip(alpha - before, 0.0, w) @ worst_first / alpha)
 
 
 def _final(stats: dict, key: str) -> float:

@@ -235,28 +235,35 @@ class Context:
         current = ctx.plan(uniform, (Schedule.benchmark(settings.ocp.n_days),), progress)
         return replace(ctx, current=current)
 
-    def scenario_theta(self, draws: ParameterDraws, weights: np.ndarray, stream: int
-                       ) -> np.ndarray:
-        """S new cages resampled by weight (seeded), each with a fresh effect."""
-        rng = np.random.default_rng([self.settings.seed, 22, stream])
-        pick = rng.choice(len(draws), size=self.settings.scenarios, p=weights)
-        cages = draws.subset(pick).with_cage_effects(
-            rng.standard_normal(pick.size), draws.source)
-        return cages.theta(self.params, self.settings.cage.cage())
+    def scenario_theta(self, draws: ParameterDraws, weights: np.ndarray) -> np.ndarray:
+        """S new cages by systematic resampling of ``draws`` by weight, with common random
+        numbers: one seeded order of the draws, one offset, and each draw's fresh effect
+        fixed, for every plan. Uniform weights pick S draws evenly spread in that order; an
+        outcome that hardly moves the weights picks the same ones, so its plan is the
+        current plan and the paired difference 0 rather than the noise of fitting another
+        sample (the bias that made an uninformative experiment look harmful)."""
+        rng = np.random.default_rng([self.settings.seed, 22])
+        order = rng.permutation(len(draws))
+        offset = rng.random()
+        cumulative = np.cumsum(weights[order])
+        points = (np.arange(self.settings.scenarios) + offset) / self.settings.scenarios
+        pick = order[np.minimum(np.searchsorted(cumulative, points * cumulative[-1]),
+                                len(draws) - 1)]
+        cages = draws.new_cages(self.settings.seed, stream=22)
+        return cages.theta(self.params, self.settings.cage.cage(), pick)
 
-    def plan(self, weights: np.ndarray, starts: tuple[Schedule, ...], progress=None,
-             draws: ParameterDraws | None = None, stream: int = 0) -> Schedule:
-        """The plan over S new cages of the planning half (or of ``draws``) by weight: the
-        OCP's own multistart (:func:`optimize`)."""
-        draws = self.weighted.subset(self.plan_rows) if draws is None else draws
-        theta = self.scenario_theta(draws, weights, stream)
+    def plan(self, weights: np.ndarray, starts: tuple[Schedule, ...], progress=None
+             ) -> Schedule:
+        """The plan over S new cages of the planning half by weight: the OCP's own
+        multistart (:func:`optimize`)."""
+        theta = self.scenario_theta(self.weighted.subset(self.plan_rows), weights)
         return optimize(theta, self.settings.ocp, starts, progress).schedule
 
-    def replan(self, weights: np.ndarray, draws: ParameterDraws, stream: int) -> Schedule:
+    def replan(self, weights: np.ndarray, draws: ParameterDraws) -> Schedule:
         """An outcome's plan: one solve warm from the current plan (where the re-optimised
         plan lies close to it, as for most outcomes, a few iterations), on a solver built
         once per process; the full multistart only where that solve fails."""
-        theta = self.scenario_theta(draws, weights, stream)
+        theta = self.scenario_theta(draws, weights)
         key = (self.key, theta.shape[0])
         if key not in _OPTIMIZERS:
             _OPTIMIZERS.clear()
@@ -309,7 +316,9 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
         measure(states), rng, ctx.outcome_sigma[[k]], blanks=False)[0]
     log_w = _integral(ctx, design).log_likelihood(observed, ctx.sigma)
     w, khat, ess = psis(log_w)
-    refit = bool(khat > s.max_khat)
+    # Without the census (a posterior file with no observed_data, or toy draws) there is
+    # nothing to refit: the smoothed weights stand, and the outcome counts as untrusted.
+    refit = bool(khat > s.max_khat) and ctx.census is not None
     if refit:
         draws, w_all, refit_khat = _refit(ctx, design, observed, j)
         half = len(draws) // 2
@@ -325,7 +334,7 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
         w_plan, w_value = _normalised(w[ctx.plan_rows]), _normalised(w[ctx.value_rows])
         before, w_before = ctx.weighted, w
     try:
-        plan, failed = ctx.replan(w_plan, plan_draws, stream=1 + j), None
+        plan, failed = ctx.replan(w_plan, plan_draws), None
     except NumericalError as err:
         # Keeping the current plan is what a user whose re-optimisation fails does: this
         # outcome then adds 0, so EVSI stays a lower bound rather than an unknown.
@@ -365,8 +374,6 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, j: int
     approximation corrected by Pareto-smoothed importance weights."""
     from ..inference.calibrate import Calibration
 
-    if ctx.census is None:
-        raise InputError("a refit needs the posterior's census (its observed_data)")
     exp = experiment_of(design, observed)
     census = CensusData((*ctx.census.experiments, exp), ctx.census.provenance,
                         f"{ctx.census.source} + outcome {j} of {design.name}")
@@ -407,6 +414,8 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "median_ess": float(np.median([r["ess"] for r in rows])),
             "max_khat": float(max(r["khat"] for r in rows)),
             "refits": int(sum(r["refit"] for r in rows)),
+            "untrusted": int(sum(r["khat"] > settings.max_khat and not r["refit"]
+                                 for r in rows)),
             "failed_plans": int(sum(r["failed_plan"] is not None for r in rows))}
 
 

@@ -19,9 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..core.errors import InputError, NumericalError
+from ..core.parallel import Execution
 from ..core.progress import steps as progress_steps
 from ..core.settings import Settings, option, to_dict
 from ..decisions.control import OCPSettings
+from ..decisions.design import DesignOCPSettings, DesignSettings
 from ..inference.priors import CalibrationSettings
 from .artefacts import Artefact, Manifest, freshness, input_hash
 from .report import ReportSettings
@@ -116,9 +118,15 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
                                                    seed=seed + 5,
                                                    held_out=validation["held_out"]),
              params, ("calibrate",)),
+        # Quick: three outcomes of a few candidates on a short experiment; default: SPEC
+        # section 10's 32 outcomes (about 5 minutes on 2 workers).
+        Step("design", "design", DesignSettings(
+            DesignOCPSettings(mode="mean"), days=8, outcomes=3, scenarios=20, draws=200,
+            seed=seed) if quick else DesignSettings(seed=seed, execution=Execution(workers=2)),
+             params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
              ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate",
-              *OPERATIONS)),
+              *OPERATIONS, "design")),
     ]
 
 
@@ -171,6 +179,9 @@ def run_step(step: Step, settings: PipelineSettings, inputs: dict[str, str],
         plans = [stages.PlanArtefact.load(run / name).named() for name in step.after
                  if name != "calibrate"]
         return stages.run_evaluate(step.settings, plans, draws, params, inputs, log)
+    if step.stage == "design":
+        return stages.run_design(step.settings, run / "calibrate", params, None, inputs,
+                                 progress=log)
     if step.stage == "report":
         return render(RunArtefacts.load(run), inputs, step.settings)
     raise ValueError(f"unknown stage {step.stage}")

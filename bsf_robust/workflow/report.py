@@ -18,6 +18,7 @@ from pathlib import Path
 from ..core.errors import InputError
 from ..core.settings import Settings, describe, from_dict, option, to_dict
 from ..decisions.control import Economics, OCPSettings
+from ..decisions.design import DesignSettings
 from ..inference.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
 from ..model.parameters import paper_parameters
 from ..model.schedule import Schedule
@@ -25,6 +26,7 @@ from ..model.simulate import Integrator, Simulator
 from .artefacts import Artefact, Manifest
 from .plots import plot_schedule_drivers, plot_trajectories, png
 from .stages import (
+    DesignArtefact,
     EvaluateSettings,
     EvaluationArtefact,
     FitArtefact,
@@ -40,7 +42,7 @@ from .stages import (
 PAPER_TABLE_III = {"benchmark": (350, 224, 447.6, "> 10"), "optimal control": (370, 72, 506.5, 6)}
 SETTINGS_OF = {"fit": FitSettings, "calibrate": CalibrationSettings,
                "sensitivity": SensitivitySettings, "optimize": OptimizeSettings,
-               "evaluate": EvaluateSettings}
+               "evaluate": EvaluateSettings, "design": DesignSettings}
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,7 @@ class RunArtefacts:
     plans: dict[str, PlanArtefact]  # by mode label: nominal, mean, cvar0.1, ...
     evaluation: EvaluationArtefact
     operations: dict[str, PlanArtefact] = field(default_factory=dict)  # by PlanArtefact.kind
+    design: DesignArtefact | None = None
 
     @classmethod
     def load(cls, run: str | Path) -> RunArtefacts:
@@ -82,7 +85,8 @@ class RunArtefacts:
             raise InputError("no nominal plan among the artefacts", str(run))
         return cls(str(run), one(FitArtefact), one(PosteriorArtefact), one(SensitivityArtefact),
                    {p.label: p for p in sorted(plans, key=lambda p: p.label != "nominal")},
-                   one(EvaluationArtefact), {p.kind: p for p in every if p.kind != "plan"})
+                   one(EvaluationArtefact), {p.kind: p for p in every if p.kind != "plan"},
+                   one(DesignArtefact) if DesignArtefact.STAGE in found else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -339,6 +343,7 @@ the robust schedule, with 95 % confidence intervals.""")
                "Egg mass over time on held-out draws (median, 25-75 % and 5-95 % bands).")
 
     _operations(doc, run)
+    _design(doc, run)
 
     versions = {p: version(p) for p in ("bsf-robust", "casadi", "numpy", "scipy", "pymc",
                                         "arviz", "SALib", "matplotlib")}
@@ -348,7 +353,8 @@ Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v i
 <code>{post.manifest.source[:12]}</code>. Every setting of every step:""")
     steps = [("data check", run.data_check), ("calibrate", post), ("sensitivity", sens),
              *((f"optimize {k}", p) for k, p in run.plans.items()), ("evaluate", evaluation),
-             *((f"optimize {k}", p) for k, p in run.operations.items())]
+             *((f"optimize {k}", p) for k, p in run.operations.items()),
+             *((("design", run.design),) if run.design is not None else ())]
     doc.table(["step", "setting", "value", "meaning"], [
         [step, name, value, meaning] for step, artefact in steps
         for name, value, meaning in describe(from_dict(SETTINGS_OF[artefact.manifest.stage],
@@ -400,6 +406,42 @@ female): its egg production multiplier k_fed2 is the larger, as printed in the p
                      f"{median['model']['water'][key]:.2f}"])
     doc.table(["figure", "published", *(f"model, {f}" for f in feeds),
                "posterior median, water"], rows)
+
+
+def _design(doc: _Doc, run: RunArtefacts) -> None:
+    """Which experiment next (SPEC section 10): EVSI per candidate and the recommendation."""
+    if run.design is None:
+        return
+    s = run.design.summary
+    settings = from_dict(DesignSettings, run.design.manifest.settings)
+    best = s["recommended"]
+    doc.section("design", "Which experiment next: the value of sample information", f"""
+The plans above hedge where the data do not reach. Each candidate experiment below (one cage
+of {settings.cage.n0:g} + {settings.cage.n0:g} flies with {html.escape(settings.cage.feed)},
+{settings.days} days) was simulated {settings.outcomes} times from the posterior predictive of
+a new cage; each outcome's posterior (importance weights, Pareto-smoothed; a Laplace refit where
+k-hat > {settings.max_khat:g}) re-optimised the {html.escape(s['mode'])} plan over
+{settings.scenarios} new cages, valued against the current plan on other cages. EVSI is the
+mean gain with its 95 % CI over the outcomes; the net value counts {settings.future_cages}
+future cages against the eggs the experiment's cage does not lay as a production cage
+({s['production_egg_mass_mg']:.1f} mg under the current plan).
+{f"<b>Recommended: {html.escape(best)}</b>: run it (design.csv is its census sheet), append "
+ "its census to the data, calibrate and plan again." if best else
+ "<b>No candidate's EVSI lies above 0 with confidence</b>: the data already teach what the "
+ "plan needs, or the candidates do not reach it."}""")
+    doc.table(["candidate", "hottest (C)", "EVSI mg/cage (95 % CI)", "EVSI objective",
+               "info. gain T_let_egg (nats)", "cost (mg)", "net value (mg)", "max k-hat",
+               "refits", "failed plans"], [
+        [r["name"], f"{max(r['temperature_c']):g}",
+         f"{r['evsi_egg_mass_mg']['mean']:.2f} ({_ci(r['evsi_egg_mass_mg'], 3)})",
+         f"{r['evsi_objective']['mean']:.4g}",
+         _f(r["information_gain"].get("T_let_egg"), 3), _f(r["cost_egg_mass_mg"]),
+         _f(r["net_value_egg_mass_mg"]["mean"]), _f(r["max_khat"], 2),
+         f"{r['refits']}/{r['outcomes']}", str(r["failed_plans"])]
+        for r in s["candidates"]])
+    doc.figure("design.png", run.design.figures["design.png"],
+               "EVSI per candidate (red: recommended) and the posterior egg curve with each "
+               "candidate's hottest temperature; grey: the data's temperatures.")
 
 
 def _operations(doc: _Doc, run: RunArtefacts) -> None:

@@ -1,0 +1,122 @@
+"""The design loop in the reference world (issue 22, SPEC section 10): which experiment, what
+it is worth, and what it does once run.
+
+Run: `.venv/bin/python benchmarks/design_loop.py --posterior runs/all/calibrate
+[--outcomes 32 --workers 2] [--draws 500 --chains 2]`. Steps, in one run:
+
+1. ``bsf-robust design`` on the shipped census's posterior (default candidates and settings):
+   the time, EVSI per candidate and the recommendation.
+2. For the recommended experiment and two naive ones (another cage at 25 C; one at the data's
+   hottest temperature): the cage synthesised in the TRUTH (data/worlds/reference.toml, its
+   cage sd and noise, the project's generator), appended to the census, the model
+   recalibrated (``--chains`` x (``--draws`` + ``--draws``)) and the CVaR(0.1) plan over 100
+   new cages made; judged on 2,000 new cages of the truth against the world's best plan
+   (mean mode over 100 of its own new cages) and the benchmark, with the plan's own
+   prediction (held-out mean of its posterior's new cages) against the truth.
+3. The same for the posterior without any experiment (the before).
+
+Writes benchmarks/design_loop.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bsf_robust.core.parallel import Execution
+from bsf_robust.decisions.control import EGG, OCPSettings, optimize
+from bsf_robust.decisions.design import DesignSettings, default_candidates
+from bsf_robust.decisions.replan import census_of, load_posterior
+from bsf_robust.inference.calibrate import calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import CensusData, World, synthesize
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.stages import OptimizeSettings, run_design, run_optimize
+
+ROOT = Path(__file__).resolve().parents[1]
+WORLD = ROOT / "data" / "worlds" / "reference.toml"
+
+
+def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
+    theta = np.tile(world.params.theta(Cage()), (n, 1))
+    theta[:, THETA_INDEX["k_ovi"]] *= np.exp(
+        world.cage_sd * np.random.default_rng([seed, 31]).standard_normal(n))
+    return theta
+
+
+def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray) -> dict:
+    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth and its own prediction."""
+    plan = run_optimize(OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1), "100",
+                                         held_out=1000), paper_parameters(), draws, {})
+    truth = BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG]
+    return {"truth_mg": float(truth.mean()),
+            "predicted_mg": plan.summary["held_out"]["egg_mass_mg"],
+            "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--posterior", default="runs/all/calibrate")
+    parser.add_argument("--outcomes", type=int, default=32)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--draws", type=int, default=500)
+    parser.add_argument("--chains", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/design_loop.json")
+    args = parser.parse_args()
+    world, params = World.load(WORLD), paper_parameters()
+    settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
+    clock = time.perf_counter()
+    design = run_design(settings, Path(args.posterior), params, None, {}, progress=print)
+    seconds = time.perf_counter() - clock
+    summary = design.summary
+    print(f"design: {seconds:.0f} s, recommended {summary['recommended']}")
+    draws, _, idata = load_posterior(Path(args.posterior))
+    census = census_of(idata)
+    judge_theta = truth_cages(world, 2000, 1)
+    best_plan = optimize(truth_cages(world, 100, 2), OCPSettings(mode="mean")).schedule
+    best = float(BatchSimulator(14).run(judge_theta, best_plan)[:, -1, EGG].mean())
+    bench = float(BatchSimulator(14).run(judge_theta, Schedule.benchmark())[:, -1, EGG].mean())
+    out = {"design_seconds": round(seconds, 1), "recommended": summary["recommended"],
+           "evsi": {r["name"]: {"egg_mass_mg": r["evsi_egg_mass_mg"],
+                                "objective": r["evsi_objective"], "refits": r["refits"],
+                                "max_khat": r["max_khat"], "min_ess": r["min_ess"],
+                                "information_gain": r["information_gain"]}
+                    for r in summary["candidates"]},
+           "world_best_mg": best, "benchmark_mg": bench, "plans": {}}
+    before = plan_and_judge(draws, judge_theta)
+    out["plans"]["no experiment"] = before | {"ratio_to_best": before["truth_mg"] / best}
+    print(f"before: {before}, best {best:.1f}, benchmark {bench:.1f}", flush=True)
+    hottest = draws.data_temperature_range_c[1]
+    designs = {d.name: d for d in default_candidates(settings, draws.data_temperature_range_c)}
+    chosen = [summary["recommended"], "constant_25C", f"constant_{hottest:g}C"]
+    for k, name in enumerate(dict.fromkeys(n for n in chosen if n)):
+        cage = designs[name]
+        effect = np.exp(world.cage_sd * np.random.default_rng([7, k]).standard_normal(1))
+        new = synthesize((cage,), world.params, seed=100 + k, observation=world.noise,
+                         cage_effects=effect)
+        grown = CensusData((*census.experiments, *new.experiments),
+                           census.provenance, f"census + {name}")
+        clock = time.perf_counter()
+        idata2, diag, _, _ = calibrate(grown, CalibrationSettings(
+            draws=args.draws, tune=args.draws, chains=args.chains), progressbar=False)
+        result = plan_and_judge(ParameterDraws.from_idata(idata2), judge_theta)
+        result |= {"ratio_to_best": result["truth_mg"] / best,
+                   "prediction_error": result["predicted_mg"] / result["truth_mg"] - 1,
+                   "calibration_seconds": round(time.perf_counter() - clock, 1),
+                   "divergences": diag.divergences, "max_r_hat": diag.max_r_hat}
+        out["plans"][name] = result
+        print(f"{name}: {result}", flush=True)
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
