@@ -164,6 +164,7 @@ def run(census: CensusData, settings: CalibrationSettings) -> dict:
             "divergences": int(stats["diverging"].sum()),
             "draws": int(stats["diverging"].size),
             "max_r_hat": round(float(summary["r_hat"].max()), 4),
+            "max_r_hat_of": str(summary["r_hat"].idxmax()),
             "min_ess_bulk": round(float(ess.min()), 0),
             "ess_bulk": {n: round(float(ess[n]), 0) for n in ("T_let_egg", "dT_egg", hot)
                          if n in ess.index},

@@ -109,7 +109,7 @@ world = World.load("../data/worlds/reference.toml")
 draws, _, idata = load_posterior(POSTERIOR)
 census = census_of(idata)
 rows = {r["name"]: r for r in s["candidates"]}
-name = s["recommended"] or max(rows, key=lambda n: rows[n]["evsi_egg_mass_mg"]["mean"])
+name = s["recommended"] or s["largest_evsi"]
 chosen = next(d for d in default_candidates(DesignSettings(days=rows[name]["days"]),
                                             draws.data_temperature_range_c)
               if d.name == name)

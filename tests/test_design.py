@@ -152,3 +152,44 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     gain = {k: r["information_gain"]["T_let_egg"] for k, r in rows.items()}
     assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
     assert result["recommended"] in (None, "hot_36C")
+
+
+def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    """No posterior, or a candidates file that is no census: exit 2 and one line naming the
+    file (and the line)."""
+    from bsf_robust.workflow.cli import main
+
+    assert main(["design", "--posterior", str(tmp_path / "none"), "--out",
+                 str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none" in err[0] and "not found" in err[0]
+    bad = tmp_path / "candidates.csv"
+    bad.write_text("experiment,day,temperature_c\nx,0,25\n")
+    assert main(["design", "--posterior", str(tmp_path / "none"), "--candidates", str(bad),
+                 "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "candidates.csv:1:" in err[0] and "header" in err[0]
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
+    """``all``'s design step: design.json in SPEC section 10's names, the sheet of the
+    recommended (or largest-EVSI) experiment readable as a census of its climate, and the
+    report's section."""
+    import json
+
+    run, reports, _ = quick_run
+    doc = json.loads((run / "design" / "design.json").read_text())
+    keys = {"name", "temperature_c", "light_h", "feed", "n0", "days", "evsi_egg_mass_mg",
+            "evsi_objective", "information_gain", "expected_egg_mass_mg", "cost_egg_mass_mg",
+            "net_value_egg_mass_mg", "future_cages", "outcomes", "min_ess", "max_khat",
+            "refits"}
+    assert all(keys <= set(c) for c in doc["candidates"])
+    assert doc["recommended"] in (None, *(c["name"] for c in doc["candidates"]))
+    chosen = doc["recommended"] or doc["largest_evsi"]
+    row = next(c for c in doc["candidates"] if c["name"] == chosen)
+    sheet = CensusData.load(run / "design" / "design.csv").experiments[0]
+    assert sheet.name == chosen and sheet.schedule.temperature_c.tolist() == row["temperature_c"]
+    assert all(c["outcomes"] == 3 for c in doc["candidates"])
+    md = (reports / "report.md").read_text()
+    assert "## Which experiment next: the value of sample information" in md

@@ -423,9 +423,10 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
           draws: ParameterDraws, sigma: np.ndarray, params: ParameterSet,
           census: CensusData | None, calibration: CalibrationSettings | None,
           store=None, progress=None) -> dict:
-    """EVSI of every candidate (``design.json``'s content): ``candidates`` and
+    """EVSI of every candidate (``design.json``'s content): ``candidates``,
     ``recommended`` (the largest EVSI in egg mass whose CI lies above 0; None if none
-    does), plus the current plan and its production cage's expected eggs."""
+    does) and ``largest_evsi`` (whatever its CI), plus the current plan and its production
+    cage's expected eggs."""
     if not candidates:
         raise InputError("no candidate experiments")
     names = [d.name for d in candidates]
@@ -443,7 +444,9 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
                       settings, production, sd) for d in candidates]
     positive = [r for r in rows if r["evsi_egg_mass_mg"]["ci"][0] > 0]
     best = max(positive, key=lambda r: r["evsi_egg_mass_mg"]["mean"], default=None)
+    largest = max(rows, key=lambda r: r["evsi_egg_mass_mg"]["mean"])
     return {"candidates": rows, "recommended": best["name"] if best else None,
+            "largest_evsi": largest["name"],
             "current_plan_temperature_c": ctx.current.temperature_c.tolist(),
             "current_plan_light_h": ctx.current.light_h.tolist(),
             "production_egg_mass_mg": production,

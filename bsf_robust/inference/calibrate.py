@@ -408,6 +408,12 @@ class Calibration:
         step = 1e-5
         rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
                          for e in np.eye(mode.size)])
+        if not np.all(np.isfinite(rows)):
+            # The density is not finite next to the point (its states overflow there, as
+            # where no mode was found): a unit metric that NUTS then adapts, not a NaN one.
+            print("warning: the log density's curvature at the Laplace point is not finite: "
+                  "NUTS starts from a unit metric", file=sys.stderr)
+            return mode, np.eye(mode.size)
         eigenvalues, vectors = np.linalg.eigh(-(rows + rows.T) / 2)
         cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
         return mode, cov

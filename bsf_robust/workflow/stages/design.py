@@ -76,17 +76,17 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     summary = study(settings, designs, draws, sigma, params, census, calibration, store,
                     progress)
     best = summary["recommended"]
-    chosen = next((d for d in designs if d.name == best), None)
-    sheet = ""
-    if chosen is not None:
-        row = next(r for r in summary["candidates"] if r["name"] == best)
-        blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
-        sheet = CensusData((experiment_of(chosen, blank),), (
-            f"recommended by bsf-robust design: EVSI {row['evsi_egg_mass_mg']['mean']:.3g} mg "
-            f"per future cage (95 % CI {row['evsi_egg_mass_mg']['ci'][0]:.3g} .. "
-            f"{row['evsi_egg_mass_mg']['ci'][1]:.3g})",
-            "fill in females_alive, males_alive and egg_mass_mg each day, append to the "
-            "census and calibrate")).to_csv_text()
+    name = best or summary["largest_evsi"]
+    chosen = next(d for d in designs if d.name == name)
+    row = next(r for r in summary["candidates"] if r["name"] == name)
+    evsi = row["evsi_egg_mass_mg"]
+    blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
+    sheet = CensusData((experiment_of(chosen, blank),), (
+        ("recommended" if best else "NOT recommended (its EVSI's CI includes 0), the largest "
+         "EVSI") + f" by bsf-robust design: {evsi['mean']:.3g} mg per future cage (95 % CI "
+        f"{evsi['ci'][0]:.3g} .. {evsi['ci'][1]:.3g})",
+        "fill in females_alive, males_alive and egg_mass_mg each day, append to the census "
+        "and calibrate")).to_csv_text()
     limbs = {n: draws.values[:, draws.names.index(n)] for n in ("T_let_egg", "dT_egg")
              if n in draws.names}
     band = logan10_draws("egg", limbs, params.curve("egg"))
