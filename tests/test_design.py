@@ -92,7 +92,7 @@ def test_pareto_smoothing_finds_the_known_tail():
         w, khat, ess = psis(log_w)
         assert low < khat < high, (s, khat)
         assert w.sum() == pytest.approx(1.0)
-    # s = 0.8: E_q[w^2] = 1 / (s^2 sqrt(2 - 1/s^2)) for a N(0, s^2) target
+    # s = 0.8: E_q[w^2] = 1 / (s^2 sqrt(2 / s^2 - 1)) for a N(0, s^2) target
     s = 0.8
     w, _, ess = psis(stats.norm.logpdf(x, scale=s) - stats.norm.logpdf(x))
     assert ess == pytest.approx(x.size * s ** 2 * np.sqrt(2 / s ** 2 - 1), rel=0.05)
@@ -151,7 +151,8 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     assert value["hot_36C"] > value["mild_25C"] + 1.0, value
     gain = {k: r["information_gain"]["T_let_egg"] for k, r in rows.items()}
     assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
-    assert result["recommended"] in (None, "hot_36C")
+    best = result["recommended"]
+    assert best is None or rows[best]["net_value_egg_mass_mg"]["ci"][0] > 0
 
 
 def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -191,5 +192,9 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     sheet = CensusData.load(run / "design" / "design.csv").experiments[0]
     assert sheet.name == chosen and sheet.schedule.temperature_c.tolist() == row["temperature_c"]
     assert all(c["outcomes"] == 3 for c in doc["candidates"])
+    for c in doc["candidates"]:  # a NaN would drop a candidate from the ranking unseen
+        assert np.isfinite([c["evsi_egg_mass_mg"]["mean"], c["evsi_objective"]["mean"],
+                            c["net_value_egg_mass_mg"]["mean"]]).all()
+        assert 0 <= c["refits"] + c["untrusted"] <= c["outcomes"]
     md = (reports / "report.md").read_text()
     assert "## Which experiment next: the value of sample information" in md

@@ -10,7 +10,10 @@ y the experiment's census drawn from the predictive of a new cage (a posterior d
 cage effect, the observation noise). Since ``E_y[E(J(u0) | data, y)] = E(J(u0) | data)`` for
 the current plan u0, EVSI is the mean over outcomes of the paired difference
 ``E(J(u_y) | data, y) - E(J(u0) | data, y)``, u_y the plan re-optimised under the posterior
-given y (warm from u0). Per outcome:
+given y (warm from u0). In CVaR mode the identity does not hold (CVaR is concave in
+mixtures: ``E_y[CVaR(u0 | y)] <= CVaR(u0 | data)``); the paired mean reported is then the
+value of changing the plan, ``E_y[CVaR(u0 | y) - CVaR(u_y | y)]``, not the drop in risk that
+learning alone brings. Per outcome:
 
 * The posterior given y: the posterior draws weighted by the experiment's likelihood
   (:class:`~bsf_robust.model.observation.ObservationPairs`), its own cage effect integrated
@@ -56,7 +59,7 @@ from ..model.observation import ObservationNoise, ObservationPairs, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
-from .control import MODES, OCPSettings, ScheduleOptimizer, optimize, risk_measure
+from .control import OCPSettings, ScheduleOptimizer, optimize, risk_measure
 
 
 @dataclass(frozen=True)
@@ -66,8 +69,9 @@ class DesignOCPSettings(OCPSettings):
 
     n_days: int = option(14, "the plan's horizon in days", minimum=1, maximum=366,
                          flag="--plan-days", metavar="N")
-    mode: str = option("cvar", "mean, cvar (at --alpha) or worst: the plan over S new cages "
-                       "whose value the experiment may raise", choices=MODES[1:])
+    mode: str = option("cvar", "mean or cvar (at --alpha): the plan over S new cages whose "
+                       "value the experiment may raise (the worst case of a weighted sample "
+                       "ignores its weights)", choices=("mean", "cvar"))
 
 
 @dataclass(frozen=True)
@@ -165,9 +169,13 @@ class EffectIntegral:
         # the others (its weight is nil either way).
         finite = np.where(np.isfinite(at_nodes), at_nodes, np.nan)
         floor = np.nanmin(finite, axis=1, keepdims=True) - 1e3
+        whole = np.isfinite(finite).all(axis=1)
         at_nodes = np.where(np.isfinite(finite), finite, np.nan_to_num(floor, nan=-1e300))
         grid = np.arange(self.z[0], self.z[-1] + 1e-9, 0.01)
         fine = CubicSpline(self.z, at_nodes, axis=1)(grid)
+        # A spline overshoots next to such a step (by ~100 nats in a test): linear there.
+        for i in np.flatnonzero(~whole):
+            fine[i] = np.interp(grid, self.z, at_nodes[i])
         log_prior = stats.norm.logpdf(grid) + np.log(0.01)
         out = logsumexp(fine + log_prior, axis=1)
         return np.where(np.isfinite(out), out, -np.inf)
@@ -232,7 +240,7 @@ class Context:
                   Schedule.benchmark(settings.ocp.n_days), census, calibration,
                   digest.hexdigest()[:16])
         uniform = np.full(half, 1.0 / half)
-        current = ctx.plan(uniform, (Schedule.benchmark(settings.ocp.n_days),), progress)
+        current = ctx.plan(uniform, None, progress)  # the OCP's default starts
         return replace(ctx, current=current)
 
     def scenario_theta(self, draws: ParameterDraws, weights: np.ndarray) -> np.ndarray:
@@ -241,7 +249,8 @@ class Context:
         fixed, for every plan. Uniform weights pick S draws evenly spread in that order; an
         outcome that hardly moves the weights picks the same ones, so its plan is the
         current plan and the paired difference 0 rather than the noise of fitting another
-        sample (the bias that made an uninformative experiment look harmful)."""
+        sample (the bias that made an uninformative experiment look harmful); the slots'
+        fresh effects are common too."""
         rng = np.random.default_rng([self.settings.seed, 22])
         order = rng.permutation(len(draws))
         offset = rng.random()
@@ -249,10 +258,13 @@ class Context:
         points = (np.arange(self.settings.scenarios) + offset) / self.settings.scenarios
         pick = order[np.minimum(np.searchsorted(cumulative, points * cumulative[-1]),
                                 len(draws) - 1)]
-        cages = draws.new_cages(self.settings.seed, stream=22)
-        return cages.theta(self.params, self.settings.cage.cage(), pick)
+        # The fresh effect belongs to the slot, not the draw: a heavy draw picked twice is
+        # two cages (one effect per draw made its copies one cage, S shrinking to a few).
+        z = rng.standard_normal(self.settings.scenarios)
+        cages = draws.subset(pick).with_cage_effects(z, draws.source)
+        return cages.theta(self.params, self.settings.cage.cage())
 
-    def plan(self, weights: np.ndarray, starts: tuple[Schedule, ...], progress=None
+    def plan(self, weights: np.ndarray, starts: tuple[Schedule, ...] | None, progress=None
              ) -> Schedule:
         """The plan over S new cages of the planning half by weight: the OCP's own
         multistart (:func:`optimize`)."""
@@ -320,7 +332,7 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
     # nothing to refit: the smoothed weights stand, and the outcome counts as untrusted.
     refit = bool(khat > s.max_khat) and ctx.census is not None
     if refit:
-        draws, w_all, refit_khat = _refit(ctx, design, observed, j)
+        draws, w_all, refit_khat = _refit(ctx, design, observed, c, j)
         half = len(draws) // 2
         plan_draws, value_draws = draws.subset(np.arange(half)), draws.subset(
             np.arange(half, len(draws)))
@@ -348,8 +360,10 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             prior = ctx.weighted.values[:, ctx.weighted.names.index(name)]
             after = before.values[:, before.names.index(name)]
             mean = w_before @ after
-            var_after = w_before @ (after - mean) ** 2
-            gain[name] = float(0.5 * np.log(prior.var() / max(var_after, 1e-300)))
+            # Unbiased weighted variance (1 / (1 - sum w^2)): at a small ESS the plain one
+            # is low and the gain would look larger than it is.
+            var_after = w_before @ (after - mean) ** 2 / max(1 - w_before @ w_before, 1e-12)
+            gain[name] = float(0.5 * np.log(prior.var(ddof=1) / max(var_after, 1e-300)))
     return {"candidate": design.name, "outcome": j,
             "evsi_objective": risk_measure(obj_old, mode, alpha, w_value)
             - risk_measure(obj_new, mode, alpha, w_value),
@@ -368,19 +382,22 @@ def _normalised(w: np.ndarray) -> np.ndarray:
     return w / total
 
 
-def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, j: int
+def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int, j: int
            ) -> tuple[ParameterDraws, np.ndarray, float]:
     """The posterior given the census plus this outcome, by the calibration's Laplace
-    approximation corrected by Pareto-smoothed importance weights."""
+    approximation corrected by Pareto-smoothed importance weights; draws the model cannot
+    simulate (invalid curves) or of no weight are left out (0 x NaN is NaN)."""
     from ..inference.calibrate import Calibration
 
     exp = experiment_of(design, observed)
     census = CensusData((*ctx.census.experiments, exp), ctx.census.provenance,
                         f"{ctx.census.source} + outcome {j} of {design.name}")
     cal = Calibration(census, ctx.calibration, ctx.params)
-    draws, log_w = cal.laplace_draws(ctx.settings.refit_draws, ctx.settings.seed + j)
+    draws, log_w = cal.laplace_draws(ctx.settings.refit_draws,
+                                     (ctx.settings.seed * 1000 + c) * 1000 + j)
     w, khat, _ = psis(log_w)
-    return draws, w, khat
+    keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
+    return draws.subset(keep), _normalised(w[keep]), khat
 
 
 def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettings,
@@ -393,7 +410,9 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
 
     egg = mean_ci([r["evsi_egg_mass_mg"] for r in rows])
     expected = float(np.mean([r["experiment_egg_mass_mg"] for r in rows]))
-    cost = production_egg_mass_mg - expected
+    # What the cage would have laid in production over the experiment's days (the plan's
+    # egg mass per day of its horizon), less what the experiment's cage lays.
+    cost = production_egg_mass_mg * design.schedule.n_days / settings.ocp.n_days - expected
     k = settings.future_cages
     gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
              for n in rows[0]["information_gain"]}
@@ -414,8 +433,11 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "median_ess": float(np.median([r["ess"] for r in rows])),
             "max_khat": float(max(r["khat"] for r in rows)),
             "refits": int(sum(r["refit"] for r in rows)),
-            "untrusted": int(sum(r["khat"] > settings.max_khat and not r["refit"]
+            "untrusted": int(sum((r["khat"] > settings.max_khat and not r["refit"])
+                                 or (r["refit"] and r["refit_khat"] > settings.max_khat)
                                  for r in rows)),
+            "max_refit_khat": max((r["refit_khat"] for r in rows if r["refit"]),
+                                  default=None),
             "failed_plans": int(sum(r["failed_plan"] is not None for r in rows))}
 
 
@@ -424,9 +446,9 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
           census: CensusData | None, calibration: CalibrationSettings | None,
           store=None, progress=None) -> dict:
     """EVSI of every candidate (``design.json``'s content): ``candidates``,
-    ``recommended`` (the largest EVSI in egg mass whose CI lies above 0; None if none
-    does) and ``largest_evsi`` (whatever its CI), plus the current plan and its production
-    cage's expected eggs."""
+    ``recommended`` (the largest net value for the K future cages whose 95 % CI lies above
+    0; None if none does) and ``largest_evsi`` (whatever its CI), plus the current plan and
+    its production cage's expected eggs."""
     if not candidates:
         raise InputError("no candidate experiments")
     names = [d.name for d in candidates]
@@ -435,15 +457,22 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     ctx = Context.of(settings, draws, sigma, params, census, calibration, progress)
     units = [(f"{d.name}_{j:03d}", (ctx, c, d, j)) for c, d in enumerate(candidates)
              for j in range(settings.outcomes)]
-    done = run_units(outcome_value, units, settings.execution, store, progress)
+    digest = hashlib.sha256(ctx.key.encode())
+    for d in candidates:
+        digest.update(json.dumps([d.name, d.cage.feed, d.cage.n_female_0, d.cage.n_male_0,
+                                  d.schedule.temperature_c.tolist(),
+                                  d.schedule.light_h.tolist()]).encode())
+    done = run_units(outcome_value, units, settings.execution,
+                     None if store is None else store / digest.hexdigest()[:16], progress)
     _, eggs = ctx.judge(ctx.current, ctx.value_theta())
     production = float(eggs.mean())
     sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
           for n in LIMB_NAMES if n in ctx.weighted.names}
     rows = [summarise(d, [done[f"{d.name}_{j:03d}"] for j in range(settings.outcomes)],
                       settings, production, sd) for d in candidates]
-    positive = [r for r in rows if r["evsi_egg_mass_mg"]["ci"][0] > 0]
-    best = max(positive, key=lambda r: r["evsi_egg_mass_mg"]["mean"], default=None)
+    # Worth running: the future cages' gain beats the experiment's cost with confidence.
+    positive = [r for r in rows if r["net_value_egg_mass_mg"]["ci"][0] > 0]
+    best = max(positive, key=lambda r: r["net_value_egg_mass_mg"]["mean"], default=None)
     largest = max(rows, key=lambda r: r["evsi_egg_mass_mg"]["mean"])
     return {"candidates": rows, "recommended": best["name"] if best else None,
             "largest_evsi": largest["name"],

@@ -427,8 +427,8 @@ future cages against the eggs the experiment's cage does not lay as a production
 ({s['production_egg_mass_mg']:.1f} mg under the current plan).
 {f"<b>Recommended: {html.escape(best)}</b>: run it (design.csv is its census sheet), append "
  "its census to the data, calibrate and plan again." if best else
- "<b>No candidate's EVSI lies above 0 with confidence</b>: the data already teach what the "
- "plan needs, or the candidates do not reach it."}""")
+ "<b>No candidate's net value lies above 0 with confidence</b>: the data already teach what "
+ "the plan needs, the candidates do not reach it, or too few future cages would gain."}""")
     doc.table(["candidate", "hottest (C)", "EVSI mg/cage (95 % CI)", "EVSI objective",
                "info. gain T_let_egg (nats)", "cost (mg)", "net value (mg)", "max k-hat",
                "refits", "failed plans"], [

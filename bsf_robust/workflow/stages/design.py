@@ -41,13 +41,14 @@ class DesignArtefact(Artefact):
 
 
 def partial_store(out: Path, settings: DesignSettings) -> Path:
-    """Where finished units wait until the study is written: beside the output folder,
-    keyed by the settings (changed settings start afresh)."""
-    return out.parent / f"{out.name}.partial" / settings.unit_key()
+    """Where finished units wait until the study is written: beside the output folder
+    (the study keys a folder inside it by its settings, draws and candidates, so another
+    posterior or candidate set starts afresh)."""
+    return out.parent / f"{out.name}.partial"
 
 
 def discard(store: Path) -> None:
-    shutil.rmtree(store.parent, ignore_errors=True)
+    shutil.rmtree(store, ignore_errors=True)
 
 
 def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
@@ -82,8 +83,8 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     evsi = row["evsi_egg_mass_mg"]
     blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
     sheet = CensusData((experiment_of(chosen, blank),), (
-        ("recommended" if best else "NOT recommended (its EVSI's CI includes 0), the largest "
-         "EVSI") + f" by bsf-robust design: {evsi['mean']:.3g} mg per future cage (95 % CI "
+        ("recommended" if best else "NOT recommended (no candidate's net value is above 0 "
+         "with confidence), the largest EVSI") + f" by bsf-robust design: {evsi['mean']:.3g} mg per future cage (95 % CI "
         f"{evsi['ci'][0]:.3g} .. {evsi['ci'][1]:.3g})",
         "fill in females_alive, males_alive and egg_mass_mg each day, append to the census "
         "and calibrate")).to_csv_text()

@@ -1,0 +1,112 @@
+"""The design step's refit against NUTS (issue 22): where an outcome's importance weights
+cannot be trusted (k-hat > 0.7), the posterior given the census plus that outcome is the
+calibration's Laplace approximation corrected by Pareto-smoothed importance weights
+(seconds). Is it the posterior NUTS finds (minutes)?
+
+Run: `.venv/bin/python benchmarks/design_refit.py --posterior runs/ship/calibrate
+[--candidate constant_38C --outcomes 3 --draws 300]`. For each outcome of the candidate
+(drawn as the design step draws them): the refit's time, k-hat and ESS, and beside NUTS
+(2 chains x (draws + draws), the default model) the mean and sd of the egg limb and k_ovi,
+and the final egg mass a CVaR(0.1) plan over 100 new cages of each posterior lays under the
+NUTS posterior's new cages (the decision both would take, valued by the better posterior).
+Writes benchmarks/design_refit.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bsf_robust.decisions.control import EGG, OCPSettings, optimize
+from bsf_robust.decisions.design import (
+    DesignSettings,
+    default_candidates,
+    experiment_of,
+    psis,
+)
+from bsf_robust.decisions.replan import census_of, load_posterior
+from bsf_robust.inference.calibrate import Calibration, calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import CensusData
+from bsf_robust.model.observation import ObservationNoise, measure
+from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.simulate import BatchSimulator
+
+WATCHED = ("T_let_egg", "dT_egg", "k_ovi")
+
+
+def moments(draws: ParameterDraws, weights: np.ndarray | None = None) -> dict:
+    w = np.full(len(draws), 1 / len(draws)) if weights is None else weights
+    out = {}
+    for name in WATCHED:
+        x = draws.values[:, draws.names.index(name)]
+        mean = float(w @ x)
+        out[name] = [round(mean, 3), round(float(np.sqrt(w @ (x - mean) ** 2)), 3)]
+    return out
+
+
+def cvar_plan(draws: ParameterDraws, weights: np.ndarray | None, seed: int):
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(draws), 100, p=weights)
+    theta = draws.subset(pick).with_cage_effects(rng.standard_normal(100), "plan").theta(
+        paper_parameters(), Cage())
+    return optimize(theta, OCPSettings(mode="cvar", alpha=0.1)).schedule
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--posterior", default="runs/ship/calibrate")
+    parser.add_argument("--candidate", default="constant_38C")
+    parser.add_argument("--outcomes", type=int, default=3)
+    parser.add_argument("--draws", type=int, default=300)
+    parser.add_argument("--out", default="benchmarks/design_refit.json")
+    args = parser.parse_args()
+    draws, sigma, idata = load_posterior(Path(args.posterior))
+    census, params = census_of(idata), paper_parameters()
+    settings = DesignSettings()
+    design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
+                  if d.name == args.candidate)
+    rows = []
+    for j in range(args.outcomes):
+        rng = np.random.default_rng([0, 24, 99, j])
+        k = rng.integers(len(draws))
+        truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
+        states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
+                                                            design.schedule)
+        observed = ObservationNoise(missing_fraction=0.0).sample(
+            measure(states), rng, sigma[[k]], blanks=False)[0]
+        grown = CensusData((*census.experiments, experiment_of(design, observed)),
+                           census.provenance, f"census + outcome {j}")
+        clock = time.perf_counter()
+        cal = Calibration(grown, CalibrationSettings(), params)
+        laplace, log_w = cal.laplace_draws(settings.refit_draws, j)
+        w, khat, ess = psis(log_w)
+        refit_seconds = time.perf_counter() - clock
+        clock = time.perf_counter()
+        nuts_idata, diag, _, _ = calibrate(grown, CalibrationSettings(
+            draws=args.draws, tune=args.draws, chains=2), params, progressbar=False)
+        nuts_seconds = time.perf_counter() - clock
+        nuts = ParameterDraws.from_idata(nuts_idata)
+        judge = nuts.new_cages(5, stream=9).theta(params, Cage())
+        value = {}
+        for label, (d, weights) in (("refit", (laplace, w)), ("nuts", (nuts, None))):
+            plan = cvar_plan(d, weights, 3)
+            value[label] = float(BatchSimulator(14).run(judge, plan)[:, -1, EGG].mean())
+        row = {"outcome": j, "refit_seconds": round(refit_seconds, 1),
+               "nuts_seconds": round(nuts_seconds, 1), "khat": round(khat, 3),
+               "ess": round(ess, 1), "nuts_divergences": diag.divergences,
+               "refit": moments(laplace, w), "nuts": moments(nuts),
+               "plan_value_under_nuts_mg": value}
+        rows.append(row)
+        print(row, flush=True)
+        Path(args.out).write_text(json.dumps({"candidate": args.candidate, "outcomes": rows},
+                                             indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
