@@ -292,7 +292,8 @@ def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
     cal = Calibration(with_hot_cage(CensusData.load(DATA), 35.0), CalibrationSettings(),
                       paper_parameters())
     start = DictToArrayBijection.map(cal._initial_point).data
-    mode, cov = cal.laplace()
+    mode, cov, found = cal.laplace()
+    assert found
     value, grad = cal._logp_dlogp(mode)
     assert np.abs(grad).max() < LAPLACE_GRADIENT_TOLERANCE
     assert value > cal._logp_dlogp(start)[0] + 500

@@ -375,14 +375,14 @@ class Calibration:
             x, value, grad = x + step, trial, trial_grad
         return x
 
-    def laplace(self) -> tuple[np.ndarray, np.ndarray]:
+    def laplace(self) -> tuple[np.ndarray, np.ndarray, bool]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
         the negative Hessian there (the Laplace approximation): L-BFGS on the exact gradient
         from the prior centre, again after damped gradient steps (:meth:`_damped_ascent`)
         where that finds no mode, and central differences of the gradient at the mode.
         Eigenvalues are floored so a flat direction gets a wide metric rather than a singular
-        one. Warns when no mode is found (the chains then start from a poor metric and NUTS
-        takes many more steps)."""
+        one. The third value says whether a mode with a finite curvature was found (else the
+        covariance is the identity: no metric to start from)."""
         from scipy.optimize import minimize
 
         fn = self._logp_dlogp
@@ -400,23 +400,16 @@ class Calibration:
         if not found(result):
             result = search(self._damped_ascent(start))
         mode = result.x
-        worst = float(np.abs(result.jac).max())
-        if not found(result):
-            print(f"warning: the Laplace step found no mode (largest gradient {worst:.3g} "
-                  f"after {result.nit} L-BFGS iterations: {result.message}): NUTS starts "
-                  "from a poor metric (try --init jitter+adapt_full)", file=sys.stderr)
         step = 1e-5
         rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
                          for e in np.eye(mode.size)])
-        if not np.all(np.isfinite(rows)):
-            # The density is not finite next to the point (its states overflow there, as
-            # where no mode was found): a unit metric that NUTS then adapts, not a NaN one.
-            print("warning: the log density's curvature at the Laplace point is not finite: "
-                  "NUTS starts from a unit metric", file=sys.stderr)
-            return mode, np.eye(mode.size)
+        if not (found(result) and np.all(np.isfinite(rows))):
+            # No mode, or the density not finite next to the point (its states overflow
+            # there): nothing to take a metric from.
+            return mode, np.eye(mode.size), False
         eigenvalues, vectors = np.linalg.eigh(-(rows + rows.T) / 2)
         cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
-        return mode, cov
+        return mode, cov, True
 
     def laplace_draws(self, n: int, seed: int) -> tuple[ParameterDraws, np.ndarray]:
         """``n`` draws of the Laplace approximation (:meth:`laplace`) as parameter draws, and
@@ -424,7 +417,7 @@ class Calibration:
         in the sampler's coordinates (Pareto-smooth them before use: the approximation is
         Gaussian where the posterior bends). The refit of the design step: seconds, not the
         minutes of NUTS."""
-        mode, cov = self.laplace()
+        mode, cov, _ = self.laplace()  # without a mode the weights say so (k-hat)
         chol = np.linalg.cholesky(cov)
         z = np.random.default_rng([seed, 11]).standard_normal((n, mode.size))
         x = mode + z @ chol.T
@@ -460,7 +453,13 @@ class Calibration:
         from pymc.step_methods.hmc.quadpotential import QuadPotentialFullAdapt
 
         s = self.settings
-        mode, cov = self.laplace()
+        mode, cov, found = self.laplace()
+        if not found:
+            # An SBC truth with the energy curve falling off at 24 C took L-BFGS to k3 ~ 30
+            # and NaN curvature: PyMC's own start is slower but does not depend on a mode.
+            print("warning: the Laplace step found no mode with a finite curvature: NUTS "
+                  "starts with PyMC's jitter+adapt_diag (slower)", file=sys.stderr)
+            return {"init": "jitter+adapt_diag", "target_accept": s.target_accept}
         info = DictToArrayBijection.map(self._initial_point).point_map_info
         rng = np.random.default_rng([s.seed, 7])
         chol = np.linalg.cholesky(cov)

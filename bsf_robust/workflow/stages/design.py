@@ -84,7 +84,8 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
     sheet = CensusData((experiment_of(chosen, blank),), (
         ("recommended" if best else "NOT recommended (no candidate's net value is above 0 "
-         "with confidence), the largest EVSI") + f" by bsf-robust design: {evsi['mean']:.3g} mg per future cage (95 % CI "
+         "with confidence), the largest EVSI")
+        + f" by bsf-robust design: {evsi['mean']:.3g} mg per future cage (95 % CI "
         f"{evsi['ci'][0]:.3g} .. {evsi['ci'][1]:.3g})",
         "fill in females_alive, males_alive and egg_mass_mg each day, append to the census "
         "and calibrate")).to_csv_text()
