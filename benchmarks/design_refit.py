@@ -86,6 +86,8 @@ def main() -> None:
         cal = Calibration(grown, CalibrationSettings(), params)
         laplace, log_w = cal.laplace_draws(settings.refit_draws, j)
         w, khat, ess = psis(log_w)
+        keep = np.flatnonzero(laplace.valid(params) & (w > 0))  # as the design step does
+        laplace, w = laplace.subset(keep), w[keep] / w[keep].sum()
         refit_seconds = time.perf_counter() - clock
         clock = time.perf_counter()
         nuts_idata, diag, _, _ = calibrate(grown, CalibrationSettings(
