@@ -34,6 +34,12 @@ def small_calibration(small_census, paper):
     return Calibration(small_census, TINY, paper)
 
 
+@pytest.fixture(scope="module")
+def tiny_run(small_census, paper):
+    """One tiny default calibration, shared: (idata, diagnostics, summary, calibration)."""
+    return calibrate(small_census, TINY, paper, progressbar=False)
+
+
 def test_op_gradient_matches_finite_differences(small_calibration, paper):
     """Per-experiment values (as cage effects make them): the compiled VJP against central
     differences of the compiled census measurements."""
@@ -97,8 +103,9 @@ def test_model_logp_gradient_matches_finite_differences(small_calibration):
 
 
 @pytest.mark.slow
-def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, tmp_path):
-    idata, diag, summary, _ = calibrate(small_census, TINY, paper, progressbar=False)
+def test_tiny_run_gives_valid_inference_data_and_is_seeded(small_census, paper, tmp_path,
+                                                           tiny_run):
+    idata, diag, summary, _ = tiny_run
     assert set(idata.groups()) >= {"posterior", "posterior_predictive", "observed_data",
                                    "constant_data", "sample_stats"}
     # Census groups by name: experiment and day dims with the census's coords.
@@ -298,3 +305,37 @@ def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
     assert np.abs(grad).max() < LAPLACE_GRADIENT_TOLERANCE
     assert value > cal._logp_dlogp(start)[0] + 500
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_pointwise_log_likelihood_is_the_census_likelihood_cell_by_cell(small_census, tiny_run):
+    """posterior.nc's log_likelihood (SPEC section 11): one value per census cell on
+    (experiment, day), days 1..; per draw they add up to the census likelihood computed
+    apart (the model's measurements of that draw, each cage's effect on k_ovi, through
+    ObservationPairs.log_likelihood in numpy); az.loo, az.compare and az.psens run on it."""
+    import arviz as az
+
+    from bsf_robust.model.observation import ObservationPairs
+
+    idata, _, _, cal = tiny_run
+    ll = idata.log_likelihood
+    assert ll["census"].dims == ("chain", "draw", "experiment", "day")
+    assert ll["day"].values.tolist() == list(range(1, 15))
+    assert {"females_alive", "males_alive", "egg_mass_mg"} <= set(ll.data_vars)
+    names = cal.settings.parameter_names()
+    pairs = ObservationPairs.of(small_census)
+    post = idata.posterior
+    for chain, draw in ((0, 0), (1, 7)):
+        values = np.tile([float(post[n].values[chain, draw]) for n in names],
+                         (len(small_census), 1))
+        values[:, names.index("k_ovi")] *= post["cage_effect"].values[chain, draw]
+        levels = cal.census_model.predict(values)
+        sigma = float(post[EGG_SIGMA_NAME].values[chain, draw])
+        expected = pairs.log_likelihood(levels, sigma)
+        assert ll["census"].values[chain, draw].sum() == pytest.approx(expected, rel=1e-9)
+    assert {"k1", "cage_sd", "T_let_egg_margin"} <= set(idata.log_prior.data_vars)
+    loo = az.loo(idata, var_name="census")
+    assert np.isfinite(loo.elpd_loo) and loo.n_data_points == 2 * 14
+    table = az.compare({"same": idata, "again": idata}, var_name="census")
+    assert table["elpd_diff"].max() == pytest.approx(0.0)
+    sensitivity = az.psens(idata, component="prior", var_names=["T_let_egg", "k_ovi"])
+    assert np.isfinite(sensitivity["T_let_egg"].values)

@@ -332,6 +332,10 @@ class Calibration:
                               cores=min(s.cores, s.chains), random_seed=s.seed,
                               progressbar=progressbar, compute_convergence_checks=False,
                               **start)
+            # Pointwise, for az.loo / az.compare / az.loo_pit, and the prior's density for
+            # az.psens (SPEC section 11): one evaluation of the census per draw.
+            pm.compute_log_likelihood(idata, progressbar=False)
+            pm.compute_log_prior(idata, progressbar=False)
         return census_inference_data(idata, self.census, self.base,
                                      self.settings.parameter_names(), s.seed + 1)
 
@@ -637,8 +641,34 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         "feed": (("experiment",), [exp.cage.feed for exp in census]),
         "n_female_0": (("experiment",), [exp.cage.n_female_0 for exp in census]),
         "n_male_0": (("experiment",), [exp.cage.n_male_0 for exp in census])}, coords=coords)
+    groups = {}
+    if "log_likelihood" in idata.groups():
+        groups["log_likelihood"] = pointwise_log_likelihood(idata, census)
+    if "log_prior" in idata.groups():
+        groups["log_prior"] = idata.log_prior
     return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
-                            observed_data=obs, constant_data=const, posterior_predictive=pp)
+                            observed_data=obs, constant_data=const, posterior_predictive=pp,
+                            **groups)
+
+
+def pointwise_log_likelihood(idata: az.InferenceData, census: CensusData):
+    """The likelihood's pair terms (``survivors`` on ``count_pair``, ``egg_log_increment``
+    on ``egg_pair``) in the census cells they observe: the deaths of each sex and the egg
+    increment of each (experiment, day), days 1.. (day 0 is the set-up), 0 where a cell was
+    blank, and their sum per cell, ``census``: the unit PSIS-LOO leaves out."""
+    import xarray as xr
+
+    pairs = ObservationPairs.of(census)
+    ll = idata.log_likelihood
+    days = max(exp.n_days for exp in census) + 1
+    cells = pairs.cells(ll["survivors"].values, ll["egg_log_increment"].values,
+                        (len(census), days))
+    cells = {k: v[..., 1:] for k, v in cells.items()}
+    cells["census"] = sum(cells.values())
+    coords = {"chain": ll.chain, "draw": ll.draw,
+              "experiment": [exp.name for exp in census], "day": np.arange(1, days)}
+    return xr.Dataset({k: (("chain", "draw", "experiment", "day"), v)
+                       for k, v in cells.items()}, coords=coords)
 
 
 def curve_bands(cal: Calibration, draws: ParameterDraws, limbs: Sequence[str],

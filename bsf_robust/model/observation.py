@@ -161,13 +161,18 @@ class ObservationPairs:
     egg_obs: np.ndarray
     egg_offset: np.ndarray
     egg_where: tuple[str, ...]
+    #: The census cell each pair's observation sits in: (experiment index, day, column)
+    #: for the counts, (experiment index, day) for the egg increments (the later day).
+    count_cell: np.ndarray
+    egg_cell: np.ndarray
 
     @classmethod
     def of(cls, census) -> ObservationPairs:
         """The pairs of a :class:`bsf_robust.model.census.CensusData`."""
         cp, cn, n, obs, where, ep, en, eo, off, egg_where = ([] for _ in range(10))
+        count_cell, egg_cell = [], []
         start = 0
-        for exp in census:
+        for e, exp in enumerate(census):
             observed = exp.observations().T  # (days, 3), stacked day-major
             offset = EGG_OFFSET_FRACTION * max(float(np.nanmax(observed[:, 2], initial=0.0)),
                                                1.0)
@@ -181,19 +186,23 @@ class ObservationPairs:
                         n.append(observed[prev, q])
                         obs.append(observed[day, q])
                         where.append(f"experiment '{exp.name}', day {day}, {column}")
+                        count_cell.append((e, day, q))
                     else:
                         ep.append(i_prev)
                         en.append(i_now)
                         eo.append(math.log(observed[day, 2] - observed[prev, 2] + offset))
                         off.append(offset)
                         egg_where.append(f"experiment '{exp.name}', days {prev}-{day}")
+                        egg_cell.append((e, day))
             start += 3 * (exp.n_days + 1)
         if not cp or not ep:
             raise InputError("census data need counts and egg masses on at least two days",
                              census.source)
         return cls(np.array(cp), np.array(cn), np.array(n, dtype="int64"),
                    np.array(obs, dtype="int64"), tuple(where), np.array(ep), np.array(en),
-                   np.array(eo), np.array(off), tuple(egg_where))
+                   np.array(eo), np.array(off), tuple(egg_where),
+                   np.array(count_cell, dtype=int).reshape(-1, 3),
+                   np.array(egg_cell, dtype=int).reshape(-1, 2))
 
     def survival(self, levels):
         """Model survival ratio of each count pair (numpy, CasADi or PyTensor levels)."""
@@ -235,6 +244,20 @@ class ObservationPairs:
                     dims="count_pair")
         pm.Normal("egg_log_increment", mu=self.log_increment(levels, lambda v: pt.maximum(v, 0)),
                   sigma=egg_sigma_log, observed=self.egg_obs, dims="egg_pair")
+
+    def cells(self, counts: np.ndarray, eggs: np.ndarray, shape: tuple[int, int]
+              ) -> dict[str, np.ndarray]:
+        """Pointwise values of the pairs (``counts`` (..., count pairs), ``eggs`` (...,
+        egg pairs), e.g. log-likelihoods) placed in their census cells: one array
+        (..., experiment, day) per observed column, 0 where a cell holds no observation."""
+        lead = counts.shape[:-1]
+        out = {c: np.zeros((*lead, *shape)) for c in OBSERVED_COLUMNS}
+        for q, column in enumerate(OBSERVED_COLUMNS[:2]):
+            mine = self.count_cell[:, 2] == q
+            e, day = self.count_cell[mine, 0], self.count_cell[mine, 1]
+            out[column][..., e, day] = counts[..., mine]
+        out[OBSERVED_COLUMNS[2]][..., self.egg_cell[:, 0], self.egg_cell[:, 1]] = eggs
+        return out
 
     def log_likelihood(self, levels: np.ndarray, egg_sigma_log) -> np.ndarray:
         """The census log-likelihood of the PyMC model (:meth:`likelihood`) in numpy, for a
