@@ -237,6 +237,24 @@ predictive with observation noise (the noise-free model band holds
                       "1, it stays at its prior and a plan must hedge.")
         doc.table(["parameter", "prior mean", "prior sd", "posterior mean", "posterior sd",
                    "90 % interval", "sd ratio"], taught)
+        sens = diag.get("prior_sensitivity", {})
+        if sens:
+            driven = [n for n, v in sens.items() if v["verdict"] == "prior-driven"]
+            conflict = [n for n, v in sens.items()
+                        if v["verdict"] == "potential prior-data conflict"]
+            doc.paragraph(
+                "Which conclusions rest on the prior (power-scaling sensitivity, az.psens: "
+                "how far a parameter's posterior moves when the prior or the likelihood is "
+                "raised to a power near 1; 0.05 and above counts as sensitive). "
+                + (f"<b>Prior-driven</b> (the data do not teach them): "
+                   f"{html.escape(', '.join(driven))}. " if driven else
+                   "No parameter is prior-driven. ")
+                + (f"Sensitive to both (a potential prior-data conflict, or a prior as "
+                   f"informative as the data): {html.escape(', '.join(conflict))}."
+                   if conflict else ""))
+            doc.table(["parameter", "prior sensitivity", "likelihood sensitivity", "verdict"],
+                      [[n, f"{v['prior']:.3f}", f"{v['likelihood']:.3f}", v["verdict"]]
+                       for n, v in sens.items()])
         doc.figure("calibrate_curve_bands.png", post.figures["curve_bands.png"],
                    "Egg and energy temperature responses under prior and posterior draws "
                    "(5-95 % bands); grey: the temperatures in the data.")

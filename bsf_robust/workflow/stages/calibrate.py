@@ -59,6 +59,33 @@ class PosteriorArtefact(Artefact):
         return ParameterDraws.from_idata(self.idata, "posterior")
 
 
+#: The share of observations inside the 90 % predictive band under which calibrate warns.
+COVERAGE_WARNING = 0.85
+#: ArviZ's power-scaling threshold: a parameter whose posterior moves more than this (its
+#: cumulative Jensen-Shannon distance per unit of log power) when the prior is scaled is
+#: sensitive to it (Kallioinen et al. 2023).
+PSENS_THRESHOLD = 0.05
+
+
+def prior_sensitivity(idata, names) -> dict:
+    """``az.psens`` of every calibrated scalar to the prior and to the likelihood, and what
+    they say, in priorsense's terms: ``prior-driven`` (sensitive to the prior, not to the
+    likelihood: the data do not teach it), ``potential prior-data conflict`` (sensitive to
+    both) or ``data``."""
+    import arviz as az
+
+    prior = az.psens(idata, component="prior", var_names=list(names))
+    likelihood = az.psens(idata, component="likelihood", component_var_names="census",
+                          var_names=list(names))
+    out = {}
+    for name in names:
+        p, q = float(prior[name].values), float(likelihood[name].values)
+        verdict = ("potential prior-data conflict" if p >= PSENS_THRESHOLD and q >= PSENS_THRESHOLD
+                   else "prior-driven" if p >= PSENS_THRESHOLD else "data")
+        out[name] = {"prior": p, "likelihood": q, "verdict": verdict}
+    return out
+
+
 def run_calibrate(settings, census: CensusData, params: ParameterSet,
                   provenance: dict[str, str], progressbar: bool = True,
                   progress: Progress = None) -> PosteriorArtefact:
@@ -82,7 +109,14 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     observed = np.stack([idata.observed_data[c].values for c in OBSERVED_COLUMNS], axis=-1)
     coverage = band_coverage(observed, predictive, 0.9)
     coverage_model = band_coverage(observed, model_band, 0.9)
-    diagnostics = diag.to_dict() | {
+    notes = list(diag.warnings)
+    if coverage < COVERAGE_WARNING:
+        notes.append(f"the 90 % predictive band holds {coverage:.0%} of the observations "
+                     f"(under {COVERAGE_WARNING:.0%}): the census varies more than the model "
+                     "says (overdispersed deaths?); compare likelihoods with bsf-robust compare")
+        say(progress, f"warning: {notes[-1]}")
+    diagnostics = diag.to_dict() | {"warnings": notes,
+        "prior_sensitivity": prior_sensitivity(idata, [*names, *cal.hyper_names()]),
         "data": census.source, "provenance": list(census.provenance),
         "experiments": [e.name for e in census],
         "parameter_names": list(names),
