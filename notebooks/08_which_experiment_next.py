@@ -68,16 +68,16 @@ print("posterior:", POSTERIOR)
 # %% [markdown]
 # ## The design step
 # `bsf-robust all` runs it (step `design`, beside the calibration); here we reuse its result
-# when it is there, else run it (quick: 3 outcomes per candidate on an 8-day experiment; the
-# default is 32 outcomes on 14 days, about five minutes on two cores).
+# when it is there, else run it (quick: 3 outcomes per candidate and small refits; the
+# default is 32 outcomes, about five minutes on two cores).
 
 # %%
 folder = POSTERIOR.parent / "design"
 if (folder / "design.json").exists():
     design = DesignArtefact.load(folder)
 else:
-    settings = (DesignSettings(DesignOCPSettings(mode="mean"), days=8, outcomes=3,
-                               scenarios=20, draws=200) if QUICK else DesignSettings())
+    settings = (DesignSettings(DesignOCPSettings(mode="mean"), outcomes=3, scenarios=20,
+                               draws=200, refit_draws=200) if QUICK else DesignSettings())
     design = run_design(settings, POSTERIOR, paper, None, {})
 s = design.summary
 for row in s["candidates"]:

@@ -118,11 +118,11 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
                                                    seed=seed + 5,
                                                    held_out=validation["held_out"]),
              params, ("calibrate",)),
-        # Quick: three outcomes per candidate on a short experiment; default: 16 outcomes
-        # on 2 workers, within the pipeline's 15 minutes (`bsf-robust design` takes 32).
+        # Quick: three outcomes per candidate, small refits; default: 16 outcomes on 2
+        # workers, within the pipeline's 15 minutes (`bsf-robust design` takes 32).
         Step("design", "design", DesignSettings(
-            DesignOCPSettings(mode="mean"), days=8, outcomes=3, scenarios=20, draws=200,
-            seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
+            DesignOCPSettings(mode="mean"), outcomes=3, scenarios=20, draws=200,
+            refit_draws=200, seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
                                                     execution=Execution(workers=2)),
              params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
