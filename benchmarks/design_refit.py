@@ -84,7 +84,7 @@ def main() -> None:
                            census.provenance, f"census + outcome {j}")
         clock = time.perf_counter()
         cal = Calibration(grown, CalibrationSettings(), params)
-        laplace, log_w = cal.laplace_draws(settings.refit_draws, j)
+        laplace, log_w, _ = cal.laplace_draws(settings.refit_draws, j)
         w, khat, ess = psis(log_w)
         keep = np.flatnonzero(laplace.valid(params) & (w > 0))  # as the design step does
         laplace, w = laplace.subset(keep), w[keep] / w[keep].sum()

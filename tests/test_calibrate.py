@@ -353,3 +353,32 @@ def test_the_egg_limb_is_flagged_prior_driven_on_the_shipped_census(quick_run):
     assert max(sens["T_let_energy"]["prior"], sens["dT_energy"]["prior"]) < \
         min(sens["T_let_egg"]["prior"], sens["dT_egg"]["prior"])
     assert "<b>Prior-driven</b>" in (reports / "report.html").read_text()
+
+
+@pytest.mark.slow
+def test_a_shared_model_takes_another_census_of_its_design(small_census, paper):
+    """The design step's refits: a model built with shared observations, given another
+    census of the same design (observe), has the log density of a model built on that
+    census afresh, at any point, and refuses a census of another design."""
+    from dataclasses import replace as swap
+
+    from pymc.blocking import DictToArrayBijection
+
+    settings = CalibrationSettings(draws=10, tune=10, chains=1)
+    shared = Calibration(small_census, settings, paper, shared=True)
+    x = DictToArrayBijection.map(shared._initial_point).data
+    before = shared._logp_dlogp(x)[0]
+    first = small_census.experiments[0]
+    eggs = first.egg_mass_mg * 1.3
+    other = type(small_census)((swap(first, egg_mass_mg=eggs, males_alive=np.maximum(
+        first.males_alive - 3, 0)), *small_census.experiments[1:]))
+    shared.observe(other)
+    fresh = Calibration(other, settings, paper)
+    for shift in (0.0, 0.05):
+        value, grad = shared._logp_dlogp(x + shift)
+        expected, expected_grad = fresh._logp_dlogp(x + shift)
+        assert value == pytest.approx(expected, rel=1e-12)
+        np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
+    assert value != pytest.approx(before)
+    with pytest.raises(Exception, match="another design"):
+        shared.observe(type(small_census)(small_census.experiments[:1]))

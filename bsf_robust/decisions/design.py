@@ -353,6 +353,14 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
         plan, failed = ctx.current, str(err)
     theta = ctx.value_theta(value_draws)
     (obj_new, eggs_new), (obj_old, eggs_old) = (ctx.judge(u, theta) for u in (plan, ctx.current))
+    # A cage whose states overflow under either plan (a refit's tail draw) cannot be valued:
+    # it leaves the valuation (one NaN would make the outcome, and the candidate, NaN).
+    finite = np.isfinite(obj_new) & np.isfinite(obj_old) & np.isfinite(eggs_new) & \
+        np.isfinite(eggs_old)
+    if not finite.all():
+        w_value = _normalised(np.where(finite, w_value, 0.0))
+        obj_new, obj_old, eggs_new, eggs_old = (np.where(finite, v, 0.0) for v in (
+            obj_new, obj_old, eggs_new, eggs_old))
     mode, alpha = s.ocp.mode, s.ocp.alpha
     gain = {}
     for name in LIMB_NAMES:
@@ -369,7 +377,7 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             - risk_measure(obj_new, mode, alpha, w_value),
             "evsi_egg_mass_mg": float(w_value @ (eggs_new - eggs_old)),
             "khat": khat, "ess": ess, "refit": refit, "refit_khat": refit_khat,
-            "failed_plan": failed,
+            "failed_plan": failed, "unvalued_cages": int((~finite).sum()),
             "information_gain": gain,
             "experiment_egg_mass_mg": float(observed[-1, 2]),
             "plan_temperature_c": plan.temperature_c.tolist()}
@@ -382,19 +390,33 @@ def _normalised(w: np.ndarray) -> np.ndarray:
     return w / total
 
 
+#: Each process's refit model of the candidates it has met (census plus one outcome of
+#: the candidate, observations as data).
+_REFITS: dict[tuple[str, str], object] = {}
+
+
 def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int, j: int
            ) -> tuple[ParameterDraws, np.ndarray, float]:
     """The posterior given the census plus this outcome, by the calibration's Laplace
     approximation corrected by Pareto-smoothed importance weights; draws the model cannot
-    simulate (invalid curves) or of no weight are left out (0 x NaN is NaN)."""
+    simulate (invalid curves) or of no weight are left out (0 x NaN is NaN). One model per
+    candidate and process, its observations swapped per outcome (no recompile); each
+    Laplace search starts from the prior centre, so a unit's result does not depend on
+    which units its process ran before (serial and parallel studies agree)."""
     from ..inference.calibrate import Calibration
 
     exp = experiment_of(design, observed)
     census = CensusData((*ctx.census.experiments, exp), ctx.census.provenance,
                         f"{ctx.census.source} + outcome {j} of {design.name}")
-    cal = Calibration(census, ctx.calibration, ctx.params)
-    draws, log_w = cal.laplace_draws(ctx.settings.refit_draws,
-                                     (ctx.settings.seed * 1000 + c) * 1000 + j)
+    key = (ctx.key, design.name)
+    if key not in _REFITS:
+        if len(_REFITS) >= 2:
+            _REFITS.pop(next(iter(_REFITS)))
+        _REFITS[key] = Calibration(census, ctx.calibration, ctx.params, shared=True)
+    cal = _REFITS[key]
+    cal.observe(census)
+    draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
+                                        (ctx.settings.seed * 1000 + c) * 1000 + j)
     w, khat, _ = psis(log_w)
     keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
     return draws.subset(keep), _normalised(w[keep]), khat

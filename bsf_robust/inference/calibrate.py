@@ -210,6 +210,9 @@ class Calibration:
     census: CensusData
     settings: CalibrationSettings
     base: ParameterSet
+    #: Observed numbers as data containers, so :meth:`observe` swaps in another census of
+    #: the same design without a rebuild or a recompile (the design step's refits).
+    shared: bool = False
     model: pm.Model = field(init=False)
     census_model: CensusModel = field(init=False)
 
@@ -274,7 +277,7 @@ class Calibration:
                 values = pt.set_subtensor(values[:, j], values[:, j] * effect)
             if not s.fixed_curves or s.curves:
                 pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
-            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma)
+            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma, self.shared)
         return model
 
     def _t_let(self, name: str, mu: float, sigma: float, made: dict):
@@ -352,6 +355,15 @@ class Calibration:
     def _initial_point(self) -> dict:
         return self.model.initial_point()
 
+    @cached_property
+    def _values_fn(self):
+        """The parameters (and cage_sd, the cages' effects) of a sampler point, compiled once."""
+        outputs = [self.model[n] for n in self.settings.parameter_names()]
+        if self.settings.cage_effects:
+            outputs += [self.model[CAGE_SD_NAME], self.model[CAGE_EFFECT_NAME]]
+        return self.model.compile_fn(outputs, inputs=self.model.value_vars,
+                                     on_unused_input="ignore")
+
     def _negative_logp(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``(-logp, -gradient)`` on the raveled coordinates, +inf where either is not finite
         (states that overflow, the positivity guard), so a line search backs off there."""
@@ -379,7 +391,15 @@ class Calibration:
             x, value, grad = x + step, trial, trial_grad
         return x
 
-    def laplace(self) -> tuple[np.ndarray, np.ndarray, bool]:
+    def observe(self, census: CensusData) -> None:
+        """Calibrate on ``census`` from now on: the same design (experiments, climates,
+        observed cells) with other observations; needs ``shared=True``."""
+        if not self.shared:
+            raise ValueError("observe() needs a Calibration built with shared=True")
+        ObservationPairs.of(census).observe(self.model)
+        self.census = census
+
+    def laplace(self, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
         the negative Hessian there (the Laplace approximation): L-BFGS on the exact gradient
         from the prior centre, again after damped gradient steps (:meth:`_damped_ascent`)
@@ -390,7 +410,8 @@ class Calibration:
         from scipy.optimize import minimize
 
         fn = self._logp_dlogp
-        start = DictToArrayBijection.map(self._initial_point).data
+        if start is None:
+            start = DictToArrayBijection.map(self._initial_point).data
 
         def search(x):
             return minimize(self._negative_logp, x, jac=True, method="L-BFGS-B",
@@ -415,29 +436,27 @@ class Calibration:
         cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
         return mode, cov, True
 
-    def laplace_draws(self, n: int, seed: int) -> tuple[ParameterDraws, np.ndarray]:
+    def laplace_draws(self, n: int, seed: int, start: np.ndarray | None = None
+                      ) -> tuple[ParameterDraws, np.ndarray, np.ndarray]:
         """``n`` draws of the Laplace approximation (:meth:`laplace`) as parameter draws, and
         each one's log importance weight against the exact posterior, ``log p(x) - log q(x)``
         in the sampler's coordinates (Pareto-smooth them before use: the approximation is
-        Gaussian where the posterior bends). The refit of the design step: seconds, not the
-        minutes of NUTS."""
-        mode, cov, _ = self.laplace()  # without a mode the weights say so (k-hat)
+        Gaussian where the posterior bends), and the mode (a warm ``start`` for the next).
+        The refit of the design step: seconds, not the minutes of NUTS."""
+        mode, cov, _ = self.laplace(start)  # without a mode the weights say so (k-hat)
         chol = np.linalg.cholesky(cov)
         z = np.random.default_rng([seed, 11]).standard_normal((n, mode.size))
         x = mode + z @ chol.T
         log_p = np.array([-self._negative_logp(row)[0] for row in x])
         log_w = log_p + 0.5 * (z ** 2).sum(axis=1)  # log q up to a constant
-        return self.draws_at(x, f"Laplace approximation ({n} draws, seed {seed})"), log_w
+        return (self.draws_at(x, f"Laplace approximation ({n} draws, seed {seed})"), log_w,
+                mode)
 
     def draws_at(self, x: np.ndarray, source: str) -> ParameterDraws:
         """The model parameters (and cage_sd, the cages' effects) at raveled sampler points
         ``x`` (n, dim), through the model's own transforms and deterministics."""
         names = self.settings.parameter_names()
-        outputs = [self.model[n] for n in names]
-        if self.settings.cage_effects:
-            outputs += [self.model[CAGE_SD_NAME], self.model[CAGE_EFFECT_NAME]]
-        fn = self.model.compile_fn(outputs, inputs=self.model.value_vars,
-                                   on_unused_input="ignore")
+        fn = self._values_fn
         info = DictToArrayBijection.map(self._initial_point).point_map_info
         rows = [fn(DictToArrayBijection.rmap(RaveledVars(row, info))) for row in x]
         values = np.array([[float(v) for v in row[:len(names)]] for row in rows])

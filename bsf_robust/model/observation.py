@@ -141,6 +141,11 @@ class ObservationNoise(Settings):
         return np.vstack(rows)
 
 
+#: The data containers of a likelihood built with ``shared=True``: name -> field.
+SHARED = {"pairs_count_n": "count_n", "pairs_count_obs": "count_obs",
+          "pairs_egg_obs": "egg_obs", "pairs_egg_offset": "egg_offset"}
+
+
 @dataclass(frozen=True)
 class ObservationPairs:
     """Consecutive observed days of every census column, as index arrays into the stacked
@@ -208,13 +213,14 @@ class ObservationPairs:
         """Model survival ratio of each count pair (numpy, CasADi or PyTensor levels)."""
         return levels[_index(self.count_now, levels)] / levels[_index(self.count_prev, levels)]
 
-    def log_increment(self, levels, clip=None):
-        """log(model egg increment + offset) of each egg pair; ``clip`` keeps it >= 0."""
+    def log_increment(self, levels, clip=None, offset=None):
+        """log(model egg increment + offset) of each egg pair; ``clip`` keeps it >= 0;
+        ``offset`` (default the pairs' own) may be a PyTensor shared variable."""
         inc = levels[_index(self.egg_now, levels)] - levels[_index(self.egg_prev, levels)]
         if clip is not None:
             inc = clip(inc)
         log = ca.log if isinstance(inc, (ca.SX, ca.MX)) else _log_for(inc)
-        return log(inc + self.egg_offset)
+        return log(inc + (self.egg_offset if offset is None else offset))
 
     def residuals(self, levels, egg_sigma_log) -> tuple:
         """Least-squares residuals, independent under the observation model.
@@ -231,19 +237,39 @@ class ObservationPairs:
         flags = np.r_[np.zeros(self.count_obs.size, bool), np.ones(self.egg_obs.size, bool)]
         return ca.vertcat(counts, eggs), flags
 
-    def likelihood(self, levels, egg_sigma_log) -> None:
-        """Add the census likelihood to the current PyMC model (PyTensor ``levels``)."""
+    def likelihood(self, levels, egg_sigma_log, shared: bool = False) -> None:
+        """Add the census likelihood to the current PyMC model (PyTensor ``levels``). With
+        ``shared`` the observed numbers are data containers (:data:`SHARED`) that
+        :meth:`observe` replaces, so one compiled model serves censuses of the same
+        design (the design step's refits)."""
         import pymc as pm
         import pytensor.tensor as pt
 
         model = pm.modelcontext(None)
         model.add_coord("count_pair", self.count_where)
         model.add_coord("egg_pair", self.egg_where)
+        if shared:
+            n, counts, eggs, offset = (pm.Data(name, getattr(self, field)) for name, field in
+                                       SHARED.items())
+        else:
+            n, counts, eggs, offset = self.count_n, self.count_obs, self.egg_obs, None
         survival = pt.clip(self.survival(levels), 1e-12, 1 - 1e-12)
-        pm.Binomial("survivors", n=self.count_n, p=survival, observed=self.count_obs,
-                    dims="count_pair")
-        pm.Normal("egg_log_increment", mu=self.log_increment(levels, lambda v: pt.maximum(v, 0)),
-                  sigma=egg_sigma_log, observed=self.egg_obs, dims="egg_pair")
+        pm.Binomial("survivors", n=n, p=survival, observed=counts, dims="count_pair")
+        pm.Normal("egg_log_increment",
+                  mu=self.log_increment(levels, lambda v: pt.maximum(v, 0), offset),
+                  sigma=egg_sigma_log, observed=eggs, dims="egg_pair")
+
+    def observe(self, model) -> None:
+        """Put these pairs' numbers into a model built with ``shared=True`` from pairs of
+        the same census design (the same cells observed)."""
+        for name, field in SHARED.items():
+            container = model[name]
+            if container.get_value().shape != getattr(self, field).shape:
+                raise InputError(f"a census of another design: {name} has "
+                                 f"{getattr(self, field).size} values, the model "
+                                 f"{container.get_value().size}")
+            container.set_value(np.asarray(getattr(self, field),
+                                           dtype=container.get_value().dtype))
 
     def cells(self, counts: np.ndarray, eggs: np.ndarray, shape: tuple[int, int]
               ) -> dict[str, np.ndarray]:

@@ -237,10 +237,10 @@ predictive with observation noise (the noise-free model band holds
                       "1, it stays at its prior and a plan must hedge.")
         doc.table(["parameter", "prior mean", "prior sd", "posterior mean", "posterior sd",
                    "90 % interval", "sd ratio"], taught)
-        sens = diag.get("prior_sensitivity", {})
-        if sens:
-            driven = [n for n, v in sens.items() if v["verdict"] == "prior-driven"]
-            conflict = [n for n, v in sens.items()
+        psens = diag.get("prior_sensitivity", {})
+        if psens:
+            driven = [n for n, v in psens.items() if v["verdict"] == "prior-driven"]
+            conflict = [n for n, v in psens.items()
                         if v["verdict"] == "potential prior-data conflict"]
             doc.paragraph(
                 "Which conclusions rest on the prior (power-scaling sensitivity, az.psens: "
@@ -254,7 +254,7 @@ predictive with observation noise (the noise-free model band holds
                    if conflict else ""))
             doc.table(["parameter", "prior sensitivity", "likelihood sensitivity", "verdict"],
                       [[n, f"{v['prior']:.3f}", f"{v['likelihood']:.3f}", v["verdict"]]
-                       for n, v in sens.items()])
+                       for n, v in psens.items()])
         doc.figure("calibrate_curve_bands.png", post.figures["curve_bands.png"],
                    "Egg and energy temperature responses under prior and posterior draws "
                    "(5-95 % bands); grey: the temperatures in the data.")
@@ -451,7 +451,8 @@ future cages against the eggs the experiment's cage does not lay as a production
                "info. gain T_let_egg (nats)", "cost (mg)", "net value (mg)", "max k-hat",
                "refits", "failed plans"], [
         [r["name"], f"{max(r['temperature_c']):g}",
-         f"{r['evsi_egg_mass_mg']['mean']:.2f} ({_ci(r['evsi_egg_mass_mg'], 3)})",
+         f"{r['evsi_egg_mass_mg']['mean']:.2f} ({r['evsi_egg_mass_mg']['ci'][0]:.3g} .. "
+         f"{r['evsi_egg_mass_mg']['ci'][1]:.3g})",
          f"{r['evsi_objective']['mean']:.4g}",
          _f(r["information_gain"].get("T_let_egg"), 3), _f(r["cost_egg_mass_mg"]),
          _f(r["net_value_egg_mass_mg"]["mean"]), _f(r["max_khat"], 2),
