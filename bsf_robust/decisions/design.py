@@ -23,7 +23,10 @@ learning alone brings. Per outcome:
   smoothed (:func:`arviz.psislw`; k-hat and the effective sample size reported). Where k-hat
   exceeds ``max_khat`` the weights cannot be trusted and the census plus y is refitted by
   the calibration's Laplace approximation, importance-corrected to the exact posterior
-  (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`).
+  (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`). On cages far above
+  the data that correction fails its own k-hat too (benchmarks/design_refit.py: 1.0-1.3,
+  the joint Laplace of this hierarchical posterior is poor): such outcomes are counted as
+  ``untrusted``, beside the refits.
 * The draws are split, seeded, into a planning half (S new cages resampled by weight) and a
   valuation half (new cages of fixed effects, weighted): a plan is never valued on the
   cages it was fitted to, so EVSI carries the small negative bias of re-optimising on a
