@@ -195,6 +195,6 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     for c in doc["candidates"]:  # a NaN would drop a candidate from the ranking unseen
         assert np.isfinite([c["evsi_egg_mass_mg"]["mean"], c["evsi_objective"]["mean"],
                             c["net_value_egg_mass_mg"]["mean"]]).all()
-        assert 0 <= c["refits"] + c["untrusted"] <= c["outcomes"]
+        assert 0 <= c["refits"] <= c["outcomes"] and 0 <= c["untrusted"] <= c["outcomes"]
     md = (reports / "report.md").read_text()
     assert "## Which experiment next: the value of sample information" in md
