@@ -118,11 +118,12 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
                                                    seed=seed + 5,
                                                    held_out=validation["held_out"]),
              params, ("calibrate",)),
-        # Quick: three outcomes per candidate, small refits; default: 16 outcomes on 2
-        # workers, within the pipeline's 15 minutes (`bsf-robust design` takes 32).
+        # Quick: three outcomes per candidate and no refits (each candidate's refit model
+        # compiles: most of a quick step's time; its outcomes then count as untrusted);
+        # default: 16 outcomes on 2 workers (`bsf-robust design` takes 32).
         Step("design", "design", DesignSettings(
             DesignOCPSettings(mode="mean"), outcomes=3, scenarios=20, draws=200,
-            refit_draws=200, seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
+            max_khat=1e9, seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
                                                     execution=Execution(workers=2)),
              params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
