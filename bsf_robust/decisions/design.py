@@ -374,7 +374,9 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             # Unbiased weighted variance (1 / (1 - sum w^2)): at a small ESS the plain one
             # is low and the gain would look larger than it is.
             var_after = w_before @ (after - mean) ** 2 / max(1 - w_before @ w_before, 1e-12)
-            gain[name] = float(0.5 * np.log(prior.var(ddof=1) / max(var_after, 1e-300)))
+            spread = prior.var(ddof=1)  # 0 for a parameter the draws hold fixed
+            gain[name] = float(0.5 * np.log(spread / max(var_after, 1e-300))) if spread > 0 \
+                else 0.0
     return {"candidate": design.name, "outcome": j,
             "evsi_objective": risk_measure(obj_old, mode, alpha, w_value)
             - risk_measure(obj_new, mode, alpha, w_value),
