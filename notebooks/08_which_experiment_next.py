@@ -119,7 +119,7 @@ new_cage = synthesize((chosen,), world.params, seed=8, observation=world.noise,
 grown = CensusData((*census.experiments, *new_cage.experiments), census.provenance,
                    f"shipped census + {name}")
 print(f"ran {name} in the truth: final egg mass {new_cage.experiments[0].egg_mass_mg[-1]:.1f} mg")
-quick_cal = CalibrationSettings(draws=150, tune=150, chains=2) if QUICK else \
+quick_cal = CalibrationSettings(draws=100, tune=100, chains=2) if QUICK else \
     CalibrationSettings()
 after_idata, diag, _, _ = calibrate(grown, quick_cal, paper, progressbar=False)
 after = ParameterDraws.from_idata(after_idata)
@@ -140,7 +140,7 @@ def truth_cages(n, seed):
 
 
 judge = truth_cages(2000, 1)
-scenarios = 30 if QUICK else 100
+scenarios = 20 if QUICK else 100
 best = optimize(truth_cages(100, 2), OCPSettings(mode="mean")).schedule
 results = {}
 for label, posterior in (("before", draws), ("after", after)):
