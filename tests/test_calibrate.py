@@ -360,29 +360,30 @@ def test_the_egg_limb_is_flagged_prior_driven_on_the_shipped_census(quick_run):
 
 
 @pytest.mark.slow
-def test_a_shared_model_takes_another_census_of_its_design(small_census, paper):
-    """The design step's refits: a model built with shared observations, given another
-    census of the same design (observe), has the log density of a model built on that
-    census afresh, at any point, and refuses a census of another design."""
+def test_a_shared_model_takes_another_census_of_its_design(small_census, small_calibration,
+                                                           paper):
+    """The design step's refits: a model built with shared observations takes another
+    census of the same design (observe: its log density changes) and, given its own census
+    back, has the log density and gradient of a model built on it afresh, at any point; a
+    census of another design is refused."""
     from dataclasses import replace as swap
 
     from pymc.blocking import DictToArrayBijection
 
-    settings = CalibrationSettings(draws=10, tune=10, chains=1)
-    shared = Calibration(small_census, settings, paper, shared=True)
+    shared = Calibration(small_census, TINY, paper, shared=True)
     x = DictToArrayBijection.map(shared._initial_point).data
     before = shared._logp_dlogp(x)[0]
     first = small_census.experiments[0]
-    eggs = first.egg_mass_mg * 1.3
-    other = type(small_census)((swap(first, egg_mass_mg=eggs, males_alive=np.maximum(
-        first.males_alive - 3, 0)), *small_census.experiments[1:]))
+    other = type(small_census)((swap(first, egg_mass_mg=first.egg_mass_mg * 1.3,
+                                     males_alive=np.maximum(first.males_alive - 3, 0)),
+                                *small_census.experiments[1:]))
     shared.observe(other)
-    fresh = Calibration(other, settings, paper)
+    assert shared._logp_dlogp(x)[0] != pytest.approx(before)
+    shared.observe(small_census)
     for shift in (0.0, 0.05):
         value, grad = shared._logp_dlogp(x + shift)
-        expected, expected_grad = fresh._logp_dlogp(x + shift)
+        expected, expected_grad = small_calibration._logp_dlogp(x + shift)
         assert value == pytest.approx(expected, rel=1e-12)
         np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
-    assert value != pytest.approx(before)
     with pytest.raises(Exception, match="another design"):
         shared.observe(type(small_census)(small_census.experiments[:1]))

@@ -122,7 +122,7 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         # compiles: most of a quick step's time; its outcomes then count as untrusted);
         # default: 16 outcomes on 2 workers (`bsf-robust design` takes 32).
         Step("design", "design", DesignSettings(
-            DesignOCPSettings(mode="mean"), outcomes=3, scenarios=20, draws=200,
+            DesignOCPSettings(mode="mean"), outcomes=3, scenarios=10, draws=200,
             max_khat=1e9, seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
                                                     execution=Execution(workers=2)),
              params, ("calibrate",)),
