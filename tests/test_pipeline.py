@@ -391,7 +391,7 @@ def executed_notebooks(quick_run, tmp_path_factory):
     os.environ["BSF_POSTERIOR"] = str(run / "calibrate")  # the kernels inherit it
     try:
         # Longest first (the calibrating ones), so the two queues end together.
-        order = sorted(NOTEBOOKS, key=lambda nb: nb.stem[:2] not in ("05", "02", "07"))
+        order = sorted(NOTEBOOKS, key=lambda nb: nb.stem[:2] not in ("05", "02", "07", "08"))
         with ThreadPoolExecutor(max_workers=2) as pool:
             done = dict(zip(order, pool.map(lambda nb: _execute(nb, root), order),
                             strict=True))
