@@ -25,6 +25,7 @@ from bsf_robust.decisions.control import EGG, OCPSettings, optimize
 from bsf_robust.decisions.design import (
     DesignSettings,
     default_candidates,
+    draw_outcome,
     experiment_of,
     psis,
 )
@@ -33,7 +34,6 @@ from bsf_robust.inference.calibrate import Calibration, calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData
-from bsf_robust.model.observation import ObservationNoise, measure
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.simulate import BatchSimulator
 
@@ -73,13 +73,8 @@ def main() -> None:
                   if d.name == args.candidate)
     rows = []
     for j in range(args.outcomes):
-        rng = np.random.default_rng([0, 24, 99, j])
-        k = rng.integers(len(draws))
-        truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
-        states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
-                                                            design.schedule)
-        observed = ObservationNoise(missing_fraction=0.0).sample(
-            measure(states), rng, sigma[[k]], blanks=False)[0]
+        observed = draw_outcome(design, draws, sigma, params,
+                                np.random.default_rng([0, 24, 99, j]))
         grown = CensusData((*census.experiments, experiment_of(design, observed)),
                            census.provenance, f"census + outcome {j}")
         clock = time.perf_counter()

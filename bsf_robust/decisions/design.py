@@ -184,6 +184,18 @@ class EffectIntegral:
         return np.where(np.isfinite(out), out, -np.inf)
 
 
+def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+                 params: ParameterSet, rng: np.random.Generator) -> np.ndarray:
+    """One census (days + 1, 3) the design records in a new cage of the predictive: a draw
+    picked at random, a fresh cage effect, the observation noise (no blank cells)."""
+    k = rng.integers(len(draws))
+    truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
+    states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
+                                                        design.schedule)
+    return ObservationNoise(missing_fraction=0.0).sample(
+        measure(states), rng, egg_sigma_log[[k]], blanks=False)[0]
+
+
 def experiment_of(design: ExperimentDesign, observed: np.ndarray) -> Experiment:
     """The census a design records: ``observed`` (days + 1, 3) or NaN (the blank sheet)."""
     return Experiment(design.name, design.cage, design.schedule, *np.asarray(observed).T)
@@ -322,13 +334,8 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
     """One unit: outcome j of candidate c, its posterior, the re-optimised plan and the
     paired difference of the two plans' values under that posterior."""
     s = ctx.settings
-    rng = np.random.default_rng([s.seed, 24, c, j])
-    k = rng.integers(len(ctx.outcome_draws))
-    truth = ctx.outcome_draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
-    states = BatchSimulator(design.schedule.n_days).run(truth.theta(ctx.params, design.cage),
-                                                        design.schedule)
-    observed = ObservationNoise(missing_fraction=0.0).sample(
-        measure(states), rng, ctx.outcome_sigma[[k]], blanks=False)[0]
+    observed = draw_outcome(design, ctx.outcome_draws, ctx.outcome_sigma, ctx.params,
+                            np.random.default_rng([s.seed, 24, c, j]))
     log_w = _integral(ctx, design).log_likelihood(observed, ctx.sigma)
     w, khat, ess = psis(log_w)
     # Without the census (a posterior file with no observed_data, or toy draws) there is

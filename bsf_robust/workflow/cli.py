@@ -331,7 +331,7 @@ def _design(settings: DesignSettings, args, say) -> None:
 
     clock = time.perf_counter()
     candidates = CensusData.load(args.candidates) if args.candidates else None
-    store = design_store(Path(args.out), settings)
+    store = design_store(Path(args.out))
     artefact = run_design(settings, Path(args.posterior), _params(args), candidates,
                           _provenance(args, "params", "posterior",
                                       *(["candidates"] if args.candidates else [])),

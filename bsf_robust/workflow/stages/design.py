@@ -40,7 +40,7 @@ class DesignArtefact(Artefact):
     sheet: str
 
 
-def partial_store(out: Path, settings: DesignSettings) -> Path:
+def partial_store(out: Path) -> Path:
     """Where finished units wait until the study is written: beside the output folder
     (the study keys a folder inside it by its settings, draws and candidates, so another
     posterior or candidate set starts afresh)."""
