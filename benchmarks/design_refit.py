@@ -26,12 +26,12 @@ from bsf_robust.decisions.design import (
     DesignSettings,
     default_candidates,
     draw_outcome,
-    experiment_of,
     psis,
 )
 from bsf_robust.decisions.replan import census_of, load_posterior
 from bsf_robust.inference.calibrate import Calibration, calibrate
 from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.predictive import experiment_of
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData
 from bsf_robust.model.parameters import Cage, paper_parameters

@@ -12,13 +12,12 @@ from bsf_robust.decisions.control import risk_measure
 from bsf_robust.decisions.design import (
     DesignOCPSettings,
     DesignSettings,
-    EffectIntegral,
     default_candidates,
-    experiment_of,
     psis,
     study,
 )
 from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.predictive import EffectIntegral, experiment_of
 from bsf_robust.model.census import CensusData, ExperimentDesign
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure

@@ -17,9 +17,8 @@ learning alone brings. Per outcome:
 
 * The posterior given y: the posterior draws weighted by the experiment's likelihood
   (:class:`~bsf_robust.model.observation.ObservationPairs`), its own cage effect integrated
-  out (:class:`EffectIntegral`: the log-likelihood at a few simulated effects, interpolated
-  in the effect and integrated on a fine grid, since 14 days of eggs pin a cage's effect
-  to a tenth of its prior sd and Monte Carlo over the prior misses that peak), Pareto-
+  out (:class:`~bsf_robust.inference.predictive.EffectIntegral`: the log-likelihood at a
+  few simulated effects, interpolated in the effect and integrated on a fine grid), Pareto-
   smoothed (:func:`arviz.psislw`; k-hat and the effective sample size reported). Where k-hat
   exceeds ``max_khat`` the weights cannot be trusted and the census plus y is refitted by
   the calibration's Laplace approximation, importance-corrected to the exact posterior
@@ -48,17 +47,17 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import stats
-from scipy.interpolate import CubicSpline
 from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
 from ..core.parallel import Execution, run_units
 from ..core.settings import Settings, group, option, to_dict
 from ..inference.posterior import ParameterDraws
+from ..inference.predictive import EffectIntegral, experiment_of
 from ..inference.priors import LIMB_NAMES, CalibrationSettings
-from ..model.census import CensusData, Experiment, ExperimentDesign
+from ..model.census import CensusData, ExperimentDesign
 from ..model.equations import TEMPERATURE_BOUNDS_C
-from ..model.observation import ObservationNoise, ObservationPairs, measure
+from ..model.observation import ObservationNoise, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
@@ -137,53 +136,6 @@ def candidates_of(census: CensusData) -> tuple[ExperimentDesign, ...]:
     return tuple(ExperimentDesign(e.name, e.cage, e.schedule) for e in census)
 
 
-@dataclass(frozen=True)
-class EffectIntegral:
-    """The experiment's census likelihood under each draw with its own cage effect
-    integrated out: ``log int L(y | theta_i, exp(sd_i z)) phi(z) dz``.
-
-    The census is simulated at ``nodes`` effects z in [-4.5, 4.5] per draw (once per
-    candidate, whatever the outcome); for an outcome the log-likelihood at the nodes is
-    interpolated by a cubic spline in z (it is close to a parabola: the eggs scale with the
-    effect) and integrated with the normal density on a grid of 0.01.
-    """
-
-    design: ExperimentDesign
-    levels: np.ndarray  # (draws, nodes, stacked census measurements)
-    z: np.ndarray  # (nodes,)
-
-    @classmethod
-    def of(cls, design: ExperimentDesign, draws: ParameterDraws, params: ParameterSet,
-           nodes: int) -> EffectIntegral:
-        z = np.linspace(-4.5, 4.5, nodes)
-        each = np.repeat(np.arange(len(draws)), nodes)
-        cages = draws.subset(each).with_cage_effects(np.tile(z, len(draws)), draws.source)
-        states = BatchSimulator(design.schedule.n_days).run(cages.theta(params, design.cage),
-                                                            design.schedule)
-        return cls(design, measure(states).reshape(len(draws), nodes, -1), z)
-
-    def log_likelihood(self, observed: np.ndarray, egg_sigma_log: np.ndarray) -> np.ndarray:
-        """(draws,) for one outcome ``observed`` (days + 1, 3)."""
-        exp = experiment_of(self.design, observed)
-        pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
-        nodes = self.levels.shape[1]
-        at_nodes = pairs.log_likelihood(self.levels, np.repeat(egg_sigma_log[:, None], nodes, 1))
-        # A node the model cannot produce (-inf) would break the spline: floor it far below
-        # the others (its weight is nil either way).
-        finite = np.where(np.isfinite(at_nodes), at_nodes, np.nan)
-        floor = np.nanmin(finite, axis=1, keepdims=True) - 1e3
-        whole = np.isfinite(finite).all(axis=1)
-        at_nodes = np.where(np.isfinite(finite), finite, np.nan_to_num(floor, nan=-1e300))
-        grid = np.arange(self.z[0], self.z[-1] + 1e-9, 0.01)
-        fine = CubicSpline(self.z, at_nodes, axis=1)(grid)
-        # A spline overshoots next to such a step (by ~100 nats in a test): linear there.
-        for i in np.flatnonzero(~whole):
-            fine[i] = np.interp(grid, self.z, at_nodes[i])
-        log_prior = stats.norm.logpdf(grid) + np.log(0.01)
-        out = logsumexp(fine + log_prior, axis=1)
-        return np.where(np.isfinite(out), out, -np.inf)
-
-
 def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, egg_sigma_log: np.ndarray,
                  params: ParameterSet, rng: np.random.Generator) -> np.ndarray:
     """One census (days + 1, 3) the design records in a new cage of the predictive: a draw
@@ -194,11 +146,6 @@ def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, egg_sigma_log:
                                                         design.schedule)
     return ObservationNoise(missing_fraction=0.0).sample(
         measure(states), rng, egg_sigma_log[[k]], blanks=False)[0]
-
-
-def experiment_of(design: ExperimentDesign, observed: np.ndarray) -> Experiment:
-    """The census a design records: ``observed`` (days + 1, 3) or NaN (the blank sheet)."""
-    return Experiment(design.name, design.cage, design.schedule, *np.asarray(observed).T)
 
 
 def psis(log_weights: np.ndarray) -> tuple[np.ndarray, float, float]:

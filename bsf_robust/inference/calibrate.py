@@ -4,9 +4,10 @@ The likelihood runs the model for every experiment through one PyTensor Op over
 :class:`CensusModel`; its gradient is CasADi's exact vector-Jacobian product. Both are
 compiled to C once per machine, with each experiment's climate and start counts as inputs.
 The likelihood is the observation model of :mod:`bsf_robust.model.observation` (SPEC section 3):
-flies alive on day d are Binomial survivors of those counted on the previous observed day,
-with the model's survival ratio; daily egg-mass increments carry multiplicative (lognormal)
-noise with an estimated scale. Missing cells are skipped.
+flies alive on day d are Binomial (or, with ``--likelihood beta-binomial``, beta-binomial)
+survivors of those counted on the previous observed day, with the model's survival ratio;
+daily egg-mass increments carry multiplicative (lognormal) noise with an estimated scale.
+Missing cells are skipped.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from .priors import (
     CAGE_EFFECT_NAME,
     CAGE_EFFECT_ON,
     CAGE_SD_NAME,
+    DEATH_DISPERSION_NAME,
     EGG_SIGMA_NAME,
     LIMB_NAMES,
     LIMB_PRIORS,
@@ -190,6 +192,13 @@ LAPLACE_GRADIENT_TOLERANCE = 10.0
 #: Scale of the half-normal prior of the egg increments' log noise: weakly informative
 #: (the shipped census has 0.1).
 EGG_SIGMA_PRIOR = 0.5
+#: Scale of the half-normal prior of the beta-binomial deaths' intra-cage correlation: most
+#: mass below 0.2 (at 100 flies, variances up to 20 times the binomial's), with its mode at
+#: 0, the binomial.
+DEATH_DISPERSION_PRIOR = 0.1
+#: Half-normal scales of the noise and cage-spread variables besides cage_sd's (a setting).
+_HALF_NORMAL_PRIORS = {EGG_SIGMA_NAME: EGG_SIGMA_PRIOR,
+                       DEATH_DISPERSION_NAME: DEATH_DISPERSION_PRIOR}
 
 
 class _Softplus(LogExpM1):
@@ -229,10 +238,11 @@ class Calibration:
         """(family, mu, sigma) of a parameter's prior: lognormal around the base set for rate
         constants, :data:`LIMB_PRIORS` for the curve limbs (T_let: its margin below the
         positivity bound, lognormal), normal for negative values; half-normal for the noise
-        scale and cage_sd."""
-        if name in (EGG_SIGMA_NAME, CAGE_SD_NAME):
-            return "halfnormal", 0.0, (EGG_SIGMA_PRIOR if name == EGG_SIGMA_NAME
-                                       else self.settings.cage_sd_prior)
+        scale, the deaths' dispersion and cage_sd."""
+        if name == CAGE_SD_NAME:
+            return "halfnormal", 0.0, self.settings.cage_sd_prior
+        if name in _HALF_NORMAL_PRIORS:
+            return "halfnormal", 0.0, _HALF_NORMAL_PRIORS[name]
         centre = self.nominal(name)
         limb = next((p for p in LIMB_PRIORS if p.name == name), None)
         if limb is not None and limb.family == "margin":
@@ -277,7 +287,11 @@ class Calibration:
                 values = pt.set_subtensor(values[:, j], values[:, j] * effect)
             if not s.fixed_curves or s.curves:
                 pm.Potential("logan_positive", _logan_guard(rvs, names, self.base))
-            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma, self.shared)
+            dispersion = (pm.HalfNormal(DEATH_DISPERSION_NAME,
+                                        sigma=self.prior(DEATH_DISPERSION_NAME)[2])
+                          if s.likelihood == "beta-binomial" else None)
+            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma, self.shared,
+                             dispersion)
         return model
 
     def _t_let(self, name: str, mu: float, sigma: float, made: dict):
@@ -320,8 +334,12 @@ class Calibration:
         return {name: prior[name].values.reshape(-1) for name in names}
 
     def hyper_names(self) -> tuple[str, ...]:
-        """The scalar variables besides the model parameters: noise scale and cage_sd."""
-        return (EGG_SIGMA_NAME, *((CAGE_SD_NAME,) if self.settings.cage_effects else ()))
+        """The scalar variables besides the model parameters: noise scale, the deaths'
+        dispersion (beta-binomial) and cage_sd."""
+        s = self.settings
+        return (EGG_SIGMA_NAME,
+                *((DEATH_DISPERSION_NAME,) if s.likelihood == "beta-binomial" else ()),
+                *((CAGE_SD_NAME,) if s.cage_effects else ()))
 
     def sample(self, progressbar: bool = True) -> az.InferenceData:
         """NUTS draws plus the census groups with named dims (SPEC section 4); same seed,
@@ -554,7 +572,8 @@ class Diagnostics:
 def diagnose(idata: az.InferenceData, names: Sequence[str], seconds: float,
              r_hat_max: float = 1.01, ess_min: float = 400) -> tuple[Diagnostics, object]:
     """ArviZ summary plus the warnings a user must see."""
-    extra = [v for v in (EGG_SIGMA_NAME, CAGE_SD_NAME, CAGE_EFFECT_NAME) if v in idata.posterior]
+    extra = [v for v in (EGG_SIGMA_NAME, DEATH_DISPERSION_NAME, CAGE_SD_NAME, CAGE_EFFECT_NAME)
+             if v in idata.posterior]
     summary = az.summary(idata, var_names=[*names, *extra], round_to="none")
     divergences = int(idata.sample_stats["diverging"].sum())
     notes = []
@@ -604,14 +623,16 @@ def calibrate(census: CensusData, settings: CalibrationSettings = CalibrationSet
 
 
 def census_predictive(census: CensusData, draws: ParameterDraws, base: ParameterSet,
-                      egg_sigma_log: np.ndarray | None, seed: int) -> np.ndarray:
+                      egg_sigma_log: np.ndarray | None, seed: int,
+                      death_dispersion: np.ndarray | None = None) -> np.ndarray:
     """What each draw predicts a census sees: (n_draws, experiment, day, 3) of
     :data:`OBSERVED_COLUMNS`, NaN after an experiment's last day.
 
     With ``egg_sigma_log`` (one per draw) the observation noise of
-    :class:`ObservationNoise` is drawn on top (the posterior predictive); without it the
-    values are the model's trajectories (the noise-free band). Each experiment has its own
-    cage effect when the draws carry them.
+    :class:`ObservationNoise` is drawn on top (the posterior predictive; beta-binomial
+    deaths with a ``death_dispersion`` per draw); without it the values are the model's
+    trajectories (the noise-free band). Each experiment has its own cage effect when the
+    draws carry them.
     """
     rng = np.random.default_rng(seed)
     days = max(exp.n_days for exp in census) + 1
@@ -621,7 +642,8 @@ def census_predictive(census: CensusData, draws: ParameterDraws, base: Parameter
         theta = draws.for_experiment(exp.name).theta(base, exp.cage)
         levels = measure(BatchSimulator(exp.n_days).run(theta, exp.schedule))
         if egg_sigma_log is not None:
-            levels = noise.sample(levels, rng, egg_sigma_log, blanks=False)
+            levels = noise.sample(levels, rng, egg_sigma_log, blanks=False,
+                                  death_dispersion=death_dispersion)
         out[:, e, : exp.n_days + 1] = levels
     return out
 
@@ -647,7 +669,8 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         climate[e, : exp.n_days] = exp.schedule.controls().T
     draws = ParameterDraws.from_idata(idata, "posterior", tuple(names))
     sigma = idata.posterior[EGG_SIGMA_NAME].values.reshape(-1)
-    predicted = census_predictive(census, draws, base, sigma, seed)
+    predicted = census_predictive(census, draws, base, sigma, seed,
+                                  death_dispersion_of(idata.posterior))
     chains, n_draws = idata.posterior.sizes["chain"], idata.posterior.sizes["draw"]
     dims = ("experiment", "day")
     pp = xr.Dataset({c: (("chain", "draw", *dims), predicted[..., q].reshape(
@@ -668,6 +691,14 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
     return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
                             observed_data=obs, constant_data=const, posterior_predictive=pp,
                             **groups)
+
+
+def death_dispersion_of(posterior) -> np.ndarray | None:
+    """The beta-binomial deaths' dispersion per draw of a posterior group, None for a
+    binomial calibration."""
+    if DEATH_DISPERSION_NAME not in posterior:
+        return None
+    return posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
 
 
 def pointwise_log_likelihood(idata: az.InferenceData, census: CensusData):

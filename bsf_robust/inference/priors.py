@@ -19,6 +19,8 @@ from ..model.equations import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
 CURVE_PARAMETER_NAMES: tuple[str, ...] = (
     *(f"{f}_{c}" for c in LOGAN_CURVES for f in ("alpha", "p")), "a1", "a2")
 EGG_SIGMA_NAME = "egg_sigma_log"
+#: The beta-binomial deaths' intra-cage correlation (model.observation.ObservationNoise).
+DEATH_DISPERSION_NAME = "death_dispersion"
 CAGE_SD_NAME = "cage_sd"
 CAGE_EFFECT_NAME = "cage_effect"
 #: The rate constant a cage's fecundity effect multiplies.
@@ -80,6 +82,10 @@ class CalibrationSettings(Settings):
                                 "k_ovi, non-centred, cage_sd estimated); --no-cage-effects "
                                 "pools the cages")
     cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
+    likelihood: str = option(
+        "binomial", "deaths of a census day: 'binomial' survivors of the previous count, or "
+        "'beta-binomial' with an estimated intra-cage correlation death_dispersion (cage-level "
+        "shocks; the binomial as it goes to 0)", choices=("binomial", "beta-binomial"))
     curves: bool = option(False, "also calibrate Logan alpha/p of the three curves and light "
                           "a1/a2 (with the positivity guard)")
     draws: int = option(1000, "draws per chain", minimum=1)

@@ -298,7 +298,8 @@ class World:
 
     TOML: ``parameters`` (a parameter file, relative to the world file; default the paper's),
     ``[values]`` (parameters by their theta names, e.g. ``k_ovi``, ``T_let_egg``),
-    ``[cages] sd``, ``[observation] egg_sigma_log, missing_fraction`` and optional
+    ``[cages] sd``, ``[observation] egg_sigma_log, missing_fraction, likelihood,
+    death_dispersion`` (:class:`ObservationNoise`) and optional
     ``[[experiment]]`` tables (``name, feed, n0, days, temperature_c, light_h``: a number
     or one value per day; default: :func:`default_designs`).
     """
@@ -323,9 +324,11 @@ class World:
         cage_sd = _number_in(doc.get("cages", {}), "sd", 0.0, file, "cages")
         obs = doc.get("observation", {})
         try:
-            noise = ObservationNoise(_number_in(obs, "egg_sigma_log", 0.1, file, "observation"),
-                                     _number_in(obs, "missing_fraction", 0.03, file,
-                                                "observation"))
+            numbers = {key: _number_in(obs, key, getattr(ObservationNoise, key), file,
+                                       "observation")
+                       for key in ("egg_sigma_log", "missing_fraction", "death_dispersion")}
+            noise = ObservationNoise(**numbers, likelihood=str(obs.get("likelihood",
+                                                                       "binomial")))
         except InputError as err:
             raise InputError(err.problem, file) from None
         if cage_sd < 0:
@@ -387,11 +390,18 @@ def synthesize(designs: tuple[ExperimentDesign, ...] = (), params: ParameterSet 
     provenance = (
         f"generator: bsf-robust {__version__} synth; seed: {seed}; parameter set: "
         f"{params_label}",
-        f"observation model: deaths Binomial(alive, model survival ratio); egg increments x "
+        f"observation model: deaths {_deaths(observation)}; egg increments x "
         f"LogNormal(0, {observation.egg_sigma_log:g}); {observation.missing_fraction:.0%} of "
         "observation cells blank",
     )
     return CensusData(tuple(experiments), provenance)
+
+
+def _deaths(noise: ObservationNoise) -> str:
+    if noise.dispersion() is None:
+        return "Binomial(alive, model survival ratio)"
+    return (f"beta-binomial(alive, model survival ratio, intra-cage correlation "
+            f"{noise.death_dispersion:g})")
 
 
 def synthesize_response(curve: str, params: ParameterSet | None = None, seed: int = 0,

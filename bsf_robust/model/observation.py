@@ -8,8 +8,11 @@ the posterior predictive and the benchmarks alike:
 * ``y = h(x)``: females alive, males alive (a mating pair counts once in each sex) and the
   cumulative egg mass, :func:`measure`.
 * Noise: flies alive on day d are survivors of those counted on the previous observed day,
-  ``Binomial(alive_prev, N_model(d) / N_model(prev))`` per sex; daily egg-mass increments are
-  the model's times ``LogNormal(0, egg_sigma_log)`` (median-unbiased); blank cells are missing.
+  ``Binomial(alive_prev, S)`` per sex with the model's survival ratio
+  ``S = N_model(d) / N_model(prev)``, or beta-binomial (:data:`LIKELIHOODS`: the day's survival
+  ``Beta(S kappa, (1 - S) kappa)``, ``kappa = (1 - rho) / rho``, a shock shared by the cage's
+  flies, variance ``n S (1 - S) (1 + (n - 1) rho)``); daily egg-mass increments are the model's
+  times ``LogNormal(0, egg_sigma_log)`` (median-unbiased); blank cells are missing.
 * The likelihood of a census is a product over consecutive observed days
   (:class:`ObservationPairs`): conditionally independent terms, where cumulative levels
   would be autocorrelated.
@@ -33,6 +36,11 @@ from .equations import FEMALE_STATES, MALE_STATES, STATE_INDEX
 OBSERVED_COLUMNS: tuple[str, ...] = ("females_alive", "males_alive", "egg_mass_mg")
 _ROWS = ([STATE_INDEX[s] for s in FEMALE_STATES], [STATE_INDEX[s] for s in MALE_STATES],
          [STATE_INDEX["egg_mass_mg"]])
+#: The deaths' distributions (``calibrate --likelihood``, ``synth --likelihood``).
+LIKELIHOODS = ("binomial", "beta-binomial")
+#: Largest intra-cage correlation the beta-binomial is evaluated at (rho = 1 is one shock
+#: deciding every fly's fate; the prior puts no mass near it).
+MAX_DEATH_DISPERSION = 0.999
 #: Relative offset added to egg increments before the log, so a zero increment stays finite.
 EGG_OFFSET_FRACTION = 1e-3
 
@@ -75,28 +83,44 @@ class ObservationNoise(Settings):
     """Noise of census observations (SPEC section 3), as the generator draws it.
 
     egg_sigma_log: log-scale sd of daily egg increments. missing_fraction: share of the
-    observation cells after day 0 left blank.
+    observation cells after day 0 left blank. likelihood and death_dispersion: the deaths'
+    distribution (module docstring).
     """
 
     egg_sigma_log: float = option(0.1, "log-scale noise of daily egg increments", minimum=0.0,
                                   flag="--egg-sigma")
     missing_fraction: float = option(0.03, "fraction of observation cells left blank",
                                      minimum=0.0, below=1.0, flag="--missing")
+    likelihood: str = option("binomial", "deaths of a census day: binomial survivors, or "
+                             "beta-binomial (a shock shared by the cage's flies that day)",
+                             choices=LIKELIHOODS)
+    death_dispersion: float = option(0.01, "intra-cage correlation rho of one day's deaths "
+                                     "under --likelihood beta-binomial: their variance is the "
+                                     "binomial's times 1 + (n - 1) rho", above=0.0,
+                                     maximum=MAX_DEATH_DISPERSION)
+
+    def dispersion(self) -> float | None:
+        """rho of the deaths, None for the binomial."""
+        return self.death_dispersion if self.likelihood == "beta-binomial" else None
 
     def sample(self, levels: np.ndarray, rng: np.random.Generator,
                egg_sigma_log: np.ndarray | float | None = None,
-               blanks: bool = True) -> np.ndarray:
+               blanks: bool = True, death_dispersion: np.ndarray | None = None) -> np.ndarray:
         """Observations of model trajectories ``levels`` (..., n_days + 1, 3) from :func:`measure`.
 
-        Counts start at the rounded model counts and lose Binomial survivors day by day;
-        egg increments get lognormal noise (``egg_sigma_log`` per leading index overrides the
-        field, as for posterior predictive draws). Blank cells are NaN when ``blanks``.
+        Counts start at the rounded model counts and lose survivors day by day; egg
+        increments get lognormal noise. ``egg_sigma_log`` and ``death_dispersion`` per
+        leading index override the fields, as for posterior predictive draws (a dispersion
+        makes the deaths beta-binomial). Blank cells are NaN when ``blanks``.
         """
         levels = np.asarray(levels, dtype=float)
         out = np.empty_like(levels)
         sigma = self.egg_sigma_log if egg_sigma_log is None else egg_sigma_log
         sigma = np.broadcast_to(np.asarray(sigma, dtype=float)[..., None],
                                 (*levels.shape[:-2], 1))
+        rho = self.dispersion() if death_dispersion is None else death_dispersion
+        if rho is not None:
+            rho = np.broadcast_to(np.asarray(rho, dtype=float), levels.shape[:-2])
         for q in (0, 1):
             model = levels[..., q]
             ratio = np.divide(model[..., 1:], model[..., :-1],
@@ -105,8 +129,7 @@ class ObservationNoise(Settings):
             alive = np.round(model[..., 0])
             out[..., 0, q] = alive
             for day in range(1, levels.shape[-2]):
-                alive = np.asarray(rng.binomial(np.asarray(alive, dtype=np.int64),
-                                                survival[..., day - 1]), dtype=float)
+                alive = survivors(alive, survival[..., day - 1], rng, rho)
                 out[..., day, q] = alive
         increments = np.diff(levels[..., 2], axis=-1).clip(min=0.0)
         noise = np.exp(sigma * rng.standard_normal(increments.shape))
@@ -135,10 +158,31 @@ class ObservationNoise(Settings):
             prev, now = levels[day - 1], levels[day]
             survival = np.clip(np.divide(now[:2], prev[:2], out=np.zeros(2),
                                          where=prev[:2] > 0), 0.0, 1.0)
-            counts = rng.binomial(rows[-1][:2].astype(np.int64), survival)
+            counts = survivors(rows[-1][:2], survival, rng, self.dispersion())
             increment = max(now[2] - prev[2], 0.0) * np.exp(sigma * rng.standard_normal())
             rows.append(np.r_[counts, round(rows[-1][2] + increment, 3)])
         return np.vstack(rows)
+
+
+def survivors(alive, survival, rng: np.random.Generator, rho=None) -> np.ndarray:
+    """Flies alive a day later: ``Binomial(alive, survival)``, or with an intra-cage
+    correlation ``rho`` the binomial of a survival drawn from ``Beta(S kappa, (1 - S) kappa)``
+    (the beta-binomial; no extra random numbers for the binomial, so a seed's binomial
+    census stays what it was)."""
+    alive = np.asarray(alive, dtype=np.int64)
+    if rho is not None:
+        kappa = concentration(rho)
+        inner = np.clip(survival, 1e-12, 1.0 - 1e-12)
+        drawn = rng.beta(inner * kappa, (1.0 - inner) * kappa)
+        # A survival of exactly 0 or 1 is no shock's to change (no flies, or none dying).
+        survival = np.where((survival <= 0) | (survival >= 1), survival, drawn)
+    return np.asarray(rng.binomial(alive, survival), dtype=float)
+
+
+def concentration(rho, minimum=np.minimum):
+    """``kappa = (1 - rho) / rho``: the beta-binomial survival's ``alpha + beta`` (``rho``
+    capped at :data:`MAX_DEATH_DISPERSION`; numpy, or PyTensor with ``pt.minimum``)."""
+    return (1.0 - minimum(rho, MAX_DEATH_DISPERSION)) / rho
 
 
 #: The data containers of a likelihood built with ``shared=True``: name -> field.
@@ -237,11 +281,13 @@ class ObservationPairs:
         flags = np.r_[np.zeros(self.count_obs.size, bool), np.ones(self.egg_obs.size, bool)]
         return ca.vertcat(counts, eggs), flags
 
-    def likelihood(self, levels, egg_sigma_log, shared: bool = False) -> None:
-        """Add the census likelihood to the current PyMC model (PyTensor ``levels``). With
-        ``shared`` the observed numbers are data containers (:data:`SHARED`) that
-        :meth:`observe` replaces, so one compiled model serves censuses of the same
-        design (the design step's refits)."""
+    def likelihood(self, levels, egg_sigma_log, shared: bool = False,
+                   death_dispersion=None) -> None:
+        """Add the census likelihood to the current PyMC model (PyTensor ``levels``); with
+        a ``death_dispersion`` variable the deaths are beta-binomial. With ``shared`` the
+        observed numbers are data containers (:data:`SHARED`) that :meth:`observe`
+        replaces, so one compiled model serves censuses of the same design (the design
+        step's refits)."""
         import pymc as pm
         import pytensor.tensor as pt
 
@@ -254,7 +300,12 @@ class ObservationPairs:
         else:
             n, counts, eggs, offset = self.count_n, self.count_obs, self.egg_obs, None
         survival = pt.clip(self.survival(levels), 1e-12, 1 - 1e-12)
-        pm.Binomial("survivors", n=n, p=survival, observed=counts, dims="count_pair")
+        if death_dispersion is None:
+            pm.Binomial("survivors", n=n, p=survival, observed=counts, dims="count_pair")
+        else:
+            kappa = concentration(death_dispersion, pt.minimum)
+            pm.BetaBinomial("survivors", n=n, alpha=survival * kappa,
+                            beta=(1 - survival) * kappa, observed=counts, dims="count_pair")
         pm.Normal("egg_log_increment",
                   mu=self.log_increment(levels, lambda v: pt.maximum(v, 0), offset),
                   sigma=egg_sigma_log, observed=eggs, dims="egg_pair")
@@ -285,16 +336,24 @@ class ObservationPairs:
         out[OBSERVED_COLUMNS[2]][..., self.egg_cell[:, 0], self.egg_cell[:, 1]] = eggs
         return out
 
-    def log_likelihood(self, levels: np.ndarray, egg_sigma_log) -> np.ndarray:
+    def log_likelihood(self, levels: np.ndarray, egg_sigma_log,
+                       death_dispersion=None) -> np.ndarray:
         """The census log-likelihood of the PyMC model (:meth:`likelihood`) in numpy, for a
-        batch of stacked measurements ``levels`` (..., K) and ``egg_sigma_log`` (...,)."""
+        batch of stacked measurements ``levels`` (..., K), ``egg_sigma_log`` (...,) and,
+        for beta-binomial deaths, ``death_dispersion`` (...,)."""
         from scipy import stats
 
         levels = np.asarray(levels, dtype=float)
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = levels[..., self.count_now] / levels[..., self.count_prev]
         survival = np.clip(np.nan_to_num(ratio, nan=0.0), 1e-12, 1 - 1e-12)
-        counts = stats.binom.logpmf(self.count_obs, self.count_n, survival).sum(axis=-1)
+        if death_dispersion is None:
+            counts = stats.binom.logpmf(self.count_obs, self.count_n, survival)
+        else:
+            kappa = concentration(np.asarray(death_dispersion, dtype=float))[..., None]
+            counts = stats.betabinom.logpmf(self.count_obs, self.count_n, survival * kappa,
+                                            (1 - survival) * kappa)
+        counts = counts.sum(axis=-1)
         increment = levels[..., self.egg_now] - levels[..., self.egg_prev]
         log_inc = np.log(np.maximum(increment, 0.0) + self.egg_offset)
         sigma = np.asarray(egg_sigma_log, dtype=float)[..., None]

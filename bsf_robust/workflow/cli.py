@@ -154,7 +154,7 @@ def _synth(settings: SynthSettings, args, say) -> None:
     if args.world:
         from ..model.census import World
 
-        if {"noise.egg_sigma_log", "noise.missing_fraction"} & set(vars(args)) or args.params:
+        if any(k.startswith("noise.") for k in vars(args)) or args.params:
             raise InputError("with --world, parameters and noise come from the world file")
         census = World.load(args.world).synthesize(settings.seed)
     else:

@@ -17,10 +17,10 @@ from ...decisions.design import (
     DesignSettings,
     candidates_of,
     default_candidates,
-    experiment_of,
     study,
 )
 from ...decisions.replan import census_of, load_posterior
+from ...inference.predictive import experiment_of
 from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData
 from ...model.equations import CURVE_GRID_C, logan10_draws
