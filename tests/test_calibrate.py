@@ -18,6 +18,7 @@ from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import LIMB_NAMES
 from bsf_robust.model.census import default_designs, synthesize
 from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from bsf_robust.model.observation import ObservationNoise
 from bsf_robust.workflow.cli import main
 
 # The default (section 7) model: rate constants, curve upper limbs and cage effects.
@@ -387,3 +388,42 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
         np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
     with pytest.raises(Exception, match="another design"):
         shared.observe(type(small_census)(small_census.experiments[:1]))
+
+
+def test_beta_binomial_likelihood_is_the_numpy_one_and_tends_to_the_binomial(small_census,
+                                                                               paper):
+    """``--likelihood beta-binomial``: the PyMC model's census terms at a point equal
+    ObservationPairs.log_likelihood in numpy with that point's dispersion; as the
+    dispersion goes to 0 they reach the binomial's (the analytic limit); at the truth a
+    binomial census prefers the binomial, an overdispersed one the beta-binomial."""
+    from bsf_robust.inference.priors import DEATH_DISPERSION_NAME
+    from bsf_robust.model.observation import ObservationPairs
+
+    settings = CalibrationSettings(likelihood="beta-binomial", fixed_curves=True,
+                                   cage_effects=False)
+    cal = Calibration(small_census, settings, paper)
+    assert DEATH_DISPERSION_NAME in cal.hyper_names()
+    model = cal.model
+    terms = model.compile_logp(vars=[model["survivors"], model["egg_log_increment"]],
+                               jacobian=False)
+    point = model.initial_point()
+    names = settings.parameter_names()
+    values = [float(np.exp(point[f"{n}_log__"])) for n in names]  # all lognormal here
+    levels = cal.census_model.predict(np.tile(values, (len(small_census), 1)))
+    pairs = ObservationPairs.of(small_census)
+    sigma = float(np.exp(point[f"{EGG_SIGMA_NAME}_log__"]))
+    # PyMC's beta-binomial takes differences of log-gamma values of size kappa log kappa:
+    # at kappa = 1e6 they carry about 1e-9 each, scipy's betaln less.
+    for rho, rel in ((0.02, 1e-9), (1e-6, 1e-7)):
+        point[f"{DEATH_DISPERSION_NAME}_log__"] = np.log(rho)
+        expected = pairs.log_likelihood(levels, sigma, rho)
+        assert float(terms(point)) == pytest.approx(expected, rel=rel)
+    binomial = pairs.log_likelihood(levels, sigma)
+    assert expected == pytest.approx(binomial, abs=0.01)
+    # At the truth of each census the likelihood of its own kind wins by far.
+    truth = cal.census_model.predict(np.tile([cal.nominal(n) for n in names],
+                                             (len(small_census), 1)))
+    over = ObservationPairs.of(synthesize(default_designs()[:2], paper, seed=11, observation=(
+        ObservationNoise(likelihood="beta-binomial", death_dispersion=0.02))))
+    assert pairs.log_likelihood(truth, 0.1) > pairs.log_likelihood(truth, 0.1, 0.02) + 20
+    assert over.log_likelihood(truth, 0.1, 0.02) > over.log_likelihood(truth, 0.1) + 20

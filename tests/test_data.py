@@ -7,8 +7,8 @@ import pytest
 
 from bsf_robust.core.errors import InputError
 from bsf_robust.model.census import CENSUS_COLUMNS, CensusData, World, synthesize
-from bsf_robust.model.observation import ObservationNoise
-from bsf_robust.model.parameters import FEEDS
+from bsf_robust.model.observation import ObservationNoise, measure
+from bsf_robust.model.parameters import FEEDS, paper_parameters
 from bsf_robust.model.simulate import simulate
 from bsf_robust.workflow.cli import main
 from tests.conftest import REPO
@@ -189,3 +189,56 @@ def test_bad_world_is_one_line_exit_2(tmp_path, capsys, values, problem):
     err = capsys.readouterr().err.strip()
     assert err.splitlines() == [f"bsf-robust: error: {world}: {err.split(': ', 3)[-1]}"]
     assert problem in err and not out.exists()
+
+
+def test_beta_binomial_deaths_have_the_variance_of_their_formula():
+    """Known moments: survivors of n flies at survival S with intra-cage correlation rho
+    have mean n S and variance n S (1 - S) (1 + (n - 1) rho); the binomial (the default)
+    keeps its n S (1 - S) and its random numbers (the shipped census is unchanged)."""
+    n, survival, rho = 500, 0.9, 0.02
+    levels = np.zeros((40_000, 2, 3))
+    levels[:, 0, :2], levels[:, 1, :2] = n, n * survival
+    levels[:, 1, 2] = 1.0
+    rng = np.random.default_rng(0)
+    over = ObservationNoise(likelihood="beta-binomial", death_dispersion=rho).sample(
+        levels, rng, blanks=False)[:, 1, 0]
+    plain = ObservationNoise().sample(levels, rng, blanks=False)[:, 1, 0]
+    assert over.mean() == pytest.approx(n * survival, rel=2e-3)
+    binomial = n * survival * (1 - survival)
+    assert over.var() == pytest.approx(binomial * (1 + (n - 1) * rho), rel=0.04)
+    assert plain.var() == pytest.approx(binomial, rel=0.04)
+
+
+def test_an_overdispersed_world_from_toml_and_the_command_line(tmp_path):
+    """[observation] likelihood and death_dispersion (and synth's --likelihood) make
+    overdispersed censuses: the day-to-day deaths vary more than in the binomial world of
+    the same seed, the provenance says how they were drawn, and a bad value is one line."""
+    world_file = tmp_path / "world.toml"
+    world_file.write_text('[observation]\nlikelihood = "beta-binomial"\n'
+                          'death_dispersion = 0.05\n')
+    world = World.load(world_file)
+    assert world.noise.dispersion() == 0.05
+    over = world.synthesize(seed=5)
+    assert "beta-binomial" in over.provenance[1]
+    plain_file = tmp_path / "plain.csv"
+    assert main(["synth", "--out", str(plain_file), "--seed", "5", "--missing", "0"]) == 0
+    over_file = tmp_path / "over.csv"
+    assert main(["synth", "--out", str(over_file), "--seed", "5", "--missing", "0",
+                 "--likelihood", "beta-binomial", "--death-dispersion", "0.05"]) == 0
+
+    def pearson(census):
+        """Mean squared Pearson residual of the daily female survivors against the
+        binomial at the model's survival: about 1 for binomial deaths."""
+        terms = []
+        for exp in census:
+            model = measure(simulate(exp.schedule, paper_parameters(), exp.cage).states)[:, 0]
+            survival = model[1:] / model[:-1]
+            alive = exp.females_alive
+            mean = alive[:-1] * survival
+            terms.append((alive[1:] - mean) ** 2 / (mean * (1 - survival) + 1.0))
+        return float(np.concatenate(terms).mean())
+
+    assert 0.6 < pearson(CensusData.load(plain_file)) < 1.5
+    assert pearson(CensusData.load(over_file)) > 5
+    assert main(["synth", "--out", str(over_file), "--likelihood", "beta-binomial",
+                 "--death-dispersion", "1.5"]) == 2
