@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,6 +62,18 @@ def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]],
                 atomic_write_text(store / f"{key}.json", json.dumps(result))
             advance(f"{len(done)}/{len(units)} units done ({key})")
     return {key: done[key] for key, _ in units}
+
+
+def partial_store(out: Path) -> Path:
+    """Where a study's finished units wait until its artefact is written: ``<out>.partial``
+    beside the output folder (the study keys a folder inside it by what its units depend
+    on, so other settings or inputs start afresh)."""
+    return out.parent / f"{out.name}.partial"
+
+
+def discard_partial(out: Path) -> None:
+    """Remove the units of ``out``'s study once its artefact is written."""
+    shutil.rmtree(partial_store(out), ignore_errors=True)
 
 
 def _keyed(fn: Callable[..., dict], key: str, args: tuple) -> tuple[str, dict]:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -260,12 +259,3 @@ def _paired(values: np.ndarray) -> dict:
     half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1)
                  / np.sqrt(values.size))
     return {"mean": mean, "ci": [mean - half, mean + half], "n": int(values.size)}
-
-
-def partial_store(out: Path, settings: ClosedLoopSettings) -> Path:
-    """Where a study's finished cages wait for the study to be written."""
-    return out.with_name(out.name + ".partial") / settings.unit_key()
-
-
-def discard(store: Path) -> None:
-    shutil.rmtree(store.parent, ignore_errors=True)

@@ -31,6 +31,7 @@ from .artefacts import input_hash
 from .pipeline import PipelineSettings, run_pipeline
 from .report import ReportSettings, RunArtefacts, render
 from .stages import (
+    CompareSettings,
     EvaluateSettings,
     FitSettings,
     OptimizeSettings,
@@ -298,7 +299,8 @@ def _replan(settings: ReplanSettings, args, say) -> None:
 
 
 def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
-    from ..decisions.closedloop import Truths, discard, partial_store
+    from ..core.parallel import discard_partial, partial_store
+    from ..decisions.closedloop import Truths
     from ..decisions.replan import load_posterior
     from ..model.census import World
     from .stages import closed_loop
@@ -310,12 +312,12 @@ def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
     truths = (Truths.of_world(World.load(args.world), settings.cages, settings.seed, cage)
               if args.world else
               Truths.of_posterior(draws, params, settings.cages, settings.seed, cage))
-    store = partial_store(Path(args.out), settings)
+    store = partial_store(Path(args.out)) / settings.unit_key()
     artefact = closed_loop(settings, draws, sigma, params, truths,
                            _provenance(args, "params", "posterior",
                                        *(["world"] if args.world else [])), store, say)
     artefact.save(args.out, time.perf_counter() - clock)
-    discard(store)
+    discard_partial(Path(args.out))
     s, eggs = artefact.summary, artefact.summary["final_egg_mass_mg"]
     value = s["value_of_replanning"]
     ci = "" if value["ci"] is None else f" (95 % CI {value['ci'][0]:.4g} .. {value['ci'][1]:.4g})"
@@ -326,24 +328,45 @@ def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
 
 
 def _design(settings: DesignSettings, args, say) -> None:
+    from ..core.parallel import discard_partial, partial_store
     from ..model.census import CensusData
-    from .stages import design_store, discard_design_store, run_design
+    from .stages import run_design
 
     clock = time.perf_counter()
     candidates = CensusData.load(args.candidates) if args.candidates else None
-    store = design_store(Path(args.out))
+    store = partial_store(Path(args.out))
     artefact = run_design(settings, Path(args.posterior), _params(args), candidates,
                           _provenance(args, "params", "posterior",
                                       *(["candidates"] if args.candidates else [])),
                           store, say)
     artefact.save(args.out, time.perf_counter() - clock)
-    discard_design_store(store)
+    discard_partial(Path(args.out))
     for row in artefact.summary["candidates"]:
         value = row["evsi_egg_mass_mg"]
         print(f"{row['name']:>28}: EVSI {value['mean']:8.2f} mg per future cage (95 % CI "
               f"{value['ci'][0]:.2f} .. {value['ci'][1]:.2f}); k-hat max "
               f"{row['max_khat']:.2f}, {row['refits']} refits of {row['outcomes']}")
     print(f"recommended: {artefact.summary['recommended'] or 'none'}; wrote {args.out}/")
+
+
+def _compare(settings: CompareSettings, args, say) -> None:
+    from ..core.parallel import discard_partial, partial_store
+    from ..model.census import CensusData
+    from .stages import run_compare
+
+    clock = time.perf_counter()
+    census = CensusData.load(args.data)
+    artefact = run_compare(settings, census, _params(args), _provenance(args, "data", "params"),
+                           partial_store(Path(args.out)), say)
+    artefact.save(args.out, time.perf_counter() - clock)
+    discard_partial(Path(args.out))
+    s = artefact.summary
+    print(f"{'model':>22} {'elpd':>9} {'se':>6} {'diff':>7} {'dse':>6} {'k>0.7':>5} "
+          f"{'90% band':>8}   ({s['method']}; PSIS-LOO's k over {s['cells']} cells)")
+    for m in s["models"]:
+        print(f"{m['name']:>22} {m['elpd']:9.1f} {m['se']:6.1f} {m['elpd_diff']:7.1f} "
+              f"{m['dse']:6.1f} {m['n_high_k']:5d} {m['coverage90']:8.0%}")
+    print(f"{s['verdict']}; wrote {args.out}/")
 
 
 def _evaluate(settings: EvaluateSettings, args, say) -> None:
@@ -495,6 +518,19 @@ COMMANDS: tuple[Command, ...] = (
             "Example:\n  bsf-robust design --posterior runs/posterior --outcomes 32 "
             "--workers 2 --out runs/design\n  then run design.csv's cage, append it to the "
             "census, calibrate and optimize"),
+    Command("compare", "model criticism: which observation model the census supports",
+            "Calibrate model variants on one census (binomial or beta-binomial deaths, with "
+            "or without cage effects) and rank them by the expected log predictive density "
+            "of data they were not fitted to: PSIS-LOO over census cells, and "
+            "leave-one-cage-out refits (the honest score for the next cage). Writes "
+            "compare.json (per model: elpd, se, elpd_diff, dse, Pareto k, the 90 % band's "
+            "coverage; best; method), compare.png (az.plot_compare) and each model's "
+            "posterior folder under models/ (SPEC section 11). Refits run serially, on "
+            "--workers or on --scheduler; finished ones wait in <out>.partial/.",
+            CompareSettings, {"data": True, "params": False}, _compare,
+            "Example:\n  bsf-robust compare --data data/synthetic/census.csv --out "
+            "runs/compare\n  (4 models x (1 + 8 refits) default calibrations: about an "
+            "hour on 2 cores; --method loo: minutes)"),
     Command("evaluate", "compare schedules out of sample on held-out posterior draws",
             "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
             "the optimisations (read from the summary.json beside each schedule.csv): mean, "

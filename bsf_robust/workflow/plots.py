@@ -490,3 +490,32 @@ def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
     for ax in (ax_value, ax_curve):
         ax.grid(alpha=0.3)
     _save(fig, path)
+
+
+def plot_compare(summary: dict, path: str | Path) -> None:
+    """``compare``: ArviZ's comparison plot (az.plot_compare) of every model, once by
+    PSIS-LOO over census cells and once by leave-one-cage-out when it was run: elpd with
+    its SE (open circles), the difference to the best with its SE (grey triangles)."""
+    import arviz as az
+    import pandas as pd
+
+    scores = [("psis_loo", "PSIS-LOO over census cells")]
+    if all("leave_one_cage_out" in m for m in summary["models"]):
+        scores.append(("leave_one_cage_out", "leave-one-cage-out (refits): the next cage"))
+    fig, axes = plt.subplots(1, len(scores), figsize=(6.0 * len(scores),
+                                                      1.2 + 0.7 * len(summary["models"])),
+                             squeeze=False)
+    for ax, (key, title) in zip(axes[0], scores, strict=True):
+        rows = sorted(summary["models"], key=lambda m: -m[key]["elpd"])
+        frame = pd.DataFrame({
+            "rank": range(len(rows)), "elpd_loo": [m[key]["elpd"] for m in rows],
+            "p_loo": [m[key].get("p_loo", np.nan) for m in rows],
+            "elpd_diff": [m[key]["elpd_diff"] for m in rows],
+            "weight": np.nan, "se": [m[key]["se"] for m in rows],
+            "dse": [m[key]["dse"] for m in rows], "warning": False, "scale": "log"},
+            index=[m["name"] for m in rows])
+        az.plot_compare(frame, insample_dev=False, plot_ic_diff=True, ax=ax, legend=False,
+                        textsize=9)
+        ax.set_title(f"{title}\n(elpd, higher is better)", fontsize=9)
+        ax.set_xlabel("elpd (nats)")
+    _save(fig, path)

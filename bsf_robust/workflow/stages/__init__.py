@@ -13,9 +13,8 @@ stage. This package's namespace is the stages' public API.
 from .calibrate import PosteriorArtefact, calibrated_folder, run_calibrate
 from .closedloop import ClosedLoopArtefact, closed_loop
 from .commands import SimulateSettings, SynthSettings
+from .compare import CompareArtefact, CompareSettings, run_compare
 from .design import DesignArtefact, run_design
-from .design import discard as discard_design_store
-from .design import partial_store as design_store
 from .evaluate import EvaluateSettings, EvaluationArtefact, run_evaluate
 from .fit import CurveFitArtefact, FitArtefact, FitSettings, run_curve_fit, run_fit
 from .optimize import (
@@ -35,11 +34,12 @@ from .sensitivity import (
 )
 
 __all__ = [
-    "ClosedLoopArtefact", "CurveFitArtefact", "DesignArtefact", "EvaluateSettings",
+    "ClosedLoopArtefact", "CompareArtefact", "CompareSettings", "CurveFitArtefact",
+    "DesignArtefact", "EvaluateSettings",
     "EvaluationArtefact", "FitArtefact", "FitSettings", "OptimizeSettings", "PlanArtefact",
     "PlanCageOptions", "PosteriorArtefact", "ReplanOCPSettings", "ReplanSettings",
     "SensitivityArtefact", "SensitivitySettings", "SimulateSettings", "SynthSettings",
-    "calibrated_folder", "closed_loop", "design_store", "discard_design_store", "extrapolation",
-    "factor_space", "replan", "run_calibrate", "run_curve_fit", "run_design", "run_evaluate",
-    "run_fit", "run_optimize", "run_sensitivity_stage", "trust_region",
+    "calibrated_folder", "closed_loop", "extrapolation", "factor_space", "replan",
+    "run_calibrate", "run_compare", "run_curve_fit", "run_design", "run_evaluate", "run_fit",
+    "run_optimize", "run_sensitivity_stage", "trust_region",
 ]

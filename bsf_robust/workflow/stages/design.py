@@ -4,7 +4,6 @@ recommended experiment as the sheet a lab fills in) and ``design.png``."""
 
 from __future__ import annotations
 
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,17 +37,6 @@ class DesignArtefact(Artefact):
     FILES = (("summary", "design.json"), ("sheet", "design.csv"))
     summary: dict
     sheet: str
-
-
-def partial_store(out: Path) -> Path:
-    """Where finished units wait until the study is written: beside the output folder
-    (the study keys a folder inside it by its settings, draws and candidates, so another
-    posterior or candidate set starts afresh)."""
-    return out.parent / f"{out.name}.partial"
-
-
-def discard(store: Path) -> None:
-    shutil.rmtree(store, ignore_errors=True)
 
 
 def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
