@@ -88,11 +88,12 @@ def prior_sensitivity(idata, names) -> dict:
 
 def run_calibrate(settings, census: CensusData, params: ParameterSet,
                   provenance: dict[str, str], progressbar: bool = True,
-                  progress: Progress = None) -> PosteriorArtefact:
+                  progress: Progress = None, figures: bool = True) -> PosteriorArtefact:
     """NUTS on the census, then diagnostics and the figures a user checks a posterior with:
     rank plots, pairs, prior against posterior, the model band without observation noise
     and the posterior predictive with it (with the share of observations inside its 90 %
-    band)."""
+    band). Without ``figures`` only the posterior predictive is drawn (``compare``'s
+    models: what a comparison asks of each)."""
     from ...inference.calibrate import band_coverage, calibrate, census_predictive, curve_bands
 
     say(progress, f"{len(census)} experiments; building the model (compiles C once per "
@@ -124,27 +125,28 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
         "plausibility": {"parameter set": plausibility(params), "posterior median":
                          plausibility(params.with_values(dict(zip(
                              names, np.median(draws.values, axis=0).tolist(), strict=True))))}}
-    figures = {
-        "trace_rank.png": png(plot_rank, idata, [*names, *cal.hyper_names()]),
-        "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),
-        "model_band.png": png(plot_predictive_bands, census, model_band,
-                              title="model trajectories under posterior draws (no "
-                                    f"observation noise): median and 5-95 % band; "
-                                    f"{coverage_model:.0%} of observations inside"),
-        "posterior_predictive.png": png(plot_predictive_bands, census, predictive,
-                                        title="posterior predictive (model plus observation "
-                                              "noise): median and 5-95 % band; "
-                                              f"{coverage:.0%} of observations inside (90 % "
-                                              "expected)"),
-    }
+    predictive_title = ("posterior predictive (model plus observation noise): median and "
+                        f"5-95 % band; {coverage:.0%} of observations inside (90 % expected)")
+    drawn = {"posterior_predictive.png": png(plot_predictive_bands, census, predictive,
+                                             title=predictive_title)}
+    if figures:
+        drawn |= {
+            "trace_rank.png": png(plot_rank, idata, [*names, *cal.hyper_names()]),
+            "pair.png": png(plot_pair, idata, most_correlated(draws.values, names)),
+            "model_band.png": png(plot_predictive_bands, census, model_band,
+                                  title="model trajectories under posterior draws (no "
+                                        "observation noise): median and 5-95 % band; "
+                                        f"{coverage_model:.0%} of observations inside"),
+        }
     # Prior against posterior from the model's own prior draws: the limbs' T_let is a
     # derived quantity (bound minus margin) with no closed-form density.
     prior = cal.prior_draws(4000, settings.seed + 3)
     shown = [*names, *([CAGE_SD_NAME] if draws.cage_sd is not None else [])]
     values = np.column_stack([draws.values, *([draws.cage_sd] if draws.cage_sd is not None
                                               else [])])
-    prior_values = np.column_stack([prior[n] for n in shown])
-    figures["prior_posterior.png"] = png(plot_prior_posterior, values, shown, prior_values)
+    if figures:
+        drawn["prior_posterior.png"] = png(plot_prior_posterior, values, shown,
+                                           np.column_stack([prior[n] for n in shown]))
     diagnostics["priors"] = {
         name: dict(zip(("family", "mu", "sigma"), cal.prior(name), strict=True))
         | {"mean": float(prior[name].mean()), "sd": float(prior[name].std()),
@@ -154,10 +156,12 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     if limbs:
         span = draws.data_temperature_range_c  # from the census climates in posterior.nc
         diagnostics["data_temperature_range_c"] = list(span)
-        figures["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs, prior),
-                                         CURVE_GRID_C, span)
+        if figures:
+            drawn["curve_bands.png"] = png(plot_curve_bands, curve_bands(cal, draws, limbs,
+                                                                         prior),
+                                           CURVE_GRID_C, span)
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
-                             figures, diagnostics, idata, summary)
+                             drawn, diagnostics, idata, summary)
 
 
 def calibrated_folder(folder: Path, census: Path, params: ParameterSet,

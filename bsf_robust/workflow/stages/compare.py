@@ -97,7 +97,7 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
         say(progress, f"model {k}/{len(models)}: {variant.name}")
         posteriors[variant.name] = run_calibrate(
             variant.settings(settings.calibration), census, params, provenance,
-            progressbar=False, progress=progress)
+            progressbar=False, progress=progress, figures=False)
     loo = loo_scores({name: p.idata for name, p in posteriors.items()})
     rows = []
     for variant in models:
