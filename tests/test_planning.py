@@ -324,3 +324,44 @@ def test_nominal_plan_on_a_small_posterior_uses_every_draw_as_held_out(paper, dr
     assert s["held_out"]["draws"] == int(draws.valid(paper).sum())
     pool = ScenarioPool(draws, paper, Cage(), seed=0, held_out=1000)
     assert pool.held_out_size == s["held_out"]["draws"] and "reduced" in pool.notes[0]
+
+
+def test_half_fall_off_of_the_egg_curve_is_where_eq1_halves(paper):
+    """logan_fall_off_c against Eq. (1) solved for half its peak above the peak (brentq)."""
+    from scipy.optimize import brentq, minimize_scalar
+
+    from bsf_robust.model.equations import TEMPERATURE_BOUNDS_C, logan10, logan_fall_off_c
+
+    egg = paper.curve("egg")
+    for t_let, dt in ((40.0, 2.0), (38.5, 2.0), (39.0, 3.0)):
+        def rate(t, t_let=t_let, dt=dt):
+            return float(logan10(t, egg.alpha, egg.k_L, egg.p, t_let, egg.T_R, dt))
+        peak = minimize_scalar(lambda t: -rate(t), bounds=(25, t_let), method="bounded")
+        top = rate(peak.x)
+        half = brentq(lambda t, top=top: rate(t) - 0.5 * top, peak.x, 45.0)
+        got = logan_fall_off_c("egg", {"T_let_egg": np.array([t_let]),
+                                       "dT_egg": np.array([dt])}, egg)[0]
+        assert got == pytest.approx(half, abs=0.05) and got < TEMPERATURE_BOUNDS_C[1]
+
+
+def test_decision_sensitivity_finds_a_known_break_even():
+    """A gain that is linear in the fall-off temperature, zero at 37.5 C: the break-even
+    is found to within the bins' resolution, the sentence names it and the share of draws
+    above it; a gain positive everywhere, or nowhere, says so."""
+    from bsf_robust.decisions.evaluate import decision_sensitivity
+
+    rng = np.random.default_rng(0)
+    fall = rng.uniform(35.0, 40.0, 4000)
+    drivers = {"fall_off_c": fall, "T_let_egg": fall + 2.0}
+    gain = 10.0 * (fall - 37.5) + rng.normal(0.0, 1.0, fall.size)
+    out = decision_sensitivity(gain, drivers, 32.0)
+    assert out["break_even_fall_off_c"] == pytest.approx(37.5, abs=0.1)
+    assert "above 37.5 C" in out["sentence"] and "the data reach 32 C" in out["sentence"]
+    assert out["paying_share"] == pytest.approx(0.5, abs=0.03)
+    rows = out["bins"]["T_let_egg"]
+    assert sum(r["n"] for r in rows) == fall.size and len(rows) == 8
+    assert all(r["gain_ci"][0] < r["gain_mean"] < r["gain_ci"][1] for r in rows)
+    everywhere = decision_sensitivity(gain + 100.0, drivers, 32.0)
+    assert everywhere["break_even_fall_off_c"] is None and "wherever" in everywhere["sentence"]
+    nowhere = decision_sensitivity(gain - 100.0, drivers, 32.0)
+    assert nowhere["paying_fall_off_c"] == [] and "no more" in nowhere["sentence"]

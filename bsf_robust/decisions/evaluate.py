@@ -5,6 +5,11 @@ comparisons are paired: ``prob_beats_benchmark`` is the share of draws on which 
 more eggs than the benchmark. The value of the stochastic solution (VSS: robust vs nominal
 schedule) and the expected value of perfect information (EVPI: per-draw optimal vs robust)
 come with Monte Carlo 95 % confidence intervals.
+
+Decision sensitivity (SPEC section 11): each plan's gain over the benchmark on the held-out
+draws, binned along the parameters the census does not identify (the egg curve's fall-off,
+``T_let_egg`` and ``dT_egg``, and the temperature where the curve has fallen to half its
+peak, which the two set together), so a producer sees on what the gain rests.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from ..core.errors import InputError
 from ..core.io import read_text
 from ..core.parallel import SERIAL, Execution, run_units
 from ..inference.posterior import ParameterDraws
+from ..model.equations import TEMPERATURE_BOUNDS_C, logan_fall_off_c
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
@@ -76,16 +82,102 @@ class ScheduleStats:
     sum_temperature_cd: float
     sum_light_h: float
     paper_objective_mean: float
+    #: The gain over the benchmark along the unidentified parameters
+    #: (:func:`decision_sensitivity`); None for the benchmark or without calibrated limbs.
+    decision_sensitivity: dict | None = None
 
     @classmethod
     def of(cls, eggs: np.ndarray, benchmark_eggs: np.ndarray, schedule: Schedule,
-           objective: np.ndarray) -> ScheduleStats:
+           objective: np.ndarray, sensitivity: dict | None = None) -> ScheduleStats:
         final = eggs[:, -1]
         worst = np.sort(final)[: max(1, int(np.ceil(0.05 * final.size)))]
         return cls(float(final.mean()), float(final.std(ddof=1)) if final.size > 1 else 0.0,
                    *(float(np.percentile(final, q)) for q in (5, 50, 95)),
                    float(worst.mean()), float(np.mean(final > benchmark_eggs[:, -1])),
-                   schedule.sum_temperature_cd, schedule.sum_light_h, float(objective.mean()))
+                   schedule.sum_temperature_cd, schedule.sum_light_h, float(objective.mean()),
+                   sensitivity)
+
+
+#: Equal-count bins of held-out draws along each unidentified parameter.
+SENSITIVITY_BINS = 8
+#: The egg curve's fall-off parameters whose gain a plan's evaluation shows.
+UNIDENTIFIED = ("T_let_egg", "dT_egg")
+
+
+def sensitivity_drivers(draws: ParameterDraws, index: np.ndarray,
+                        base: ParameterSet) -> dict[str, np.ndarray]:
+    """The unidentified parameters of the held-out draws ``index`` and the egg curve's
+    half fall-off temperature (:func:`logan_fall_off_c`); empty when the limbs are fixed."""
+    present = [n for n in UNIDENTIFIED if n in draws.names]
+    if not present:
+        return {}
+    values = {n: draws.values[index, draws.names.index(n)] for n in present}
+    return values | {"fall_off_c": logan_fall_off_c("egg", values, base.curve("egg"))}
+
+
+def decision_sensitivity(gain: np.ndarray, drivers: dict[str, np.ndarray],
+                         data_max_c: float | None) -> dict:
+    """A plan's gain over the benchmark (egg mass per held-out draw) binned by each driver:
+    per bin its range, the mean gain with a 95 % t interval and the count; and where the
+    mean gain along the half fall-off temperature turns positive, the sentence a producer
+    needs (the plan pays if the curve falls off above X C; the data do not say whether)."""
+    from scipy import stats
+
+    out: dict = {"bins": {}}
+    for name, value in drivers.items():
+        edges = np.unique(np.quantile(value, np.linspace(0, 1, SENSITIVITY_BINS + 1)))
+        which = np.clip(np.searchsorted(edges, value, side="right") - 1, 0, edges.size - 2)
+        rows = []
+        for b in range(edges.size - 1):
+            g = gain[which == b]
+            if g.size == 0:
+                continue
+            half = (float(stats.t.ppf(0.975, g.size - 1) * g.std(ddof=1) / np.sqrt(g.size))
+                    if g.size > 1 else float("nan"))
+            rows.append({"low": float(edges[b]), "high": float(edges[b + 1]),
+                         "centre": float(np.median(value[which == b])), "n": int(g.size),
+                         "gain_mean": float(g.mean()), "gain_ci": [float(g.mean() - half),
+                                                                   float(g.mean() + half)]})
+        out["bins"][name] = rows
+    rows = out["bins"].get("fall_off_c", [])
+    if not rows:
+        return out
+    means = np.array([r["gain_mean"] for r in rows])
+    centres = np.array([r["centre"] for r in rows])
+    falls = drivers["fall_off_c"]
+    # Where the binned mean gain changes sign, linearly between the bins' centres.
+    crossings = [float(centres[b] + (centres[b + 1] - centres[b]) * means[b]
+                       / (means[b] - means[b + 1]))
+                 for b in range(means.size - 1) if (means[b] > 0) != (means[b + 1] > 0)]
+    cuts = [float(falls.min()), *crossings, float(falls.max())]
+    paying = [[cuts[k], cuts[k + 1]] for k in range(len(cuts) - 1)
+              if means[np.searchsorted(centres, (cuts[k] + cuts[k + 1]) / 2).clip(
+                  0, means.size - 1)] > 0]
+    share = float(sum(np.mean((falls >= lo) & (falls <= hi)) for lo, hi in paying))
+    out["break_even_fall_off_c"] = next(
+        (c for c in crossings if means[np.searchsorted(centres, c)] > 0), None)
+    out["paying_fall_off_c"] = paying
+    out["paying_share"] = share
+    data = f"the data reach {data_max_c:g} C" if data_max_c is not None else "the data end"
+    if not paying:
+        out["sentence"] = ("the plan lays no more than the benchmark wherever the posterior "
+                           "puts the egg curve's fall-off")
+    elif not crossings:
+        out["sentence"] = ("the plan lays more than the benchmark wherever the posterior puts "
+                           f"the egg curve's fall-off (half its peak at {cuts[0]:.1f}-"
+                           f"{cuts[-1]:.1f} C)")
+    else:
+        where = " or ".join(
+            f"above {lo:.1f} C" if hi == cuts[-1] else
+            f"below {hi:.1f} C" if lo == cuts[0] else f"between {lo:.1f} and {hi:.1f} C"
+            for lo, hi in paying)
+        out["sentence"] = (
+            f"the plan lays more than the benchmark if the egg curve falls to half its peak "
+            f"{where} ({share:.0%} of the posterior); {data}, so they do not say whether it "
+            "does: bsf-robust design says which experiment would")
+    out["fall_off_range_c"] = [float(falls.min()), float(falls.max())]
+    out["model_bound_c"] = TEMPERATURE_BOUNDS_C[1]
+    return out
 
 
 @dataclass(frozen=True)
@@ -183,8 +275,14 @@ def evaluate(schedules: list[NamedSchedule], draws: ParameterDraws, base: Parame
     eggs = {name: sim.run(theta, sch)[:, :, EGG] for name, sch in everything.items()}
     objective = {name: paper_objective(eggs[name], sch, weights)
                  for name, sch in everything.items()}
-    stats = {name: ScheduleStats.of(eggs[name], eggs["benchmark"], sch, objective[name])
-             for name, sch in everything.items()}
+    drivers = sensitivity_drivers(draws, held_out, base)
+    span = draws.data_temperature_range_c
+    stats = {name: ScheduleStats.of(
+        eggs[name], eggs["benchmark"], sch, objective[name],
+        decision_sensitivity(eggs[name][:, -1] - eggs["benchmark"][:, -1], drivers,
+                             span[1] if span else None)
+        if drivers and name != "benchmark" else None)
+        for name, sch in everything.items()}
     result = Evaluation(stats, eggs, everything, held_out)
     nominal = next((s.name for s in schedules if s.mode == "nominal"), None)
     robust = [s for s in schedules if s.mode in ("mean", "cvar", "worst")]

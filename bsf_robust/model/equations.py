@@ -127,6 +127,18 @@ def logan10_draws(curve: str, values, fixed, grid_c: np.ndarray = CURVE_GRID_C) 
     return logan10(grid_c[None, :], *(fields[f][:, None] for f in LOGAN_FIELDS))
 
 
+def logan_fall_off_c(curve: str, values, fixed) -> np.ndarray:
+    """Where a Logan-10 curve (Eq. 1) has fallen to half its peak above the peak, per draw
+    of ``values`` (as :func:`logan10_draws`), on a 0.05 C grid: the temperature a schedule
+    must stay below to keep half the rate. The model's upper bound where the curve stays
+    above half within :data:`TEMPERATURE_BOUNDS_C`."""
+    grid = np.linspace(*TEMPERATURE_BOUNDS_C, 501)
+    rate = logan10_draws(curve, values, fixed, grid)
+    after = np.arange(grid.size)[None, :] > rate.argmax(axis=1)[:, None]
+    below = after & (rate < 0.5 * rate.max(axis=1, keepdims=True))
+    return grid[np.where(below.any(axis=1), below.argmax(axis=1), grid.size - 1)]
+
+
 def light_factor(light_h, a1, a2, exp=None):
     """Light response of partner finding, Eq. (3): ``r_L(tau) = a1 (1 - exp(-a2 tau))``."""
     exp = exp or _exp_for(light_h)

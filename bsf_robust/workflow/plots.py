@@ -519,3 +519,40 @@ def plot_compare(summary: dict, path: str | Path) -> None:
         ax.set_title(f"{title}\n(elpd, higher is better)", fontsize=9)
         ax.set_xlabel("elpd (nats)")
     _save(fig, path)
+
+
+#: Axis labels of the decision-sensitivity drivers.
+_DRIVERS = {"fall_off_c": "egg curve at half its peak (C)", "T_let_egg": "T_let_egg (C)",
+            "dT_egg": "dT_egg (C)"}
+
+
+def plot_decision_sensitivity(stats: dict, data_range_c: tuple[float, float] | None,
+                              path: str | Path) -> None:
+    """Each plan's gain over the benchmark (held-out draws, mean and 95 % CI per
+    equal-count bin) along the parameters the data do not identify; grey: the
+    temperatures the data reach, dashed: break-even."""
+    plans = {k: v["decision_sensitivity"] for k, v in stats.items()
+             if v.get("decision_sensitivity")}
+    drivers = [d for d in _DRIVERS if any(d in s["bins"] for s in plans.values())]
+    fig, axes = plt.subplots(1, len(drivers), figsize=(4.3 * len(drivers), 3.6),
+                             squeeze=False)
+    for ax, driver in zip(axes[0], drivers, strict=True):
+        if driver == "fall_off_c" and data_range_c is not None:
+            ax.axvspan(*data_range_c, color="0.88", label="temperatures in the data")
+        for k, (name, s) in enumerate(plans.items()):
+            rows = s["bins"].get(driver, [])
+            x = np.array([r["centre"] for r in rows])
+            y = np.array([r["gain_mean"] for r in rows])
+            lo, hi = (np.array([r["gain_ci"][j] for r in rows]) for j in (0, 1))
+            ax.errorbar(x, y, yerr=[y - lo, hi - y], marker="o", ms=4, capsize=2,
+                        color=f"C{k}", label=name)
+            cross = s.get("break_even_fall_off_c")
+            if driver == "fall_off_c" and cross is not None:
+                ax.axvline(cross, color=f"C{k}", ls="--", lw=1)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set(xlabel=_DRIVERS[driver], ylabel="gain over the benchmark (mg)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("What the plans' gain rests on: held-out draws binned by what the census "
+                 "does not identify", fontsize=10)
+    _save(fig, path)

@@ -359,6 +359,7 @@ the robust schedule, with 95 % confidence intervals.""")
                "Final egg mass on held-out posterior draws.")
     doc.figure("evaluate_egg_mass_fan.png", evaluation.figures["egg_mass_fan.png"],
                "Egg mass over time on held-out draws (median, 25-75 % and 5-95 % bands).")
+    _decision_sensitivity(doc, evaluation)
 
     _operations(doc, run)
     _design(doc, run)
@@ -461,6 +462,26 @@ future cages against the eggs the experiment's cage does not lay as a production
     doc.figure("design.png", run.design.figures["design.png"],
                "EVSI per candidate (red: recommended) and the posterior egg curve with each "
                "candidate's hottest temperature; grey: the data's temperatures.")
+
+
+def _decision_sensitivity(doc: _Doc, evaluation) -> None:
+    """What each plan's gain rests on (SPEC section 11): the sentence per plan and the
+    figure, from evaluation.json."""
+    plans = {k: v["decision_sensitivity"] for k, v in evaluation.stats.items()
+             if v.get("decision_sensitivity")}
+    if not plans:
+        return
+    doc.section("decision-sensitivity", "What the gain rests on", f"""
+The held-out draws binned (equal counts) by the egg curve's fall-off, which a census below it
+cannot teach: T_let_egg, dT_egg and the temperature where the curve has fallen to half its
+peak (the model's bound, {next(iter(plans.values()))['model_bound_c']:g} C, where it does not
+fall that far). Each plan's mean gain over the benchmark per bin, with its 95 % CI.""")
+    doc.table(["schedule", "what the gain rests on"],
+              [[k, html.escape(v["sentence"])] for k, v in plans.items() if "sentence" in v])
+    doc.figure("evaluate_decision_sensitivity.png",
+               evaluation.figures["decision_sensitivity.png"],
+               "Gain over the benchmark along the parameters the data do not identify; grey: "
+               "the temperatures the data reach, dashed: where the gain turns positive.")
 
 
 def _operations(doc: _Doc, run: RunArtefacts) -> None:

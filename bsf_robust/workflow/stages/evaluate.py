@@ -14,6 +14,7 @@ from ...inference.posterior import ParameterDraws
 from ...model.parameters import CageOptions, ParameterSet
 from ..artefacts import Artefact, Manifest
 from ..plots import (
+    plot_decision_sensitivity,
     plot_egg_distributions,
     plot_fan,
     plot_schedules,
@@ -54,6 +55,10 @@ def run_evaluate(settings: EvaluateSettings, schedules: list[NamedSchedule],
     figures = {"egg_mass_distributions.png": png(plot_egg_distributions, result),
                "egg_mass_fan.png": png(plot_fan, result),
                "schedules.png": png(plot_schedules, result.schedules)}
+    stats = json.loads(result.to_json())
+    if any(s.get("decision_sensitivity") for s in stats.values()):
+        figures["decision_sensitivity.png"] = png(plot_decision_sensitivity, stats,
+                                                  draws.data_temperature_range_c)
     return EvaluationArtefact(Manifest("evaluate", to_dict(settings), provenance), figures,
-                              json.loads(result.to_json()),
+                              stats,
                               json.loads(result.value_of_information_json(draws.source)))
