@@ -24,9 +24,11 @@ run: $(VENV)/.installed
 quick: $(VENV)/.installed
 	$(BIN)/bsf-robust all --quick
 
+# Two pytest-xdist workers (this machine's two cores; tests/conftest.py groups the tests so
+# the end-to-end run and each module's fixtures are made once).
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 # The unit tests: no end-to-end run, notebooks or decision-quality world (marker e2e), none
 # of the few that sample or start a cluster (slow); make test runs them all.

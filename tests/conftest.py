@@ -18,10 +18,17 @@ DATA = REPO / "data" / "synthetic" / "census.csv"
 
 def pytest_collection_modifyitems(items):
     """Tests on the end-to-end run (and the notebooks, which plan on its posterior) are
-    ``e2e``: ``make check`` leaves them, and the ``slow`` ones, to ``make test``."""
+    ``e2e``: ``make check`` leaves them, and the ``slow`` ones, to ``make test``.
+
+    Under pytest-xdist's ``--dist loadgroup`` (the Makefile's two workers) they share one
+    group, so the session's one end-to-end run is made once, and every other module is a
+    group of its own, so its module fixtures (a calibration, say) are too."""
     for item in items:
-        if "quick_run" in item.fixturenames:
+        uses_run = "quick_run" in item.fixturenames
+        if uses_run:
             item.add_marker(pytest.mark.e2e)
+        item.add_marker(pytest.mark.xdist_group("end_to_end" if uses_run else
+                                                item.module.__name__))
 
 
 @pytest.fixture(scope="session")

@@ -308,6 +308,7 @@ def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
     assert np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+@pytest.mark.slow
 def test_pointwise_log_likelihood_is_the_census_likelihood_cell_by_cell(small_census, tiny_run):
     """posterior.nc's log_likelihood (SPEC section 11): one value per census cell on
     (experiment, day), days 1..; per draw they add up to the census likelihood computed

@@ -102,6 +102,7 @@ def test_bad_arguments_exit_2(tmp_path, capsys, args, problem):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_installed_entry_point_has_no_traceback(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("day,temperature_c,light_h\n0,25,99\n")

@@ -129,6 +129,7 @@ def test_perfect_information_leaves_nothing_to_replan(paper):
     assert s["effective_sample_size_min"] == pytest.approx(DRAWS)
 
 
+@pytest.mark.slow
 def test_strong_cage_effects_make_replanning_pay(paper):
     """Cages whose fecundity differs by a factor exp(0.5 z): what a cage's first days show
     changes what is worth spending on its remaining days; the value of replanning is

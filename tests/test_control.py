@@ -94,6 +94,7 @@ def test_one_scenario_equals_nominal(nominal, paper):
     assert one.objective == pytest.approx(nominal.objective, rel=1e-8)
 
 
+@pytest.mark.slow
 def test_identical_scenarios_all_modes_agree(nominal, paper):
     """Same optimal value in every mode. (The optimum is flat in the late-day temperatures,
     so the schedules themselves may differ by a degree there at equal objective.)"""
@@ -173,6 +174,7 @@ def test_robust_schedule_beats_benchmark_out_of_sample(paper, draws):
     assert evpi.mean >= -1e-3 * abs(result.stats["mean"].paper_objective_mean)
 
 
+@pytest.mark.slow
 def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
     out_nom, out_mean, out_eval = tmp_path / "nom", tmp_path / "mean", tmp_path / "eval"
     assert main(["optimize", "--mode", "nominal", "--out", str(out_nom)]) == 0
@@ -202,6 +204,7 @@ def test_optimize_and_evaluate_cli(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_smooth_cvar_form_reaches_the_exact_epigraph_optimum(paper, draws):
     """The softplus CVaR (default) and the exact epigraph form reach the same optimal CVaR
     (exactly re-evaluated) from the same start, and the same chance-constrained plan."""

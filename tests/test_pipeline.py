@@ -343,7 +343,8 @@ def test_report_renders_in_headless_chromium(quick_run, tmp_path):
     raw = proc.stdout.split(marker, 1)[1].split('"', 1)[0]
     result = json.loads(raw.replace("&quot;", '"'))
     assert result["title"] == "bsf-robust report"
-    assert result["sections"] == 11 and result["tables"] >= 13  # with the design section
+    # With the design section and what the plans' gain rests on.
+    assert result["sections"] == 12 and result["tables"] >= 14
     assert result["images"] >= 13 and result["unloaded"] == 0
     assert result["links"] >= 8 and result["broken"] == 0
 

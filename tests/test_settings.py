@@ -18,7 +18,8 @@ REQUIRED = {"fit": ["--data", "x", "--out", "o"], "calibrate": ["--data", "x", "
             "evaluate": ["--schedule", "s", "--out", "o"], "synth": ["--out", "o"],
             "replan": ["--census", "c", "--posterior", "p", "--out", "o"],
             "closed-loop": ["--posterior", "p", "--out", "o"],
-            "design": ["--posterior", "p", "--out", "o"]}
+            "design": ["--posterior", "p", "--out", "o"],
+            "compare": ["--data", "x", "--out", "o"]}
 
 
 def parse(name: str, *extra: str):

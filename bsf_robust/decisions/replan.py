@@ -22,7 +22,7 @@ from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
 from ..inference.posterior import ParameterDraws
-from ..inference.priors import EGG_SIGMA_NAME
+from ..inference.priors import DEATH_DISPERSION_NAME, EGG_SIGMA_NAME
 from ..model.census import CensusData, Experiment
 from ..model.observation import OBSERVED_COLUMNS, ObservationPairs, measure
 from ..model.parameters import Cage, ParameterSet
@@ -141,6 +141,11 @@ def load_posterior(path: Path):
     if EGG_SIGMA_NAME not in idata.posterior:
         raise InputError(f"the posterior has no {EGG_SIGMA_NAME}: replanning needs a "
                          "calibrated posterior (bsf-robust calibrate)", str(path))
+    if DEATH_DISPERSION_NAME in idata.posterior:
+        # Their updates would weight a new census by the binomial, too narrow for it.
+        raise InputError("a beta-binomial posterior (--likelihood beta-binomial): replan, "
+                         "closed-loop and design update with binomial deaths only so far; "
+                         "optimize and evaluate take it", str(path))
     return draws, idata.posterior[EGG_SIGMA_NAME].values.reshape(-1), idata
 
 
