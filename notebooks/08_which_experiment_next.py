@@ -119,7 +119,7 @@ new_cage = synthesize((chosen,), world.params, seed=8, observation=world.noise,
 grown = CensusData((*census.experiments, *new_cage.experiments), census.provenance,
                    f"shipped census + {name}")
 print(f"ran {name} in the truth: final egg mass {new_cage.experiments[0].egg_mass_mg[-1]:.1f} mg")
-quick_cal = CalibrationSettings(draws=100, tune=100, chains=2) if QUICK else \
+quick_cal = CalibrationSettings(draws=60, tune=60, chains=2) if QUICK else \
     CalibrationSettings()
 after_idata, diag, _, _ = calibrate(grown, quick_cal, paper, progressbar=False)
 after = ParameterDraws.from_idata(after_idata)
@@ -127,7 +127,7 @@ print(f"recalibrated: {diag.divergences} divergences, max R-hat {diag.max_r_hat:
 
 # %% [markdown]
 # ## The plans before and after, judged in the truth
-# A CVaR(0.1) plan from each posterior, simulated on 2,000 new cages of the world, against
+# A CVaR(0.1) plan from each posterior, simulated on 2,000 new cages of the world (500 quick), against
 # the benchmark and the world's own best plan (the mean plan over 100 of its new cages:
 # what a planner who knew the truth would run).
 
@@ -139,9 +139,9 @@ def truth_cages(n, seed):
     return theta
 
 
-judge = truth_cages(2000, 1)
+judge = truth_cages(500 if QUICK else 2000, 1)
 scenarios = 20 if QUICK else 100
-best = optimize(truth_cages(100, 2), OCPSettings(mode="mean")).schedule
+best = optimize(truth_cages(30 if QUICK else 100, 2), OCPSettings(mode="mean")).schedule
 results = {}
 for label, posterior in (("before", draws), ("after", after)):
     plan = run_optimize(OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1), str(scenarios),

@@ -232,3 +232,25 @@ def test_a_census_no_model_can_produce_is_refused_in_one_line(quick_run, tmp_pat
     assert "count rises from 450 to 460" in err
     assert not (tmp_path / "x").exists()
 
+
+
+@pytest.mark.parametrize("command", ["replan", "design"])
+def test_a_beta_binomial_posterior_is_refused_by_the_binomial_updates(tmp_path, capsys,
+                                                                       command):
+    """replan, closed-loop and design weight a new census by binomial deaths: given a
+    posterior with death_dispersion they say so in one line instead of updating too
+    narrowly."""
+    import arviz as az
+
+    rng = np.random.default_rng(0)
+    post = {"k_ovi": rng.normal(0.79, 0.01, (1, 20)), "egg_sigma_log": np.full((1, 20), 0.1),
+            "death_dispersion": np.full((1, 20), 0.01)}
+    path = tmp_path / "posterior.nc"
+    az.from_dict(posterior=post).to_netcdf(str(path), engine="h5netcdf")
+    args = {"replan": ["--census", str(DATA), "--experiment", "base_25C_16h_water",
+                       "--days", "20"],
+            "design": []}[command]
+    assert main([command, "--posterior", str(path), *args, "--out",
+                 str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "beta-binomial posterior" in err[0]
