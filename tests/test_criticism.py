@@ -156,3 +156,108 @@ def test_compare_finds_overdispersion_and_no_false_alarm(worlds, tmp_path):
     models = {m["name"]: m for m in plain["models"]}
     bb, binomial = models["beta-binomial-pooled"], models["binomial-pooled"]
     assert bb["elpd"] - binomial["elpd"] < 2 * max(bb["dse"], binomial["dse"])
+
+
+def _fake_idata(rng, log_lik: np.ndarray, **posterior):
+    """A posterior of 2 chains with ``log_lik`` (chain, draw, experiment, day) as its
+    census cells."""
+    import arviz as az
+    import xarray as xr
+
+    chains, draws, experiments, days = log_lik.shape
+    ll = xr.Dataset({"census": (("chain", "draw", "experiment", "day"), log_lik)},
+                    coords={"experiment": [f"cage_{e}" for e in range(experiments)],
+                            "day": np.arange(1, days + 1)})
+    post = {"k_ovi": rng.normal(0.79, 0.01, (chains, draws))} | posterior
+    return az.InferenceData(posterior=az.from_dict(posterior=post).posterior,
+                            log_likelihood=ll)
+
+
+def test_psis_loo_leaves_out_the_cells_nothing_was_observed_in():
+    """A cell with no observation is 0 in every draw: PSIS gives it an infinite k-hat and
+    a wrong SE, so compare scores the observed cells only."""
+    from bsf_robust.inference.criticism import loo_scores, observed_cells
+
+    rng = np.random.default_rng(1)
+    ll = rng.normal(-3.0, 0.3, (2, 200, 2, 5))
+    ll[:, :, 1, 4] = 0.0  # the second cage's last day: nothing observed
+    cells = observed_cells(_fake_idata(rng, ll)).log_likelihood["census"]
+    assert cells.sizes["cell"] == 9 and "cage_1/5" not in cells["cell"].values
+    scores = loo_scores({"a": _fake_idata(rng, ll),
+                         "b": _fake_idata(rng, np.where(ll != 0, ll - 0.1, 0.0))})
+    assert scores["a"]["n"] == 9 and np.isfinite(scores["a"]["pareto_k_max"])
+    # A shift of -0.1 nats in every draw of 9 cells (PSIS's smoothing depends on the
+    # posterior's relative efficiency, which differs between the two fakes).
+    assert scores["a"]["elpd_diff"] == 0
+    assert scores["b"]["elpd_diff"] == pytest.approx(0.9, abs=1e-3)
+
+
+def test_a_held_out_pooled_beta_binomial_cage_is_scored_by_its_likelihood(paper):
+    """The pooled path (one node, no effect to integrate) with beta-binomial deaths:
+    log mean_s p(y | theta_s, rho_s) from each draw simulated on its own (the Simulator,
+    not the batch) and the beta-binomial likelihood."""
+    from bsf_robust.model.simulate import Simulator
+
+    rng = np.random.default_rng(2)
+    noise = ObservationNoise(likelihood="beta-binomial", death_dispersion=0.02)
+    exp = synthesize(_designs(1, 8), paper, seed=3, observation=noise).experiments[0]
+    k_ovi = rng.normal(0.79, 0.05, (2, 30))
+    sigma, rho = rng.uniform(0.08, 0.12, (2, 30)), rng.uniform(0.005, 0.03, (2, 30))
+    idata = _fake_idata(rng, np.zeros((2, 30, 1, 8)), egg_sigma_log=sigma,
+                        death_dispersion=rho)
+    idata.posterior["k_ovi"] = (("chain", "draw"), k_ovi)
+    score = held_out_score(exp, idata, paper, nodes=9, seed=0)
+    pairs = ObservationPairs.of(CensusData((exp,)))
+    log_l = []
+    for k, s, r in zip(k_ovi.ravel(), sigma.ravel(), rho.ravel(), strict=True):
+        theta = paper.with_dynamic(k_ovi=float(k)).theta(exp.cage)
+        levels = measure(Simulator().run(exp.schedule, theta).states).reshape(-1)
+        log_l.append(pairs.log_likelihood(levels, s, r))
+    assert score["elpd"] == pytest.approx(logsumexp(log_l) - np.log(len(log_l)), abs=1e-6)
+    assert np.isfinite(score["khat"]) and 0.0 <= score["coverage90"] <= 1.0
+
+
+def test_compare_aggregates_the_refits_and_prefers_the_simplest_of_a_tie(tmp_path,
+                                                                         monkeypatch, paper):
+    """The orchestration with fakes for the calibrations and refits: per-cage scores add up
+    to each model's elpd, se and dse follow from them, the refits' diagnostics are
+    carried, and where the scores cannot tell models apart the simplest is preferred."""
+    import bsf_robust.workflow.stages.compare as stage
+    from bsf_robust.workflow.stages import CompareSettings, run_compare
+
+    rng = np.random.default_rng(3)
+    census = synthesize(_designs(3, 4), paper, seed=1)
+
+    class Posterior:
+        def __init__(self, shift):
+            self.idata = _fake_idata(rng, rng.normal(-3.0 + shift, 0.2, (2, 100, 3, 4)))
+            self.diagnostics = {"predictive_coverage_90": 0.9 + shift, "max_r_hat": 1.0,
+                                "divergences": 0}
+
+        def save(self, folder):
+            folder.mkdir(parents=True)
+            (folder / "posterior.nc").write_text("fake")
+
+    shift = {"binomial": 0.0, "beta-binomial-pooled": 0.01}
+    monkeypatch.setattr(stage, "run_calibrate", lambda settings, *a, **k: Posterior(
+        shift["binomial" if settings.cage_effects else "beta-binomial-pooled"]))
+    per_cage = {("binomial", "cage_0"): -10.0, ("binomial", "cage_1"): -12.0,
+                ("binomial", "cage_2"): -11.0, ("beta-binomial-pooled", "cage_0"): -10.2,
+                ("beta-binomial-pooled", "cage_1"): -11.9,
+                ("beta-binomial-pooled", "cage_2"): -10.8}
+    monkeypatch.setattr(stage, "loco_unit", lambda v, held, *a: {
+        "elpd": per_cage[v.name, held], "khat": 0.2, "coverage90": 0.8, "max_r_hat": 1.01,
+        "divergences": 1, "seconds": 0.0})
+    settings = CompareSettings(models=("binomial", "beta-binomial-pooled"))
+    summary = run_compare(settings, census, paper, {}).summary
+    rows = {m["name"]: m for m in summary["models"]}
+    assert summary["method"] == "leave-one-cage-out" and summary["best"] == "beta-binomial-pooled"
+    assert rows["beta-binomial-pooled"]["elpd"] == pytest.approx(-32.9)
+    diff = np.array([-10.2 + 10.0, -11.9 + 12.0, -10.8 + 11.0])
+    assert rows["binomial"]["elpd_diff"] == pytest.approx(0.1)
+    assert rows["binomial"]["dse"] == pytest.approx(np.sqrt(3 * diff.var()))
+    loco = rows["binomial"]["leave_one_cage_out"]
+    assert loco["divergences"] == 3 and loco["n_high_k"] == 0 and set(loco["per_cage"]) == {
+        "cage_0", "cage_1", "cage_2"}
+    assert not summary["clear"] and summary["preferred"] == "binomial"
+    assert "binomial" in summary["verdict"] and rows["binomial"]["coverage90"] == 0.9

@@ -365,3 +365,31 @@ def test_decision_sensitivity_finds_a_known_break_even():
     assert everywhere["break_even_fall_off_c"] is None and "wherever" in everywhere["sentence"]
     nowhere = decision_sensitivity(gain - 100.0, drivers, 32.0)
     assert nowhere["paying_fall_off_c"] == [] and "no more" in nowhere["sentence"]
+    # Paying below an early crossing only (a review found the segments' signs read from
+    # the wrong bin there), and a break-even inside the data: no call for an experiment.
+    below = decision_sensitivity(10.0 * (35.6 - fall), drivers, 38.0)
+    assert [lo for lo, _ in below["paying_fall_off_c"]] == [pytest.approx(35.0, abs=0.01)]
+    assert below["paying_fall_off_c"][0][1] == pytest.approx(35.6, abs=0.15)
+    assert "below 35.6 C" in below["sentence"] and "above" not in below["sentence"]
+    assert below["break_even_fall_off_c"] is None and "design" not in below["sentence"]
+
+
+def test_decision_sensitivity_keeps_the_draws_at_the_model_bound_apart():
+    """Draws whose egg curve does not halve below the model's bound (40 C) are a bin of
+    their own: when only they pay, the sentence says so (no break-even interpolated from
+    their centre); all draws at the bound give one bin."""
+    from bsf_robust.decisions.evaluate import decision_sensitivity
+    from bsf_robust.model.equations import TEMPERATURE_BOUNDS_C
+
+    bound = TEMPERATURE_BOUNDS_C[1]
+    fall = np.r_[np.linspace(36.0, 39.0, 300), np.full(500, bound)]
+    gain = np.where(fall >= bound, 1.0, -1.0)
+    out = decision_sensitivity(gain, {"fall_off_c": fall}, 32.0)
+    rows = out["bins"]["fall_off_c"]
+    assert rows[-1]["at_bound"] and rows[-1]["n"] == 500
+    assert not any(r["at_bound"] for r in rows[:-1]) and sum(r["n"] for r in rows) == 800
+    assert out["break_even_fall_off_c"] == bound
+    assert f"only beyond the model's {bound:g} C" in out["sentence"]
+    assert out["paying_share"] == pytest.approx(500 / 800)
+    flat = decision_sensitivity(np.ones(50), {"fall_off_c": np.full(50, bound)}, 32.0)
+    assert len(flat["bins"]["fall_off_c"]) == 1 and "wherever" in flat["sentence"]

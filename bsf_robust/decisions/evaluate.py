@@ -107,76 +107,118 @@ UNIDENTIFIED = ("T_let_egg", "dT_egg")
 def sensitivity_drivers(draws: ParameterDraws, index: np.ndarray,
                         base: ParameterSet) -> dict[str, np.ndarray]:
     """The unidentified parameters of the held-out draws ``index`` and the egg curve's
-    half fall-off temperature (:func:`logan_fall_off_c`); empty when the limbs are fixed."""
+    half fall-off temperature (:func:`logan_fall_off_c`, from every egg-curve field the
+    draws carry); empty when the limbs are fixed."""
     present = [n for n in UNIDENTIFIED if n in draws.names]
     if not present:
         return {}
-    values = {n: draws.values[index, draws.names.index(n)] for n in present}
-    return values | {"fall_off_c": logan_fall_off_c("egg", values, base.curve("egg"))}
+    curve = {n: draws.values[index, draws.names.index(n)] for n in draws.names
+             if n.endswith("_egg")}
+    return {n: curve[n] for n in present} | {
+        "fall_off_c": logan_fall_off_c("egg", curve, base.curve("egg"))}
+
+
+def _bins(value: np.ndarray, gain: np.ndarray, atom: float | None) -> list[dict]:
+    """Equal-count bins of ``value`` with the mean gain and its 95 % t interval (draws
+    taken as independent: NUTS draws are nearly so, and the interval is a guide); the
+    draws at ``atom`` (the model's bound) are a bin of their own."""
+    from scipy import stats
+
+    at = np.zeros(value.size, bool) if atom is None else value >= atom - 1e-9
+    inner = value[~at]
+    parts = []
+    if inner.size:
+        edges = np.unique(np.quantile(inner, np.linspace(0, 1, SENSITIVITY_BINS + 1 - at.any())))
+        which = np.clip(np.searchsorted(edges, inner, side="right") - 1, 0,
+                        max(edges.size - 2, 0))
+        parts = [(np.flatnonzero(~at)[which == b], float(edges[b]),
+                  float(edges[min(b + 1, edges.size - 1)]), False)
+                 for b in range(max(edges.size - 1, 1))]
+    if at.any():
+        parts.append((np.flatnonzero(at), float(atom), float(atom), True))
+    rows = []
+    for members, low, high, bound in parts:
+        g = gain[members]
+        if g.size == 0:
+            continue
+        half = (float(stats.t.ppf(0.975, g.size - 1) * g.std(ddof=1) / np.sqrt(g.size))
+                if g.size > 1 else float("nan"))
+        rows.append({"low": low, "high": high, "centre": float(np.median(value[members])),
+                     "n": int(g.size), "at_bound": bound, "gain_mean": float(g.mean()),
+                     "gain_ci": [float(g.mean() - half), float(g.mean() + half)]})
+    return rows
 
 
 def decision_sensitivity(gain: np.ndarray, drivers: dict[str, np.ndarray],
                          data_max_c: float | None) -> dict:
-    """A plan's gain over the benchmark (egg mass per held-out draw) binned by each driver:
-    per bin its range, the mean gain with a 95 % t interval and the count; and where the
-    mean gain along the half fall-off temperature turns positive, the sentence a producer
-    needs (the plan pays if the curve falls off above X C; the data do not say whether)."""
-    from scipy import stats
-
-    out: dict = {"bins": {}}
-    for name, value in drivers.items():
-        edges = np.unique(np.quantile(value, np.linspace(0, 1, SENSITIVITY_BINS + 1)))
-        which = np.clip(np.searchsorted(edges, value, side="right") - 1, 0, edges.size - 2)
-        rows = []
-        for b in range(edges.size - 1):
-            g = gain[which == b]
-            if g.size == 0:
-                continue
-            half = (float(stats.t.ppf(0.975, g.size - 1) * g.std(ddof=1) / np.sqrt(g.size))
-                    if g.size > 1 else float("nan"))
-            rows.append({"low": float(edges[b]), "high": float(edges[b + 1]),
-                         "centre": float(np.median(value[which == b])), "n": int(g.size),
-                         "gain_mean": float(g.mean()), "gain_ci": [float(g.mean() - half),
-                                                                   float(g.mean() + half)]})
-        out["bins"][name] = rows
+    """A plan's gain over the benchmark (egg mass per held-out draw) binned by each driver
+    (:func:`_bins`), and along the half fall-off temperature: the runs of bins where the
+    mean gain is positive (``paying_fall_off_c``, the share of draws in them), the lowest
+    temperature above which it pays (``break_even_fall_off_c``) and the sentence a producer
+    needs (the plan pays if the curve falls off above X C; where X lies above the data's
+    temperatures, the data do not say whether it does)."""
+    bound = TEMPERATURE_BOUNDS_C[1]
+    out: dict = {"bins": {name: _bins(value, gain, bound if name == "fall_off_c" else None)
+                          for name, value in drivers.items()},
+                 "model_bound_c": bound}
     rows = out["bins"].get("fall_off_c", [])
     if not rows:
         return out
-    means = np.array([r["gain_mean"] for r in rows])
-    centres = np.array([r["centre"] for r in rows])
-    falls = drivers["fall_off_c"]
-    # Where the binned mean gain changes sign, linearly between the bins' centres.
-    crossings = [float(centres[b] + (centres[b + 1] - centres[b]) * means[b]
-                       / (means[b] - means[b + 1]))
-                 for b in range(means.size - 1) if (means[b] > 0) != (means[b + 1] > 0)]
-    cuts = [float(falls.min()), *crossings, float(falls.max())]
-    paying = [[cuts[k], cuts[k + 1]] for k in range(len(cuts) - 1)
-              if means[np.searchsorted(centres, (cuts[k] + cuts[k + 1]) / 2).clip(
-                  0, means.size - 1)] > 0]
-    share = float(sum(np.mean((falls >= lo) & (falls <= hi)) for lo, hi in paying))
-    out["break_even_fall_off_c"] = next(
-        (c for c in crossings if means[np.searchsorted(centres, c)] > 0), None)
+    pays = [r["gain_mean"] > 0 for r in rows]
+
+    def between(b: int) -> float:
+        """Where the mean gain crosses 0 between bins b and b + 1 (linear in their centres;
+        at the bound when b + 1 is the bound's own bin)."""
+        lo, hi = rows[b], rows[b + 1]
+        if hi["at_bound"]:
+            return bound
+        a, c = lo["gain_mean"], hi["gain_mean"]
+        return float(lo["centre"] + (hi["centre"] - lo["centre"]) * a / (a - c))
+
+    cuts = [b for b in range(len(rows) - 1) if pays[b] != pays[b + 1]]
+    edges = [rows[0]["low"], *(between(b) for b in cuts), rows[-1]["high"]]
+    starts = [0, *(b + 1 for b in cuts)]
+    paying = [[edges[k], edges[k + 1]] for k, start in enumerate(starts) if pays[start]]
+    n = sum(r["n"] for r in rows)
     out["paying_fall_off_c"] = paying
-    out["paying_share"] = share
-    data = f"the data reach {data_max_c:g} C" if data_max_c is not None else "the data end"
+    out["paying_share"] = float(sum(r["n"] for r, p in zip(rows, pays, strict=True) if p) / n)
+    # The lowest temperature above which every bin pays.
+    last_loss = max((b for b in range(len(rows)) if not pays[b]), default=None)
+    out["break_even_fall_off_c"] = (None if last_loss is None or last_loss == len(rows) - 1
+                                    else between(last_loss))
+    noisy = [r for r in rows if r["gain_ci"][0] <= 0 <= r["gain_ci"][1]]
+    out["bins_within_noise"] = len(noisy)
     if not paying:
         out["sentence"] = ("the plan lays no more than the benchmark wherever the posterior "
                            "puts the egg curve's fall-off")
-    elif not crossings:
+        return out
+    if not cuts:
         out["sentence"] = ("the plan lays more than the benchmark wherever the posterior puts "
-                           f"the egg curve's fall-off (half its peak at {cuts[0]:.1f}-"
-                           f"{cuts[-1]:.1f} C)")
-    else:
-        where = " or ".join(
-            f"above {lo:.1f} C" if hi == cuts[-1] else
-            f"below {hi:.1f} C" if lo == cuts[0] else f"between {lo:.1f} and {hi:.1f} C"
-            for lo, hi in paying)
-        out["sentence"] = (
-            f"the plan lays more than the benchmark if the egg curve falls to half its peak "
-            f"{where} ({share:.0%} of the posterior); {data}, so they do not say whether it "
-            "does: bsf-robust design says which experiment would")
-    out["fall_off_range_c"] = [float(falls.min()), float(falls.max())]
-    out["model_bound_c"] = TEMPERATURE_BOUNDS_C[1]
+                           f"the egg curve's fall-off (half its peak at {edges[0]:.1f}-"
+                           f"{edges[-1]:.1f} C)")
+        return out
+
+    def span(lo: float, hi: float) -> str:
+        if hi >= bound and lo <= edges[0]:
+            return "anywhere"
+        if lo >= bound:
+            return f"only beyond the model's {bound:g} C"
+        if hi >= edges[-1]:
+            return f"above {lo:.1f} C"
+        if lo <= edges[0]:
+            return f"below {hi:.1f} C"
+        return f"between {lo:.1f} and {hi:.1f} C"
+
+    where = " or ".join(span(lo, hi) for lo, hi in paying)
+    text = (f"the plan lays more than the benchmark if the egg curve falls to half its peak "
+            f"{where} ({out['paying_share']:.0%} of the posterior)")
+    if noisy:
+        text += f"; in {len(noisy)} of {len(rows)} bins the gain is within its 95 % interval of 0"
+    threshold = out["break_even_fall_off_c"] or min(lo for lo, _ in paying)
+    if data_max_c is not None and threshold > data_max_c:
+        text += (f"; the data reach {data_max_c:g} C, below that, so they do not say whether "
+                 "it does: bsf-robust design says which experiment would")
+    out["sentence"] = text
     return out
 
 

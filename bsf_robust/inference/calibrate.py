@@ -192,10 +192,10 @@ LAPLACE_GRADIENT_TOLERANCE = 10.0
 #: Scale of the half-normal prior of the egg increments' log noise: weakly informative
 #: (the shipped census has 0.1).
 EGG_SIGMA_PRIOR = 0.5
-#: Scale of the half-normal prior of the beta-binomial deaths' intra-cage correlation: most
-#: mass below 0.2 (at 100 flies, variances up to 20 times the binomial's), with its mode at
-#: 0, the binomial.
-DEATH_DISPERSION_PRIOR = 0.1
+#: Scale of the half-normal prior of the beta-binomial deaths' intra-cage correlation rho:
+#: its median, 0.02, is 9 times the binomial variance for a day's deaths among 400 flies,
+#: its 95th centile (0.06) 25 times; its mode is 0, the binomial.
+DEATH_DISPERSION_PRIOR = 0.03
 #: Half-normal scales of the noise and cage-spread variables besides cage_sd's (a setting).
 _HALF_NORMAL_PRIORS = {EGG_SIGMA_NAME: EGG_SIGMA_PRIOR,
                        DEATH_DISPERSION_NAME: DEATH_DISPERSION_PRIOR}

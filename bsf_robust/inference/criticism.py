@@ -57,6 +57,9 @@ class ModelVariant:
 VARIANTS: tuple[ModelVariant, ...] = tuple(
     ModelVariant(f"{lik}{'' if cages else '-pooled'}", lik, cages)
     for lik in LIKELIHOODS for cages in (True, False))
+#: From the simplest: the model to prefer among those a score cannot tell apart (fewer
+#: parameters: pooled before cage effects, binomial before beta-binomial).
+SIMPLEST_FIRST = ("binomial-pooled", "binomial", "beta-binomial-pooled", "beta-binomial")
 
 
 def variants(names: tuple[str, ...]) -> tuple[ModelVariant, ...]:
@@ -87,9 +90,13 @@ def noise_draws(posterior) -> tuple[np.ndarray, np.ndarray | None]:
 def held_out_score(exp: Experiment, idata, params: ParameterSet, nodes: int,
                    seed: int) -> dict:
     """What a posterior fitted without ``exp`` says of it: ``elpd``, the log of the mean
-    over draws of its census likelihood with its own cage effect integrated out, and
-    ``coverage90``, the share of its observations inside the 90 % band of the new-cage
-    predictive (a fresh effect per draw, the observation noise)."""
+    over draws of its census likelihood with its own cage effect integrated out;
+    ``khat``, the Pareto k of those likelihoods (above 0.7 the mean rests on a few draws
+    and the estimate is noisy and biased low: more draws); and ``coverage90``, the share of
+    its observations inside the 90 % band of the new-cage predictive (a fresh effect per
+    draw, the observation noise)."""
+    import arviz as az
+
     from .calibrate import band_coverage
 
     draws = ParameterDraws.from_idata(idata, "posterior")
@@ -102,7 +109,9 @@ def held_out_score(exp: Experiment, idata, params: ParameterSet, nodes: int,
     states = BatchSimulator(exp.n_days).run(cages.theta(params, exp.cage), exp.schedule)
     predicted = ObservationNoise(missing_fraction=0.0).sample(
         measure(states), rng, sigma, blanks=False, death_dispersion=rho)
-    return {"elpd": float(logsumexp(log_l) - math.log(log_l.size)),
+    finite = log_l[np.isfinite(log_l)]
+    khat = float(az.psislw(finite - finite.max())[1]) if finite.size > 1 else float("inf")
+    return {"elpd": float(logsumexp(log_l) - math.log(log_l.size)), "khat": khat,
             "coverage90": band_coverage(observed[None], predicted[:, None], 0.9)}
 
 
@@ -122,9 +131,27 @@ def loco_unit(variant: ModelVariant, held_out: str, census: CensusData,
         "seconds": time.perf_counter() - clock}
 
 
+def observed_cells(idata):
+    """An InferenceData whose ``log_likelihood["census"]`` holds the observed census cells
+    only, on one ``cell`` dim (``experiment/day``): posterior.nc's (experiment, day) grid
+    also has cells with nothing observed (days past a shorter experiment, a day whose three
+    cells were all blank), whose 0 in every draw PSIS gives an infinite k-hat."""
+    import arviz as az
+
+    census = idata.log_likelihood["census"].stack(cell=("experiment", "day"))
+    seen = (census != 0).any(dim=("chain", "draw")).values
+    census = census.isel(cell=np.flatnonzero(seen))
+    labels = [f"{e}/{d}" for e, d in zip(census["experiment"].values, census["day"].values,
+                                         strict=True)]
+    census = census.drop_vars(["cell", "experiment", "day"]).assign_coords(cell=labels)
+    return az.InferenceData(posterior=idata.posterior,
+                            log_likelihood=census.to_dataset(name="census"))
+
+
 def loo_scores(idatas: dict[str, object]) -> dict[str, dict]:
-    """PSIS-LOO over census cells per model (``az.loo`` on ``census``) and ArviZ's
-    comparison (``az.compare``): elpd, se, elpd_diff, dse, pareto_k_max, n_high_k, p_loo."""
+    """PSIS-LOO over the observed census cells per model (``az.loo`` on ``census``,
+    :func:`observed_cells`) and ArviZ's comparison (``az.compare``): elpd, se, elpd_diff,
+    dse, pareto_k_max, n_high_k, p_loo, n."""
     import warnings
 
     import arviz as az
@@ -133,7 +160,7 @@ def loo_scores(idatas: dict[str, object]) -> dict[str, dict]:
         # k-hat > 0.7 is reported (n_high_k), not warned about.
         warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
         warnings.filterwarnings("ignore", "The inplace keyword", Warning)
-        loo = {name: az.loo(idata, var_name="census", pointwise=True)
+        loo = {name: az.loo(observed_cells(idata), var_name="census", pointwise=True)
                for name, idata in idatas.items()}
         table = az.compare(loo, ic="loo")
     out = {}

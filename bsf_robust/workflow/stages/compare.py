@@ -15,11 +15,19 @@ from ...core.errors import InputError
 from ...core.parallel import Execution, run_units
 from ...core.progress import Progress, say
 from ...core.settings import Settings, group, option, to_dict
-from ...inference.criticism import VARIANTS, loco_unit, loo_scores, pointwise_scores, variants
+from ...inference.criticism import (
+    HIGH_KHAT,
+    SIMPLEST_FIRST,
+    VARIANTS,
+    loco_unit,
+    loo_scores,
+    pointwise_scores,
+    variants,
+)
 from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData
 from ...model.parameters import ParameterSet
-from ..artefacts import Artefact, Manifest
+from ..artefacts import Artefact, Manifest, current_source
 from ..plots import plot_compare, png
 from .calibrate import PosteriorArtefact, run_calibrate
 
@@ -58,11 +66,12 @@ class CompareSettings(Settings):
                 v.cage_effects for v in variants(self.models)):
             raise InputError("models with cage effects need k_ovi in --parameters")
 
-    def unit_key(self, census: CensusData) -> str:
-        """Hash of what a refit depends on: the settings (not where they run) and the
-        census's numbers."""
+    def unit_key(self, census: CensusData, params: ParameterSet) -> str:
+        """Hash of what a refit depends on: the settings (not where they run), the census's
+        numbers, the parameter set the priors centre on and the code."""
         doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
-        text = json.dumps(doc, sort_keys=True) + census.to_csv_text()
+        text = (json.dumps(doc, sort_keys=True) + census.to_csv_text()
+                + params.theta().tobytes().hex() + current_source())
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -112,7 +121,7 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
                  for v in models for e in census]
         say(progress, f"leave-one-cage-out: {len(units)} refits ({len(models)} models x "
                       f"{len(census)} cages)")
-        folder = None if store is None else store / settings.unit_key(census)
+        folder = None if store is None else store / settings.unit_key(census, params)
         done = run_units(loco_unit, units, settings.execution, folder,
                          None if progress is None else lambda m: say(progress, m))
         pointwise = {v.name: np.array([done[f"{v.name}__{e.name}"]["elpd"] for e in census])
@@ -123,6 +132,8 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
             held = [c["coverage90"] for c in cages.values()]
             row["leave_one_cage_out"] = scores[row["name"]] | {
                 "coverage90": float(np.mean(held)), "per_cage": cages,
+                "khat_max": max(c["khat"] for c in cages.values()),
+                "n_high_k": sum(c["khat"] > HIGH_KHAT for c in cages.values()),
                 "max_r_hat": max(c["max_r_hat"] for c in cages.values()),
                 "divergences": sum(c["divergences"] for c in cages.values())}
     score = "leave_one_cage_out" if settings.method == "loco" else "psis_loo"
@@ -133,20 +144,27 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
     rows.sort(key=lambda r: -r["elpd"])
     best, runner = rows[0], rows[1]
     clear = bool(runner["elpd_diff"] > 2 * runner["dse"])
+    # Those the score cannot tell from the best (within 2 SE of the difference): the
+    # simplest of them is the one to use.
+    tied = [r["name"] for r in rows if r["elpd_diff"] <= 2 * r["dse"]]
+    preferred = min(tied, key=SIMPLEST_FIRST.index)
     summary = {"method": METHODS[settings.method], "best": best["name"],
-               "clear": clear, "data": census.source, "cages": len(census),
-               "cells": loo[best["name"]]["n"], "models": rows,
-               "verdict": _verdict(best, runner, clear, METHODS[settings.method])}
+               "clear": clear, "preferred": preferred, "data": census.source,
+               "cages": len(census), "cells": loo[best["name"]]["n"], "models": rows,
+               "verdict": _verdict(best, runner, clear, preferred, settings.method,
+                                   len(census))}
     say(progress, summary["verdict"])
     figure = png(plot_compare, summary)
     return CompareArtefact(Manifest("compare", to_dict(settings), provenance),
                            {"compare.png": figure}, summary, posteriors)
 
 
-def _verdict(best: dict, runner: dict, clear: bool, method: str) -> str:
-    gap = f"{runner['elpd_diff']:.1f} nats (SE {runner['dse']:.1f})"
+def _verdict(best: dict, runner: dict, clear: bool, preferred: str, method: str,
+             cages: int) -> str:
+    gap = f"{runner['elpd_diff']:.1f} nats (SE {runner['dse']:.1f}"
+    gap += f" over {cages} cages, a rough SE)" if method == "loco" else ")"
     if clear:
-        return (f"{best['name']} predicts best by {method}: ahead of {runner['name']} by "
-                f"{gap}, more than 2 SE")
-    return (f"{best['name']} and {runner['name']} are not told apart by {method} "
-            f"({gap}, within 2 SE): prefer the simpler")
+        return (f"{best['name']} predicts best by {METHODS[method]}: ahead of "
+                f"{runner['name']} by {gap}, more than 2 SE")
+    return (f"{best['name']} and {runner['name']} are not told apart by {METHODS[method]} "
+            f"({gap}, within 2 SE): use the simplest of those within 2 SE, {preferred}")
