@@ -146,6 +146,10 @@ def test_compare_finds_overdispersion_and_no_false_alarm(worlds, tmp_path):
     assert runner["elpd_diff"] > 2 * runner["dse"]
     assert 0.85 <= models["beta-binomial-pooled"]["coverage90"] <= 0.97
     assert runner["coverage90"] < 0.85
+    # calibrate's warning (SPEC section 11), in the binomial model's own folder.
+    notes = json.loads((tmp_path / "over" / "models" / "binomial-pooled" /
+                        "diagnostics.json").read_text())["warnings"]
+    assert any("--likelihood beta-binomial" in n and "compare" in n for n in notes)
     for m in over["models"]:
         assert {"name", "likelihood", "cage_effects", "elpd", "se", "elpd_diff", "dse",
                 "pareto_k_max", "n_high_k", "coverage90"} <= set(m)

@@ -114,7 +114,8 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     if coverage < COVERAGE_WARNING:
         notes.append(f"the 90 % predictive band holds {coverage:.0%} of the observations "
                      f"(under {COVERAGE_WARNING:.0%}): the census varies more than the model "
-                     "says (overdispersed deaths?); compare likelihoods with bsf-robust compare")
+                     "says (overdispersed deaths?); try --likelihood beta-binomial and rank "
+                     "the models with bsf-robust compare")
         say(progress, f"warning: {notes[-1]}")
     diagnostics = diag.to_dict() | {"warnings": notes,
         "prior_sensitivity": prior_sensitivity(idata, [*names, *cal.hyper_names()]),
