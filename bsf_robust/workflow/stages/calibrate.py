@@ -12,7 +12,7 @@ from ...core.progress import Progress, say
 from ...core.settings import to_dict
 from ...inference.plausibility import plausibility
 from ...inference.posterior import ParameterDraws
-from ...inference.priors import CAGE_SD_NAME, LIMB_NAMES
+from ...inference.priors import CAGE_SD_NAME, DEATH_DISPERSION_NAME, LIMB_NAMES
 from ...model.census import CensusData
 from ...model.equations import (
     CURVE_GRID_C,
@@ -142,9 +142,10 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
     # Prior against posterior from the model's own prior draws: the limbs' T_let is a
     # derived quantity (bound minus margin) with no closed-form density.
     prior = cal.prior_draws(4000, settings.seed + 3)
-    shown = [*names, *([CAGE_SD_NAME] if draws.cage_sd is not None else [])]
-    values = np.column_stack([draws.values, *([draws.cage_sd] if draws.cage_sd is not None
-                                              else [])])
+    extra = [n for n in (CAGE_SD_NAME, DEATH_DISPERSION_NAME) if n in idata.posterior]
+    shown = [*names, *extra]
+    values = np.column_stack([draws.values, *(idata.posterior[n].values.reshape(-1)
+                                              for n in extra)])
     if figures:
         drawn["prior_posterior.png"] = png(plot_prior_posterior, values, shown,
                                            np.column_stack([prior[n] for n in shown]))
