@@ -27,13 +27,13 @@ quick: $(VENV)/.installed
 # Two pytest-xdist workers (this machine's two cores; tests/conftest.py groups the tests so
 # the end-to-end run and each module's fixtures are made once).
 test: $(VENV)/.installed-test
-	$(BIN)/ruff check bsf_robust tests benchmarks
+	$(BIN)/ruff check bsf_robust tests benchmarks notebooks
 	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 # The unit tests: no end-to-end run, notebooks or decision-quality world (marker e2e), none
 # of the few that sample or start a cluster (slow); make test runs them all.
 check: $(VENV)/.installed-test
-	$(BIN)/ruff check bsf_robust tests benchmarks
+	$(BIN)/ruff check bsf_robust tests benchmarks notebooks
 	$(BIN)/python -m pytest -q -m "not e2e and not slow"
 
 bench: $(VENV)/.installed-test

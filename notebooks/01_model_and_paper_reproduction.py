@@ -29,7 +29,8 @@
 # partner finding, $r_L(\tau) = a_1 (1 - e^{-a_2 \tau})$ (Eq. 3); the feed scales
 # maintenance and egg production (Table II). Egg mass grows at
 # $\dot m_e = r_{T,egg}(T)\, k_{fed2}\, k_{ovi}\, N_{fert}$ (Eq. 21). All of it is ONE CasADi
-# function (`bsf_robust.model.equations.build_rhs`); simulation, calibration and optimisation call it.
+# function (`bsf_robust.model.equations.build_rhs`); simulation, calibration and optimisation
+# call it.
 
 # %%
 import matplotlib.pyplot as plt
@@ -38,10 +39,10 @@ import numpy as np
 from bsf_robust.decisions.control import OCPSettings, optimize
 from bsf_robust.model.equations import CURVE_GRID_C, STATE_NAMES, logan10
 from bsf_robust.model.parameters import paper_parameters
-from bsf_robust.workflow.plots import plot_schedules, plot_trajectories, show
-from bsf_robust.workflow.report import PAPER_TABLE_III
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
+from bsf_robust.workflow.plots import plot_schedules, plot_trajectories, show
+from bsf_robust.workflow.report import PAPER_TABLE_III
 
 QUICK = True  # nothing here is slow; the switch is kept for the series
 
@@ -120,8 +121,9 @@ show(plot_schedules, {"benchmark": Schedule.benchmark(), "optimum": result.sched
 # left to lay. It reaches 400 mg on day 6 instead of day 11. It lays about 30 % more than
 # the benchmark, where the paper reports 13 % (506.5 mg at Sum T 370 C*d): that optimum is
 # not reproduced here; from both warm starts IPOPT reaches schedules that lay more (README,
-# "Reproduction"; multiple shooting stops at a third, 546 mg). And 34-36 C lies above every temperature of the census data the
-# parameters come from: the schedule rests on the printed curve's extrapolated upper limb.
+# "Reproduction"; multiple shooting stops at a third, 546 mg). And 34-36 C lies above every
+# temperature of the census data the parameters come from: the schedule rests on the printed
+# curve's extrapolated upper limb.
 # Notebook 02 asks what data can say about that limb, notebook 04 plans with its
 # uncertainty.
 #

@@ -36,12 +36,12 @@ import arviz as az
 import numpy as np
 
 from bsf_robust.inference.calibrate import CalibrationSettings, calibrate, curve_bands
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import LIMB_NAMES
 from bsf_robust.model.census import CensusData
 from bsf_robust.model.equations import CURVE_GRID_C
 from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.workflow.plots import plot_curve_bands, plot_predictive_bands, show
-from bsf_robust.inference.posterior import ParameterDraws
-from bsf_robust.inference.priors import LIMB_NAMES
 
 QUICK = True
 

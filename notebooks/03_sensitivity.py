@@ -27,9 +27,9 @@
 # %%
 import numpy as np
 
+from bsf_robust.inference.sensitivity import FactorSpace, run_sensitivity
 from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.workflow.plots import plot_sensitivity_bars, plot_time_resolved, show
-from bsf_robust.inference.sensitivity import FactorSpace, run_sensitivity
 
 QUICK = True
 

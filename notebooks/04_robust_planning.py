@@ -35,12 +35,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bsf_robust.decisions.control import EGG, OCPSettings
+from bsf_robust.decisions.planning import ScenarioPool
 from bsf_robust.model.equations import CURVE_GRID_C, logan10_draws
 from bsf_robust.model.parameters import Cage, paper_parameters
-from bsf_robust.decisions.planning import ScenarioPool
-from bsf_robust.workflow.plots import plot_schedules, show
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.plots import plot_schedules, show
 from bsf_robust.workflow.stages import (
     OptimizeSettings,
     PosteriorArtefact,

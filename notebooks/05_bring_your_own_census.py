@@ -38,15 +38,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bsf_robust.workflow.cli import main
-from bsf_robust.decisions.control import EGG, Economics, OCPSettings
-from bsf_robust.model.census import CensusData
 from bsf_robust.core.errors import InputError
-from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.decisions.control import EGG, Economics, OCPSettings
 from bsf_robust.decisions.planning import ScenarioPool
-from bsf_robust.workflow.plots import show
 from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import CensusData
+from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.plots import show
 from bsf_robust.workflow.stages import OptimizeSettings, run_calibrate, run_optimize
 
 QUICK = True
@@ -71,9 +71,9 @@ slips = {
     "a feed spelt differently": text.replace(",water,", ",Water,", 1),
     "a day left out": "\n".join(lines[:header + 3] + lines[header + 4:]) + "\n",
     "a count above the stock": text.replace(lines[header + 3],
-                                       ",".join(lines[header + 3].split(",")[:7]
-                                                + ["501", "500"]
-                                                + lines[header + 3].split(",")[9:]), 1),
+                                       ",".join([*lines[header + 3].split(",")[:7],
+                                                 "501", "500",
+                                                 *lines[header + 3].split(",")[9:]]), 1),
 }
 for what, broken in slips.items():
     path = Path(f"broken_{what.split()[-1]}.csv")

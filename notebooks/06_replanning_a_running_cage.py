@@ -37,11 +37,10 @@ from bsf_robust.decisions.control import OCPSettings
 from bsf_robust.model.census import CensusData, Experiment, ExperimentDesign, World, synthesize
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage, paper_parameters
-from bsf_robust.workflow.plots import plot_schedules, show
-from bsf_robust.workflow.stages import ReplanSettings, replan
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
-from bsf_robust.workflow.stages import calibrated_folder
+from bsf_robust.workflow.plots import plot_schedules, show
+from bsf_robust.workflow.stages import ReplanSettings, calibrated_folder, replan
 
 QUICK = True
 
@@ -101,13 +100,13 @@ before, after = (s[k]["mean"] - truth for k in ("prior_predicted_egg_mass_mg",
 print(f"truth {truth:.1f} mg; forecast error before the update {before:+.0f} mg, after "
       f"{after:+.0f} mg")
 fig, ax = plt.subplots(figsize=(6.5, 3.2))
-for k, (label, key) in enumerate((("before the update", "prior_predicted_egg_mass_mg"),
-                                  ("after the update", "predicted_egg_mass_mg"))):
+labels = ("before the update", "after the update")
+for k, key in enumerate(("prior_predicted_egg_mass_mg", "predicted_egg_mass_mg")):
     band = s[key]
     ax.errorbar(band["mean"], k, xerr=[[band["mean"] - band["p05"]],
                                        [band["p95"] - band["mean"]]], fmt="o", capsize=4)
 ax.axvline(truth, color="C3", label=f"this cage's truth: {truth:.0f} mg")
-ax.set_yticks([0, 1], ["before the update", "after the update"])
+ax.set_yticks([0, 1], labels)
 ax.set(xlabel="final egg mass under the replanned schedule (mg): mean and 5-95 %")
 ax.legend(fontsize=8)
 show(fig)

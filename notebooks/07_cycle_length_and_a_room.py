@@ -34,11 +34,16 @@ from pathlib import Path
 
 import pandas as pd
 
+from bsf_robust.core.progress import Reporter
 from bsf_robust.decisions.control import OCPSettings
 from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.workflow.plots import show
-from bsf_robust.core.progress import Reporter
-from bsf_robust.workflow.stages import OptimizeSettings, PlanCageOptions, PosteriorArtefact, run_optimize
+from bsf_robust.workflow.stages import (
+    OptimizeSettings,
+    PlanCageOptions,
+    PosteriorArtefact,
+    run_optimize,
+)
 
 QUICK = True  # N up to 14 days (the quick run compiles no 21-day function), fewer cages
 

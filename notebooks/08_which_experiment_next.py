@@ -127,9 +127,9 @@ print(f"recalibrated: {diag.divergences} divergences, max R-hat {diag.max_r_hat:
 
 # %% [markdown]
 # ## The plans before and after, judged in the truth
-# A CVaR(0.1) plan from each posterior, simulated on 2,000 new cages of the world (500 quick), against
-# the benchmark and the world's own best plan (the mean plan over 100 of its new cages:
-# what a planner who knew the truth would run).
+# A CVaR(0.1) plan from each posterior, simulated on 2,000 new cages of the world (500
+# quick), against the benchmark and the world's own best plan (the mean plan over 100 of its
+# new cages: what a planner who knew the truth would run).
 
 # %%
 def truth_cages(n, seed):
