@@ -11,7 +11,8 @@ correlations of the egg limb, k_ovi, cage_sd and the hot cage's effect, how much
 quadratic in the others explains beyond a straight line (a curved ridge), and the log density's
 Hessian at posterior draws whitened by their covariance (the largest eigenvalue's spread over the
 draws: the curvature a fixed mass matrix cannot follow). ``--coordinates log,softplus`` runs
-the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates).
+the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates),
+``--cage-coordinates noncentred,centred`` the cage effects' (cage_coordinates).
 """
 
 from __future__ import annotations
@@ -186,18 +187,24 @@ def main() -> None:
     parser.add_argument("--cases", default="plain,hot")
     parser.add_argument("--coordinates", default="log,softplus",
                         help="limb coordinates to compare (CalibrationSettings.limb_coordinates)")
+    parser.add_argument("--cage-coordinates", default="noncentred",
+                        help="cage-effect coordinates to compare "
+                             "(CalibrationSettings.cage_coordinates)")
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
     census = CensusData.load(DATA)
     data = {"plain": census, "hot": with_hot_cage(census, args.hot_c)}
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
-    runs = [(which, coords) for which in args.cases.split(",")
-            for coords in args.coordinates.split(",")]
-    for which, coords in runs:
+    runs = [(which, coords, cages) for which in args.cases.split(",")
+            for coords in args.coordinates.split(",")
+            for cages in args.cage_coordinates.split(",")]
+    for which, coords, cages in runs:
         settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
-                                       limb_coordinates=coords)
-        key = f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
+                                       limb_coordinates=coords, cage_coordinates=cages)
+        # The first runs (non-centred cages) keep their keys.
+        key = (f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
+               + ("" if cages == "noncentred" else f":{cages}"))
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "

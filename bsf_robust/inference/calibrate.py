@@ -277,11 +277,17 @@ class Calibration:
             egg_sigma = pm.HalfNormal(EGG_SIGMA_NAME, sigma=self.prior(EGG_SIGMA_NAME)[2])
             values = pt.tile(pt.stack(rvs)[None, :], (len(self.census), 1))
             if s.cage_effects:
-                # Non-centred: the cage effects' scale and their shape are sampled apart, so
-                # NUTS meets no funnel when cage_sd is small.
                 cage_sd = pm.HalfNormal(CAGE_SD_NAME, sigma=self.prior(CAGE_SD_NAME)[2])
-                z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
-                effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(cage_sd * z),
+                if s.cage_coordinates == "noncentred":
+                    # The effects' scale and their shape sampled apart: no funnel when
+                    # cage_sd is small and the data say little of each cage.
+                    z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
+                    log_effect = cage_sd * z
+                else:
+                    # Centred: where each cage's eggs pin its effect, the non-centred z is
+                    # log(effect) / cage_sd, a banana in (z, cage_sd).
+                    log_effect = pm.Normal("cage_log_effect", 0.0, cage_sd, dims="experiment")
+                effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(log_effect),
                                           dims="experiment")
                 j = list(names).index(CAGE_EFFECT_ON)
                 values = pt.set_subtensor(values[:, j], values[:, j] * effect)
