@@ -75,13 +75,14 @@ def main() -> None:
     with Calibration(synthesize(default_designs(), paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,
-                                                      "cage_sd", "cage_z"]).prior
+                                                      "cage_sd", "cage_effect"]).prior
     names = (*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES, "cage_sd")
     truths = [{n: float(prior[n].values.ravel()[r]) for n in names}
               for r in range(args.replicates)]
-    z = prior["cage_z"].values.reshape(args.replicates, -1)
-    units = [(f"replicate_{r:03d}", (r, truths[r], np.exp(truths[r]["cage_sd"] * z[r]),
-                                     settings)) for r in range(args.replicates)]
+    # The cages' effects as the prior draws them (whichever coordinates sample them).
+    effects = prior["cage_effect"].values.reshape(args.replicates, -1)
+    units = [(f"replicate_{r:03d}", (r, truths[r], effects[r], settings))
+             for r in range(args.replicates)]
     start = time.perf_counter()
     done = run_units(replicate, units, Execution(args.workers, args.scheduler),
                      Path(args.store) if args.store else None, print)
