@@ -83,10 +83,11 @@ class CalibrationSettings(Settings):
                                 "pools the cages")
     cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
     cage_coordinates: str = option(
-        "noncentred", "the sampler's coordinates of the cage effects: 'noncentred' samples "
-        "z = log(effect) / cage_sd (no funnel when the data say little of each cage), "
-        "'centred' log(effect) itself (no banana where each cage's eggs pin its effect)",
-        choices=("noncentred", "centred"))
+        "centred", "the sampler's coordinates of the cage effects: 'centred' samples "
+        "log(effect) itself (14 days of eggs pin each cage's effect, where the non-centred "
+        "z = log(effect) / cage_sd bends into a banana with cage_sd: a third fewer leapfrog "
+        "steps with a hot cage); 'noncentred' z (no funnel when the data say little of each "
+        "cage)", choices=("centred", "noncentred"))
     likelihood: str = option(
         "binomial", "deaths of a census day: 'binomial' survivors of the previous count, or "
         "'beta-binomial' with an estimated intra-cage correlation death_dispersion (cage-level "
