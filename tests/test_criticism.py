@@ -28,6 +28,7 @@ from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
 from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.stages import CompareSettings
 
 QUICK = CalibrationSettings(draws=100, tune=100, chains=2, seed=3, fixed_curves=True)
 
@@ -84,7 +85,8 @@ def test_leave_one_cage_out_is_the_brute_force_refit_loop(monkeypatch, paper):
     variant = variants(("binomial", "binomial-pooled"))[0]
     z = np.linspace(-6, 6, 1201)
     for held in ("cage_0", "cage_2"):
-        unit = loco_unit(variant, held, census, settings, paper, nodes=9)
+        unit = loco_unit(variant, held, census, settings, paper,
+                         nodes=CompareSettings().effect_nodes)
         kept = tuple(e.name for e in without(census, held))
         assert held not in kept and len(kept) == 2
         idata = fits[kept][0]
@@ -100,7 +102,7 @@ def test_leave_one_cage_out_is_the_brute_force_refit_loop(monkeypatch, paper):
         weights = stats.norm.pdf(z) * (z[1] - z[0])
         per_draw = logsumexp(log_l + np.log(weights), axis=1)
         brute = logsumexp(per_draw) - np.log(len(draws))
-        # The spline over 9 nodes is within a few 1e-3 nats; more nodes converge on it.
+        # compare's nodes are within a few 1e-3 nats; more nodes converge on it.
         assert unit["elpd"] == pytest.approx(brute, abs=5e-3)
         finer = held_out_score(exp, idata, paper, nodes=25, seed=settings.seed)["elpd"]
         assert finer == pytest.approx(brute, abs=5e-4)
@@ -227,7 +229,7 @@ def test_compare_aggregates_the_refits_and_prefers_the_simplest_of_a_tie(tmp_pat
     to each model's elpd, se and dse follow from them, the refits' diagnostics are
     carried, and where the scores cannot tell models apart the simplest is preferred."""
     import bsf_robust.workflow.stages.compare as stage
-    from bsf_robust.workflow.stages import CompareSettings, run_compare
+    from bsf_robust.workflow.stages import run_compare
 
     rng = np.random.default_rng(3)
     census = synthesize(_designs(3, 4), paper, seed=1)

@@ -47,8 +47,10 @@ class CompareSettings(Settings):
                          "model and cage), 'loo' PSIS-LOO over census cells only (one "
                          "calibration per model; optimistic about a new cage)",
                          choices=tuple(METHODS))
-    effect_nodes: int = option(9, "cage effects at which a held-out cage's likelihood is "
-                               "simulated and interpolated", minimum=5)
+    effect_nodes: int = option(17, "cage effects at which a held-out cage's likelihood is "
+                               "simulated and interpolated (9 leave about 0.01 nats where the "
+                               "cage's eggs pin its effect tightly; a refit costs far more)",
+                               minimum=5)
     calibration: CalibrationSettings = group(CalibrationSettings, "calibration (of every "
                                              "model; --likelihood and --cage-effects are "
                                              "set per model by --models)")
