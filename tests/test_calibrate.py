@@ -428,3 +428,24 @@ def test_beta_binomial_likelihood_is_the_numpy_one_and_tends_to_the_binomial(sma
         ObservationNoise(likelihood="beta-binomial", death_dispersion=0.02))))
     assert pairs.log_likelihood(truth, 0.1) > pairs.log_likelihood(truth, 0.1, 0.02) + 20
     assert over.log_likelihood(truth, 0.1, 0.02) > over.log_likelihood(truth, 0.1) + 20
+
+
+def test_centred_and_noncentred_cage_effects_are_one_density(small_census, paper):
+    """cage_coordinates changes the sampler's coordinates only: at matching points
+    (u = cage_sd z) the log densities differ by the Jacobian, -E log cage_sd for E cages.
+    A manifest from before the option sampled non-centred."""
+    from bsf_robust.inference.priors import CalibrationSettings as Settings
+
+    models = {c: Calibration(small_census, CalibrationSettings(cage_coordinates=c), paper)
+              for c in ("centred", "noncentred")}
+    point = models["noncentred"].model.initial_point()
+    rng = np.random.default_rng(4)
+    point["cage_z"] = rng.normal(size=len(small_census))
+    point["cage_sd_log__"] = np.log(0.2)
+    centred = {k: v for k, v in point.items() if k != "cage_z"}
+    centred["cage_log_effect"] = 0.2 * point["cage_z"]
+    logp = {c: m.model.compile_logp() for c, m in models.items()}
+    assert float(logp["centred"](centred)) == pytest.approx(
+        float(logp["noncentred"](point)) - len(small_census) * np.log(0.2), rel=1e-10)
+    assert Settings.of_manifest({}).cage_coordinates == "noncentred"
+    assert Settings.of_manifest({"cage_coordinates": "centred"}).cage_coordinates == "centred"

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..core.errors import InputError
-from ..core.settings import Settings, option
+from ..core.settings import Settings, from_dict, option
 from ..model.equations import DYNAMIC_PARAMETER_NAMES, LOGAN_CURVES
 
 #: Extra parameters with ``curves=True``: Logan-10 alpha and p of each curve, light a1, a2.
@@ -79,15 +79,16 @@ class CalibrationSettings(Settings):
                                 "(T_let, dT) at the parameter set's values instead of "
                                 "calibrating them (SPEC section 7)")
     cage_effects: bool = option(True, "a fecundity effect per cage (lognormal multiplier on "
-                                "k_ovi, non-centred, cage_sd estimated); --no-cage-effects "
+                                "k_ovi, cage_sd estimated); --no-cage-effects "
                                 "pools the cages")
     cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
     cage_coordinates: str = option(
         "centred", "the sampler's coordinates of the cage effects: 'centred' samples "
-        "log(effect) itself (14 days of eggs pin each cage's effect, where the non-centred "
-        "z = log(effect) / cage_sd bends into a banana with cage_sd: a third fewer leapfrog "
-        "steps with a hot cage); 'noncentred' z (no funnel when the data say little of each "
-        "cage)", choices=("centred", "noncentred"))
+        "log(effect) itself, better where each cage has many days of eggs (they pin its "
+        "effect, and the non-centred z = log(effect) / cage_sd bends into a banana with "
+        "cage_sd: a third fewer leapfrog steps on the shipped census plus a hot cage); "
+        "'noncentred' samples z, better where the data say little of each cage (no funnel)",
+        choices=("centred", "noncentred"))
     likelihood: str = option(
         "binomial", "deaths of a census day: 'binomial' survivors of the previous count, or "
         "'beta-binomial' with an estimated intra-cage correlation death_dispersion (cage-level "
@@ -122,6 +123,12 @@ class CalibrationSettings(Settings):
         if self.cage_effects and CAGE_EFFECT_ON not in self.names:
             raise InputError(f"cage effects multiply {CAGE_EFFECT_ON}: add it to --parameters "
                              "or give --no-cage-effects")
+
+    @classmethod
+    def of_manifest(cls, settings: dict) -> CalibrationSettings:
+        """The settings a posterior's manifest records; one written before
+        ``cage_coordinates`` existed sampled the cage effects non-centred."""
+        return from_dict(cls, {"cage_coordinates": "noncentred"} | settings)
 
     def parameter_names(self) -> tuple[str, ...]:
         """The model parameters sampled (theta names), in the order of the value vector."""

@@ -74,7 +74,12 @@ def prior_sensitivity(idata, names) -> dict:
     both) or ``data``."""
     import arviz as az
 
-    prior = az.psens(idata, component="prior", var_names=list(names))
+    # The cage effects' own density is the hierarchy's, not a prior: power-scaling it too
+    # would tilt cage_sd by cage_sd^(-cages (alpha - 1)) in the centred coordinates and not
+    # in the non-centred ones.
+    top = [v for v in idata.log_prior.data_vars if v not in ("cage_z", "cage_log_effect")]
+    prior = az.psens(idata, component="prior", component_var_names=top,
+                     var_names=list(names))
     likelihood = az.psens(idata, component="likelihood", component_var_names="census",
                           var_names=list(names))
     out = {}

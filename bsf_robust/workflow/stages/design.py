@@ -11,7 +11,7 @@ import numpy as np
 
 from ...core.errors import InputError
 from ...core.progress import Progress, say
-from ...core.settings import from_dict, to_dict
+from ...core.settings import to_dict
 from ...decisions.design import (
     DesignSettings,
     candidates_of,
@@ -51,7 +51,7 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     calibration = CalibrationSettings()
     if (folder / MANIFEST).exists():
         try:
-            calibration = from_dict(CalibrationSettings, Manifest.read(folder).settings)
+            calibration = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
         except InputError as err:
             say(progress, f"warning: refits use the default calibration settings: the "
                 f"posterior's manifest does not give this version's ({err.problem})")

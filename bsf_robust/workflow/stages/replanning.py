@@ -15,7 +15,7 @@ import numpy as np
 
 from ...core.errors import InputError, NumericalError
 from ...core.progress import Progress, say
-from ...core.settings import from_dict, group, option, to_dict
+from ...core.settings import group, option, to_dict
 from ...decisions.control import MODES, OCPSettings
 from ...decisions.replan import (
     Update,
@@ -133,7 +133,7 @@ def _recalibrate(exp: Experiment, census: CensusData, idata, posterior: Path,
     folder = posterior if posterior.is_dir() else posterior.parent
     earlier = CalibrationSettings()
     if (folder / MANIFEST).exists():
-        earlier = from_dict(CalibrationSettings, Manifest.read(folder).settings)
+        earlier = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
     history = census_of(idata)
     combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
     result = run_calibrate(replace(earlier, seed=settings.seed), combined, params,
