@@ -48,6 +48,8 @@ def main() -> None:
     parser.add_argument("--tune", type=int, default=1000)
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--censuses", default="shipped,overdispersed",
+                        help="which of the two (comma-separated)")
     parser.add_argument("--out", default=str(REPO / "benchmarks/compare_worlds.json"))
     args = parser.parse_args()
     calibration = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains)
@@ -55,7 +57,10 @@ def main() -> None:
                                calibration=calibration,
                                execution=Execution(workers=args.workers))
     results = {}
+    chosen = args.censuses.split(",")
     for label, census in censuses().items():
+        if label.split()[0] not in chosen:
+            continue
         folder = REPO / "runs/compare_worlds" / label.split()[0]
         clock = time.perf_counter()
         artefact = run_compare(settings, census, paper_parameters(), {}, partial_store(folder),
@@ -74,9 +79,15 @@ def main() -> None:
                           if "leave_one_cage_out" in m else {})
                        for m in s["models"]}}
         print(json.dumps(results[label], indent=1))
+    out = Path(args.out)
+    # Other censuses' results of an earlier run with the same settings are kept.
+    earlier = json.loads(out.read_text()) if out.exists() else {}
+    if earlier.get("settings", {}) | {"censuses": None} == vars(args) | {"out": None,
+                                                                        "censuses": None}:
+        results = earlier["results"] | results
     doc = {"settings": vars(args) | {"out": None}, "death_dispersion": DISPERSION,
            "results": results}
-    Path(args.out).write_text(json.dumps(doc, indent=1) + "\n")
+    out.write_text(json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":
