@@ -9,7 +9,10 @@ Run: `.venv/bin/python benchmarks/design_refit.py --posterior runs/ship/calibrat
 (2 chains x (draws + draws), the default model) the mean and sd of the egg limb and k_ovi,
 and the final egg mass a CVaR(0.1) plan over 100 new cages of each posterior lays under the
 NUTS posterior's new cages (the decision both would take, valued by the better posterior).
-Writes benchmarks/design_refit.json.
+Writes benchmarks/design_refit.json. ``--laplace-only --cage-coordinates
+noncentred,centred`` compares only the refit's k-hat and ESS in the two cage-effect
+coordinates (CalibrationSettings.cage_coordinates) on the same outcomes
+(benchmarks/design_refit_coordinates.json).
 """
 
 from __future__ import annotations
@@ -58,14 +61,46 @@ def cvar_plan(draws: ParameterDraws, weights: np.ndarray | None, seed: int):
     return optimize(theta, OCPSettings(mode="cvar", alpha=0.1)).schedule
 
 
+def laplace_only(args) -> None:
+    """k-hat, ESS and time of the Laplace refit per outcome and cage-effect coordinates."""
+    draws, sigma, idata = load_posterior(Path(args.posterior))
+    census, params = census_of(idata), paper_parameters()
+    settings = DesignSettings()
+    design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
+                  if d.name == args.candidate)
+    rows = []
+    for j in range(args.outcomes):
+        observed = draw_outcome(design, draws, sigma, params,
+                                np.random.default_rng([0, 24, 99, j]))
+        grown = CensusData((*census.experiments, experiment_of(design, observed)),
+                           census.provenance, f"census + outcome {j}")
+        for coords in args.cage_coordinates.split(","):
+            clock = time.perf_counter()
+            cal = Calibration(grown, CalibrationSettings(cage_coordinates=coords), params)
+            log_w = cal.laplace_draws(settings.refit_draws, j)[1]
+            _, khat, ess = psis(log_w)
+            rows.append({"outcome": j, "cage_coordinates": coords, "khat": round(khat, 3),
+                         "ess": round(ess, 1),
+                         "seconds": round(time.perf_counter() - clock, 1)})
+            print(rows[-1], flush=True)
+    Path(args.out).write_text(json.dumps({"candidate": args.candidate, "refits": rows},
+                                         indent=1) + "\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--posterior", default="runs/ship/calibrate")
     parser.add_argument("--candidate", default="constant_38C")
     parser.add_argument("--outcomes", type=int, default=3)
     parser.add_argument("--draws", type=int, default=300)
+    parser.add_argument("--cage-coordinates", default="centred")
+    parser.add_argument("--laplace-only", action="store_true",
+                        help="the refit's k-hat and ESS only (no NUTS, no plans)")
     parser.add_argument("--out", default="benchmarks/design_refit.json")
     args = parser.parse_args()
+    if args.laplace_only:
+        laplace_only(args)
+        return
     draws, sigma, idata = load_posterior(Path(args.posterior))
     census, params = census_of(idata), paper_parameters()
     settings = DesignSettings()
@@ -78,7 +113,8 @@ def main() -> None:
         grown = CensusData((*census.experiments, experiment_of(design, observed)),
                            census.provenance, f"census + outcome {j}")
         clock = time.perf_counter()
-        cal = Calibration(grown, CalibrationSettings(), params)
+        cal = Calibration(grown, CalibrationSettings(cage_coordinates=args.cage_coordinates),
+                          params)
         laplace, log_w, _ = cal.laplace_draws(settings.refit_draws, j)
         w, khat, ess = psis(log_w)
         keep = np.flatnonzero(laplace.valid(params) & (w > 0))  # as the design step does
