@@ -391,6 +391,7 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
         shared.observe(type(small_census)(small_census.experiments[:1]))
 
 
+@pytest.mark.slow
 def test_beta_binomial_likelihood_is_the_numpy_one_and_tends_to_the_binomial(small_census,
                                                                                paper):
     """``--likelihood beta-binomial``: the PyMC model's census terms at a point equal
@@ -430,6 +431,7 @@ def test_beta_binomial_likelihood_is_the_numpy_one_and_tends_to_the_binomial(sma
     assert over.log_likelihood(truth, 0.1, 0.02) > over.log_likelihood(truth, 0.1) + 20
 
 
+@pytest.mark.slow
 def test_centred_and_noncentred_cage_effects_are_one_density(small_census, paper):
     """cage_coordinates changes the sampler's coordinates only: at matching points
     (u = cage_sd z) the log densities differ by the Jacobian, -E log cage_sd for E cages.
