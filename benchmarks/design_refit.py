@@ -61,19 +61,25 @@ def cvar_plan(draws: ParameterDraws, weights: np.ndarray | None, seed: int):
     return optimize(theta, OCPSettings(mode="cvar", alpha=0.1)).schedule
 
 
-def laplace_only(args) -> None:
-    """k-hat, ESS and time of the Laplace refit per outcome and cage-effect coordinates."""
+def grown_censuses(args):
+    """The census plus each of ``args.outcomes`` outcomes of the candidate, drawn as the
+    design step draws them: (j, census, parameter set, design settings)."""
     draws, sigma, idata = load_posterior(Path(args.posterior))
     census, params = census_of(idata), paper_parameters()
     settings = DesignSettings()
     design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
                   if d.name == args.candidate)
-    rows = []
     for j in range(args.outcomes):
         observed = draw_outcome(design, draws, sigma, params,
                                 np.random.default_rng([0, 24, 99, j]))
-        grown = CensusData((*census.experiments, experiment_of(design, observed)),
-                           census.provenance, f"census + outcome {j}")
+        yield j, CensusData((*census.experiments, experiment_of(design, observed)),
+                            census.provenance, f"census + outcome {j}"), params, settings
+
+
+def laplace_only(args) -> None:
+    """k-hat, ESS and time of the Laplace refit per outcome and cage-effect coordinates."""
+    rows = []
+    for j, grown, params, settings in grown_censuses(args):
         for coords in args.cage_coordinates.split(","):
             clock = time.perf_counter()
             cal = Calibration(grown, CalibrationSettings(cage_coordinates=coords), params)
@@ -101,17 +107,8 @@ def main() -> None:
     if args.laplace_only:
         laplace_only(args)
         return
-    draws, sigma, idata = load_posterior(Path(args.posterior))
-    census, params = census_of(idata), paper_parameters()
-    settings = DesignSettings()
-    design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
-                  if d.name == args.candidate)
     rows = []
-    for j in range(args.outcomes):
-        observed = draw_outcome(design, draws, sigma, params,
-                                np.random.default_rng([0, 24, 99, j]))
-        grown = CensusData((*census.experiments, experiment_of(design, observed)),
-                           census.provenance, f"census + outcome {j}")
+    for j, grown, params, settings in grown_censuses(args):
         clock = time.perf_counter()
         cal = Calibration(grown, CalibrationSettings(cage_coordinates=args.cage_coordinates),
                           params)

@@ -674,9 +674,8 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         observed[e, : exp.n_days + 1] = exp.observations().T
         climate[e, : exp.n_days] = exp.schedule.controls().T
     draws = ParameterDraws.from_idata(idata, "posterior", tuple(names))
-    sigma = idata.posterior[EGG_SIGMA_NAME].values.reshape(-1)
-    predicted = census_predictive(census, draws, base, sigma, seed,
-                                  death_dispersion_of(idata.posterior))
+    sigma, rho = noise_draws(idata.posterior)
+    predicted = census_predictive(census, draws, base, sigma, seed, rho)
     chains, n_draws = idata.posterior.sizes["chain"], idata.posterior.sizes["draw"]
     dims = ("experiment", "day")
     pp = xr.Dataset({c: (("chain", "draw", *dims), predicted[..., q].reshape(
@@ -699,12 +698,13 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
                             **groups)
 
 
-def death_dispersion_of(posterior) -> np.ndarray | None:
-    """The beta-binomial deaths' dispersion per draw of a posterior group, None for a
-    binomial calibration."""
+def noise_draws(posterior) -> tuple[np.ndarray, np.ndarray | None]:
+    """The observation noise per draw of a posterior group: egg_sigma_log and the
+    beta-binomial deaths' dispersion (None for a binomial calibration)."""
+    sigma = posterior[EGG_SIGMA_NAME].values.reshape(-1)
     if DEATH_DISPERSION_NAME not in posterior:
-        return None
-    return posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
+        return sigma, None
+    return sigma, posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
 
 
 def pointwise_log_likelihood(idata: az.InferenceData, census: CensusData):

@@ -34,7 +34,7 @@ from ..model.parameters import ParameterSet
 from ..model.simulate import BatchSimulator
 from .posterior import ParameterDraws
 from .predictive import EffectIntegral
-from .priors import EGG_SIGMA_NAME, CalibrationSettings
+from .priors import CalibrationSettings
 
 #: Pareto k-hat above which ArviZ calls a PSIS-LOO term unreliable.
 HIGH_KHAT = 0.7
@@ -80,13 +80,6 @@ def without(census: CensusData, name: str) -> CensusData:
     return CensusData(kept, census.provenance, f"{census.source} without {name}")
 
 
-def noise_draws(posterior) -> tuple[np.ndarray, np.ndarray | None]:
-    """(egg_sigma_log, death_dispersion or None) per draw of a posterior group."""
-    from .calibrate import death_dispersion_of
-
-    return posterior[EGG_SIGMA_NAME].values.reshape(-1), death_dispersion_of(posterior)
-
-
 def held_out_score(exp: Experiment, idata, params: ParameterSet, nodes: int,
                    seed: int) -> dict:
     """What a posterior fitted without ``exp`` says of it: ``elpd``, the log of the mean
@@ -97,7 +90,7 @@ def held_out_score(exp: Experiment, idata, params: ParameterSet, nodes: int,
     draw, the observation noise)."""
     import arviz as az
 
-    from .calibrate import band_coverage
+    from .calibrate import band_coverage, noise_draws
 
     draws = ParameterDraws.from_idata(idata, "posterior")
     sigma, rho = noise_draws(idata.posterior)
