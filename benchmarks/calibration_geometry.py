@@ -12,7 +12,8 @@ quadratic in the others explains beyond a straight line (a curved ridge), and th
 Hessian at posterior draws whitened by their covariance (the largest eigenvalue's spread over the
 draws: the curvature a fixed mass matrix cannot follow). ``--coordinates log,softplus`` runs
 the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates),
-``--cage-coordinates noncentred,centred`` the cage effects' (cage_coordinates).
+``--cage-coordinates noncentred,centred`` the cage effects' (cage_coordinates),
+``--target-accept`` NUTS's target acceptance rate.
 """
 
 from __future__ import annotations
@@ -190,6 +191,8 @@ def main() -> None:
     parser.add_argument("--cage-coordinates", default="noncentred",
                         help="cage-effect coordinates to compare "
                              "(CalibrationSettings.cage_coordinates)")
+    parser.add_argument("--target-accept", type=float,
+                        default=CalibrationSettings().target_accept)
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
     census = CensusData.load(DATA)
@@ -201,10 +204,12 @@ def main() -> None:
             for cages in args.cage_coordinates.split(",")]
     for which, coords, cages in runs:
         settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
-                                       limb_coordinates=coords, cage_coordinates=cages)
+                                       limb_coordinates=coords, cage_coordinates=cages,
+                                       target_accept=args.target_accept)
         # The first runs (non-centred cages) keep their keys.
         key = (f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
-               + ("" if cages == "noncentred" else f":{cages}"))
+               + ("" if cages == "noncentred" else f":{cages}")
+               + ("" if args.target_accept == 0.9 else f":accept{args.target_accept:g}"))
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "

@@ -5,7 +5,8 @@ Run: `.venv/bin/python benchmarks/design_loop.py --posterior runs/all/calibrate
 [--outcomes 32 --workers 2] [--draws 500 --chains 2]`. Steps, in one run:
 
 1. ``bsf-robust design`` on the shipped census's posterior (default candidates and settings):
-   the time, EVSI per candidate and the recommendation.
+   the time, EVSI per candidate and the recommendation (``--design DIR`` reads a finished
+   run's folder instead).
 2. For the recommended experiment and two naive ones (another cage at 25 C; one at the data's
    hottest temperature): the cage synthesised in the TRUTH (data/worlds/reference.toml, its
    cage sd and noise, the project's generator), appended to the census, the model
@@ -28,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from bsf_robust.core.parallel import Execution
+from bsf_robust.core.settings import from_dict
+from bsf_robust.decisions.closedloop import Truths
 from bsf_robust.decisions.control import EGG, OCPSettings, optimize
 from bsf_robust.decisions.design import DesignSettings, default_candidates
 from bsf_robust.decisions.replan import census_of, load_posterior
@@ -35,21 +38,19 @@ from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData, World, synthesize
-from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
 from bsf_robust.workflow.stages import OptimizeSettings, run_design, run_optimize
+from bsf_robust.workflow.stages.design import DesignArtefact
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = ROOT / "data" / "worlds" / "reference.toml"
 
 
 def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
-    theta = np.tile(world.params.theta(Cage()), (n, 1))
-    theta[:, THETA_INDEX["k_ovi"]] *= np.exp(
-        world.cage_sd * np.random.default_rng([seed, 31]).standard_normal(n))
-    return theta
+    """n new cages of the world's truth (closed-loop's :class:`Truths`)."""
+    return Truths.of_world(world, n, seed, Cage()).theta
 
 
 def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray) -> dict:
@@ -69,13 +70,20 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--draws", type=int, default=500)
     parser.add_argument("--chains", type=int, default=2)
+    parser.add_argument("--design", help="the folder of a `bsf-robust design` run on "
+                        "--posterior with default settings (step 1 is then read, not run)")
     parser.add_argument("--out", default="benchmarks/design_loop.json")
     args = parser.parse_args()
     world, params = World.load(WORLD), paper_parameters()
     settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
-    clock = time.perf_counter()
-    design = run_design(settings, Path(args.posterior), params, None, {}, progress=print)
-    seconds = time.perf_counter() - clock
+    if args.design:
+        design = DesignArtefact.load(Path(args.design))
+        seconds = design.manifest.seconds
+        settings = from_dict(DesignSettings, design.manifest.settings)
+    else:
+        clock = time.perf_counter()
+        design = run_design(settings, Path(args.posterior), params, None, {}, progress=print)
+        seconds = time.perf_counter() - clock
     summary = design.summary
     print(f"design: {seconds:.0f} s, recommended {summary['recommended']}")
     draws, _, idata = load_posterior(Path(args.posterior))
@@ -86,7 +94,10 @@ def main() -> None:
     bench = float(BatchSimulator(14).run(judge_theta, Schedule.benchmark())[:, -1, EGG].mean())
     out = {"design_seconds": round(seconds, 1), "recommended": summary["recommended"],
            "evsi": {r["name"]: {"egg_mass_mg": r["evsi_egg_mass_mg"],
-                                "objective": r["evsi_objective"], "refits": r["refits"],
+                                "objective": r["evsi_objective"],
+                                "net_value_objective": r["net_value_objective"],
+                                "cost_objective": r["cost_objective"], "refits": r["refits"],
+                                "untrusted": r["untrusted"],
                                 "max_khat": r["max_khat"], "min_ess": r["min_ess"],
                                 "information_gain": r["information_gain"]}
                     for r in summary["candidates"]},

@@ -12,7 +12,8 @@ NUTS posterior's new cages (the decision both would take, valued by the better p
 Writes benchmarks/design_refit.json. ``--laplace-only --cage-coordinates
 noncentred,centred`` compares only the refit's k-hat and ESS in the two cage-effect
 coordinates (CalibrationSettings.cage_coordinates) on the same outcomes
-(benchmarks/design_refit_coordinates.json).
+(benchmarks/design_refit_coordinates.json), ``--limb-coordinates softplus,rate`` those of the
+curve limbs.
 """
 
 from __future__ import annotations
@@ -81,14 +82,17 @@ def laplace_only(args) -> None:
     rows = []
     for j, grown, params, settings in grown_censuses(args):
         for coords in args.cage_coordinates.split(","):
-            clock = time.perf_counter()
-            cal = Calibration(grown, CalibrationSettings(cage_coordinates=coords), params)
-            log_w = cal.laplace_draws(settings.refit_draws, j)[1]
-            _, khat, ess = psis(log_w)
-            rows.append({"outcome": j, "cage_coordinates": coords, "khat": round(khat, 3),
-                         "ess": round(ess, 1),
-                         "seconds": round(time.perf_counter() - clock, 1)})
-            print(rows[-1], flush=True)
+            for limbs in args.limb_coordinates.split(","):
+                clock = time.perf_counter()
+                cal = Calibration(grown, CalibrationSettings(cage_coordinates=coords,
+                                                             limb_coordinates=limbs), params)
+                log_w = cal.laplace_draws(settings.refit_draws, j)[1]
+                _, khat, ess = psis(log_w)
+                rows.append({"outcome": j, "cage_coordinates": coords,
+                             "limb_coordinates": limbs, "khat": round(khat, 3),
+                             "ess": round(ess, 1),
+                             "seconds": round(time.perf_counter() - clock, 1)})
+                print(rows[-1], flush=True)
     Path(args.out).write_text(json.dumps({"candidate": args.candidate, "refits": rows},
                                          indent=1) + "\n")
 
@@ -100,6 +104,9 @@ def main() -> None:
     parser.add_argument("--outcomes", type=int, default=3)
     parser.add_argument("--draws", type=int, default=300)
     parser.add_argument("--cage-coordinates", default="centred")
+    parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
+                        help="with --laplace-only: limb coordinates to compare, e.g. "
+                             "softplus,rate")
     parser.add_argument("--laplace-only", action="store_true",
                         help="the refit's k-hat and ESS only (no NUTS, no plans)")
     parser.add_argument("--out", default="benchmarks/design_refit.json")

@@ -1,5 +1,6 @@
 """The design step's units (candidate x outcome) serially, on 2 local workers and on a Dask
-LocalCluster of 2 workers: the same results, and the time of each (issue 22's targets).
+LocalCluster of 2 workers: the same results, the time of each and the share of outcomes
+refitted (issue 22's targets).
 
 Run: `.venv/bin/python benchmarks/design_scaling.py --posterior runs/ship/calibrate
 [--outcomes 6]`. Writes benchmarks/design_scaling.json.
@@ -28,7 +29,7 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/design_scaling.json")
     args = parser.parse_args()
     base = DesignSettings(outcomes=args.outcomes)
-    results, times = {}, {}
+    results, times, refits = {}, {}, {}
     from dask.distributed import LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True) as cluster:
@@ -39,12 +40,17 @@ def main() -> None:
             design = run_design(replace(base, execution=execution), Path(args.posterior),
                                 paper_parameters(), None, {})
             times[label] = round(time.perf_counter() - clock, 1)
-            results[label] = [r["evsi_egg_mass_mg"]["mean"] for r in design.summary["candidates"]]
+            rows = design.summary["candidates"]
+            results[label] = [r["evsi_egg_mass_mg"]["mean"] for r in rows]
+            refits[label] = {r["name"]: [r["refits"], r["untrusted"]] for r in rows}
             print(label, times[label], "s", np.round(results[label], 3), flush=True)
     worst = max(float(np.max(np.abs(np.subtract(results[k], results["serial"]))))
                 for k in results)
-    out = {"outcomes": args.outcomes, "units": len(results["serial"]) * args.outcomes,
-           "seconds": times, "largest_difference_mg": worst}
+    units = len(results["serial"]) * args.outcomes
+    out = {"outcomes": args.outcomes, "units": units, "seconds": times,
+           "largest_difference_mg": worst,
+           "refits_untrusted_per_candidate": refits["serial"],
+           "refit_share": sum(r for r, _ in refits["serial"].values()) / units}
     print(out)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
 

@@ -60,6 +60,8 @@ def main() -> None:
     parser.add_argument("--init", default=CalibrationSettings().init)
     parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
                         choices=("softplus", "log"))
+    parser.add_argument("--cage-coordinates", default=CalibrationSettings().cage_coordinates,
+                        choices=("centred", "noncentred"))
     parser.add_argument("--out", default="benchmarks/sbc_curves.json",
                         help="coverage per parameter, added under the run's settings")
     parser.add_argument("--workers", type=int, default=1,
@@ -71,7 +73,8 @@ def main() -> None:
     spread = args.workers > 1 or args.scheduler
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=2,
                                    cores=1 if spread else 2, init=args.init,
-                                   limb_coordinates=args.limb_coordinates)
+                                   limb_coordinates=args.limb_coordinates,
+                                   cage_coordinates=args.cage_coordinates)
     with Calibration(synthesize(default_designs(), paper, 0), settings, paper).model:
         prior = pm.sample_prior_predictive(args.replicates, random_seed=2026,
                                            var_names=[*DYNAMIC_PARAMETER_NAMES, *LIMB_NAMES,
@@ -103,7 +106,10 @@ def main() -> None:
     print(f"{'all':>14} {in50.mean():>10.0%} {in90.mean():>10.0%}")
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
-    results[f"{args.limb_coordinates}:{args.replicates}x2x{args.draws}"] = {
+    # The first runs (non-centred cage effects) keep their keys.
+    key = f"{args.limb_coordinates}:{args.replicates}x2x{args.draws}" + (
+        "" if args.cage_coordinates == "noncentred" else f":{args.cage_coordinates}")
+    results[key] = {
         "seconds": round(time.perf_counter() - start, 1),
         "cover50": {n: float(in50[:, j].mean()) for j, n in enumerate(WATCHED)},
         "cover90": {n: float(in90[:, j].mean()) for j, n in enumerate(WATCHED)},

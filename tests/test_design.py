@@ -14,7 +14,9 @@ from bsf_robust.decisions.design import (
     DesignSettings,
     default_candidates,
     psis,
+    recommend,
     study,
+    summarise,
 )
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.predictive import EffectIntegral, experiment_of
@@ -125,6 +127,35 @@ def test_the_blank_sheet_reads_back_as_the_design(tmp_path):
     assert back.cage == design.cage and np.isnan(back.egg_mass_mg).all()
 
 
+def test_the_net_value_and_the_ranking_are_in_the_plans_objective():
+    """summarise's net value against hand arithmetic (K EVSI - cost, the cost the
+    experiment cage's objective less a production cage's over as many days), and the
+    ranking by the objective: a candidate whose mean egg mass gains but whose objective's
+    net value is not above 0 with confidence is not recommended over one whose is."""
+    settings = DesignSettings(future_cages=10)
+    design = ExperimentDesign("x", Cage(), Schedule.constant(36.0, 12.0, 7))  # half a plan
+    rows = [{"evsi_egg_mass_mg": e, "evsi_objective": o, "experiment_egg_mass_mg": 50.0,
+             "experiment_objective": -3000.0, "information_gain": {}, "ess": 10.0,
+             "khat": 0.5, "refit": False, "refit_khat": None, "failed_plan": None}
+            for e, o in ((-1.0, 100.0), (-3.0, 300.0))]
+    line = summarise(design, rows, settings, 300.0, -40000.0, {})
+    assert line["cost_egg_mass_mg"] == pytest.approx(300.0 / 2 - 50.0)
+    assert line["cost_objective"] == pytest.approx(-3000.0 + 40000.0 / 2)
+    half = stats.t.ppf(0.975, 1) * np.std([100.0, 300.0], ddof=1) / np.sqrt(2)
+    assert line["net_value_objective"]["mean"] == pytest.approx(10 * 200.0 - 17000.0)
+    assert line["net_value_objective"]["ci"][0] == pytest.approx(10 * (200.0 - half) - 17000.0)
+
+    def fake(name, net_objective, net_eggs, evsi):
+        return {"name": name, "net_value_objective": net_objective,
+                "net_value_egg_mass_mg": net_eggs, "evsi_objective": {"mean": evsi}}
+
+    eggs_only = fake("eggs", {"mean": 5.0, "ci": [-1.0, 11.0]}, {"mean": 90, "ci": [50, 130]},
+                     900.0)
+    tail = fake("tail", {"mean": 3.0, "ci": [1.0, 5.0]}, {"mean": -20, "ci": [-30, -10]}, 10.0)
+    assert recommend([eggs_only, tail]) == ("tail", "eggs")
+    assert recommend([eggs_only]) == (None, "eggs")
+
+
 @pytest.mark.slow
 def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     """Two toy posteriors. With the egg limb known (T_let and dT fixed), no experiment can
@@ -151,7 +182,7 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     gain = {k: r["information_gain"]["T_let_egg"] for k, r in rows.items()}
     assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
     best = result["recommended"]
-    assert best is None or rows[best]["net_value_egg_mass_mg"]["ci"][0] > 0
+    assert best is None or rows[best]["net_value_objective"]["ci"][0] > 0
 
 
 def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -182,8 +213,8 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     doc = json.loads((run / "design" / "design.json").read_text())
     keys = {"name", "temperature_c", "light_h", "feed", "n0", "days", "evsi_egg_mass_mg",
             "evsi_objective", "information_gain", "expected_egg_mass_mg", "cost_egg_mass_mg",
-            "net_value_egg_mass_mg", "future_cages", "outcomes", "min_ess", "max_khat",
-            "refits"}
+            "net_value_egg_mass_mg", "cost_objective", "net_value_objective", "future_cages",
+            "outcomes", "min_ess", "max_khat", "refits"}
     assert all(keys <= set(c) for c in doc["candidates"])
     assert doc["recommended"] in (None, *(c["name"] for c in doc["candidates"]))
     chosen = doc["recommended"] or doc["largest_evsi"]
@@ -193,7 +224,8 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     assert all(c["outcomes"] == 3 for c in doc["candidates"])
     for c in doc["candidates"]:  # a NaN would drop a candidate from the ranking unseen
         assert np.isfinite([c["evsi_egg_mass_mg"]["mean"], c["evsi_objective"]["mean"],
-                            c["net_value_egg_mass_mg"]["mean"]]).all()
+                            c["net_value_egg_mass_mg"]["mean"],
+                            c["net_value_objective"]["mean"]]).all()
         assert 0 <= c["refits"] <= c["outcomes"] and 0 <= c["untrusted"] <= c["outcomes"]
     md = (reports / "report.md").read_text()
     assert "## Which experiment next: the value of sample information" in md

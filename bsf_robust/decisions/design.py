@@ -36,7 +36,9 @@ EVSI is reported in the plan's objective and in egg mass per future cage, with a
 over the outcomes (Student's t), beside the information gain on the curve parameters (the
 expected log ratio of their sd before and after, Gaussian: nats), the experiment cage's
 own expected eggs against a production cage's (its cost) and the net value for K future
-cages. Units (candidate x outcome) run on :func:`bsf_robust.core.parallel.run_units`.
+cages, in egg mass and in the objective; candidates are ranked in the objective, the plan's
+own measure (:func:`study`). Units (candidate x outcome) run on
+:func:`bsf_robust.core.parallel.run_units`.
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ from ..model.observation import ObservationNoise, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
-from .control import OCPSettings, ScheduleOptimizer, optimize, risk_measure
+from .control import OCPSettings, ScheduleOptimizer, egg_loss, optimize, risk_measure
 
 
 @dataclass(frozen=True)
@@ -339,6 +341,10 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             "failed_plan": failed, "unvalued_cages": int((~finite).sum()),
             "information_gain": gain,
             "experiment_egg_mass_mg": float(observed[-1, 2]),
+            # The experiment cage's own objective (its eggs and climate, as a plan's).
+            "experiment_objective": float(egg_loss(observed[:, 2], *s.ocp.egg_weights())
+                                          + s.ocp.input_cost(design.schedule.temperature_c,
+                                                             design.schedule.light_h)),
             "plan_temperature_c": plan.temperature_c.tolist()}
 
 
@@ -382,8 +388,10 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
 
 
 def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettings,
-              production_egg_mass_mg: float, posterior_sd: dict[str, float]) -> dict:
-    """A candidate's line of ``design.json``: EVSI with 95 % CIs over its outcomes (t)."""
+              production_egg_mass_mg: float, production_objective: float,
+              posterior_sd: dict[str, float]) -> dict:
+    """A candidate's line of ``design.json``: EVSI with 95 % CIs over its outcomes (t), and
+    the net value for K future cages in egg mass and in the plan's objective."""
     def mean_ci(values) -> dict:
         v = np.asarray(values, dtype=float)
         half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
@@ -393,8 +401,14 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
     expected = float(np.mean([r["experiment_egg_mass_mg"] for r in rows]))
     # What the cage would have laid in production over the experiment's days (the plan's
     # egg mass per day of its horizon), less what the experiment's cage lays.
-    cost = production_egg_mass_mg * design.schedule.n_days / settings.ocp.n_days - expected
+    share = design.schedule.n_days / settings.ocp.n_days
+    cost = production_egg_mass_mg * share - expected
+    # The same in the objective (lower is better): the experiment cage's objective less a
+    # production cage's over as many days. A one-off, so its mean in either mode.
+    cost_objective = float(np.mean([r["experiment_objective"] for r in rows])) \
+        - production_objective * share
     k = settings.future_cages
+    objective = mean_ci([r["evsi_objective"] for r in rows])
     gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
              for n in rows[0]["information_gain"]}
     return {"name": design.name, "temperature_c": design.schedule.temperature_c.tolist(),
@@ -402,13 +416,17 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "n0": [design.cage.n_female_0, design.cage.n_male_0],
             "days": design.schedule.n_days,
             "evsi_egg_mass_mg": egg,
-            "evsi_objective": mean_ci([r["evsi_objective"] for r in rows]),
+            "evsi_objective": objective,
             "information_gain": gains,
             "posterior_sd_before": posterior_sd,
             "expected_egg_mass_mg": expected, "cost_egg_mass_mg": cost,
             "future_cages": k,
             "net_value_egg_mass_mg": {"mean": k * egg["mean"] - cost,
                                       "ci": [k * egg["ci"][0] - cost, k * egg["ci"][1] - cost]},
+            "cost_objective": cost_objective,
+            "net_value_objective": {"mean": k * objective["mean"] - cost_objective,
+                                    "ci": [k * objective["ci"][0] - cost_objective,
+                                           k * objective["ci"][1] - cost_objective]},
             "outcomes": len(rows),
             "min_ess": float(min(r["ess"] for r in rows)),
             "median_ess": float(np.median([r["ess"] for r in rows])),
@@ -422,14 +440,29 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "failed_plans": int(sum(r["failed_plan"] is not None for r in rows))}
 
 
+def recommend(rows: list[dict]) -> tuple[str | None, str]:
+    """(recommended, largest EVSI) among :func:`summarise`'s lines: the largest net value
+    in the plan's objective whose 95 % CI lies above 0 (worth running: the future cages'
+    gain beats the experiment's cost with confidence), None if none does; and the largest
+    EVSI in the objective whatever its CI."""
+    positive = [r for r in rows if r["net_value_objective"]["ci"][0] > 0]
+    best = max(positive, key=lambda r: r["net_value_objective"]["mean"], default=None)
+    largest = max(rows, key=lambda r: r["evsi_objective"]["mean"])
+    return (best["name"] if best else None), largest["name"]
+
+
 def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
           draws: ParameterDraws, sigma: np.ndarray, params: ParameterSet,
           census: CensusData | None, calibration: CalibrationSettings | None,
           store=None, progress=None) -> dict:
     """EVSI of every candidate (``design.json``'s content): ``candidates``,
-    ``recommended`` (the largest net value for the K future cages whose 95 % CI lies above
-    0; None if none does) and ``largest_evsi`` (whatever its CI), plus the current plan and
-    its production cage's expected eggs."""
+    ``recommended`` (the largest net value in the plan's objective for the K future cages
+    whose 95 % CI lies above 0; None if none does) and ``largest_evsi`` (in the objective,
+    whatever its CI), plus the current plan and its production cage's expected eggs and
+    objective. The ranking is in the objective the plan optimises: in CVaR mode a better
+    informed plan may lay fewer eggs on average and gain in its tail (on the shipped census
+    a cage at 38 C: -23 mg mean egg mass, +3,300 in CVaR of the objective), which a ranking
+    by mean egg mass would call harmful."""
     if not candidates:
         raise InputError("no candidate experiments")
     names = [d.name for d in candidates]
@@ -445,21 +478,19 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
                                   d.schedule.light_h.tolist()]).encode())
     done = run_units(outcome_value, units, settings.execution,
                      None if store is None else store / digest.hexdigest()[:16], progress)
-    _, eggs = ctx.judge(ctx.current, ctx.value_theta())
+    objectives, eggs = ctx.judge(ctx.current, ctx.value_theta())
     production = float(eggs.mean())
     sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
           for n in LIMB_NAMES if n in ctx.weighted.names}
     rows = [summarise(d, [done[f"{d.name}_{j:03d}"] for j in range(settings.outcomes)],
-                      settings, production, sd) for d in candidates]
-    # Worth running: the future cages' gain beats the experiment's cost with confidence.
-    positive = [r for r in rows if r["net_value_egg_mass_mg"]["ci"][0] > 0]
-    best = max(positive, key=lambda r: r["net_value_egg_mass_mg"]["mean"], default=None)
-    largest = max(rows, key=lambda r: r["evsi_egg_mass_mg"]["mean"])
-    return {"candidates": rows, "recommended": best["name"] if best else None,
-            "largest_evsi": largest["name"],
+                      settings, production, float(objectives.mean()), sd)
+            for d in candidates]
+    best, largest = recommend(rows)
+    return {"candidates": rows, "recommended": best, "largest_evsi": largest,
             "current_plan_temperature_c": ctx.current.temperature_c.tolist(),
             "current_plan_light_h": ctx.current.light_h.tolist(),
             "production_egg_mass_mg": production,
+            "production_objective": float(objectives.mean()),
             "weighted_draws": len(ctx.weighted), "outcome_draws": len(ctx.outcome_draws),
             "mode": settings.ocp.mode, "alpha": settings.ocp.alpha,
             "outcomes": list(done.values())}

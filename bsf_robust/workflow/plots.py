@@ -459,23 +459,31 @@ def plot_closed_loop(cages: list[dict], policies: tuple[str, ...], path: str | P
 
 def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
                 data_range_c: tuple[float, float] | None, path: str | Path) -> None:
-    """The design step: EVSI in egg mass per future cage with its 95 % CI per candidate
-    (the recommended one filled), and the posterior egg-curve band with each candidate's
-    hottest temperature: where the experiments look and where the data stop."""
+    """The design step: EVSI per future cage with its 95 % CI per candidate (the
+    recommended one filled), in egg mass and in the plan's objective (the ranking), and the
+    posterior egg-curve band with each candidate's hottest temperature: where the
+    experiments look and where the data stop."""
     rows = summary["candidates"]
-    fig, (ax_value, ax_curve) = plt.subplots(1, 2, figsize=(11.5, 4.2))
+    fig, (ax_eggs, ax_objective, ax_curve) = plt.subplots(
+        1, 3, figsize=(15.5, 4.2), gridspec_kw={"width_ratios": [1, 1, 1.1]})
     y = np.arange(len(rows))
-    means = np.array([r["evsi_egg_mass_mg"]["mean"] for r in rows])
-    lo, hi = (np.array([r["evsi_egg_mass_mg"]["ci"][k] for r in rows]) for k in (0, 1))
     best = [r["name"] == summary["recommended"] for r in rows]
-    ax_value.axvline(0, color="0.5", lw=0.8)
-    ax_value.errorbar(means, y, xerr=[means - lo, hi - means], fmt="none", ecolor="C0",
-                      capsize=3)
-    ax_value.scatter(means, y, c=["C3" if b else "white" for b in best], edgecolors="C0",
-                     zorder=3, s=36)
-    ax_value.set(yticks=y, yticklabels=[r["name"] for r in rows],
-                 xlabel="EVSI: egg mass per future cage (mg), 95 % CI",
-                 title="Value of each experiment for the plan (red: recommended)")
+    for ax, key, label in (
+            (ax_eggs, "evsi_egg_mass_mg", "EVSI: egg mass per future cage (mg)"),
+            (ax_objective, "evsi_objective",
+             f"EVSI: the plan's objective ({summary['mode']}), per future cage")):
+        means = np.array([r[key]["mean"] for r in rows])
+        lo, hi = (np.array([r[key]["ci"][k] for r in rows]) for k in (0, 1))
+        ax.axvline(0, color="0.5", lw=0.8)
+        ax.errorbar(means, y, xerr=[means - lo, hi - means], fmt="none", ecolor="C0",
+                    capsize=3)
+        ax.scatter(means, y, c=["C3" if b else "white" for b in best], edgecolors="C0",
+                   zorder=3, s=36)
+        ax.set(yticks=y, yticklabels=[r["name"] for r in rows] if ax is ax_eggs else [],
+               xlabel=f"{label}, 95 % CI")
+        ax.grid(alpha=0.3)
+    ax_eggs.set_title("Value of each experiment (red: recommended)")
+    ax_objective.set_title("... in the objective the plan optimises (ranks them)")
     if data_range_c is not None:
         ax_curve.axvspan(*data_range_c, color="0.85", label="temperatures in the data")
     q05, q50, q95 = np.quantile(egg_band, [0.05, 0.5, 0.95], axis=0)
@@ -487,8 +495,7 @@ def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
     ax_curve.set(xlabel="temperature (C)", ylabel="r_T,egg",
                  title="Egg curve and the candidates' hottest temperatures")
     ax_curve.legend(fontsize=7)
-    for ax in (ax_value, ax_curve):
-        ax.grid(alpha=0.3)
+    ax_curve.grid(alpha=0.3)
     _save(fig, path)
 
 
