@@ -71,8 +71,8 @@ def grown_censuses(args):
     design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
                   if d.name == args.candidate)
     for j in range(args.outcomes):
-        observed = draw_outcome(design, draws, sigma, params,
-                                np.random.default_rng([0, 24, 99, j]))
+        observed, _ = draw_outcome(design, draws, sigma, params,
+                                   np.random.default_rng([0, 24, 99, j]))
         yield j, CensusData((*census.experiments, experiment_of(design, observed)),
                             census.provenance, f"census + outcome {j}"), params, settings
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from bsf_robust.core.errors import InputError
 from bsf_robust.decisions.control import risk_measure
 from bsf_robust.decisions.design import (
     DesignOCPSettings,
@@ -127,33 +128,37 @@ def test_the_blank_sheet_reads_back_as_the_design(tmp_path):
     assert back.cage == design.cage and np.isnan(back.egg_mass_mg).all()
 
 
-def test_the_net_value_and_the_ranking_are_in_the_plans_objective():
-    """summarise's net value against hand arithmetic (K EVSI - cost, the cost the
-    experiment cage's objective less a production cage's over as many days), and the
-    ranking by the objective: a candidate whose mean egg mass gains but whose objective's
-    net value is not above 0 with confidence is not recommended over one whose is."""
+def test_the_net_value_and_the_ranking_are_in_the_expected_objective():
+    """summarise's net value against hand arithmetic (K x the expected objective's EVSI
+    less the cost: the experiment cage's objective less a production cage's over as many
+    days), and the ranking by it: a candidate whose mean egg mass or whose CVaR gains but
+    whose expected objective's net value is not above 0 with confidence is not
+    recommended over one whose is. A room of cages has no design step."""
     settings = DesignSettings(future_cages=10)
     design = ExperimentDesign("x", Cage(), Schedule.constant(36.0, 12.0, 7))  # half a plan
-    rows = [{"evsi_egg_mass_mg": e, "evsi_objective": o, "experiment_egg_mass_mg": 50.0,
-             "experiment_objective": -3000.0, "information_gain": {}, "ess": 10.0,
-             "khat": 0.5, "refit": False, "refit_khat": None, "failed_plan": None}
-            for e, o in ((-1.0, 100.0), (-3.0, 300.0))]
+    rows = [{"evsi_egg_mass_mg": -1.0, "evsi_objective": 900.0, "evsi_mean_objective": m,
+             "experiment_egg_mass_mg": eggs, "experiment_objective": cost,
+             "information_gain": {}, "ess": 10.0, "khat": 0.5, "refit": False,
+             "refit_khat": None, "failed_plan": None}
+            for m, eggs, cost in ((100.0, 40.0, -2000.0), (300.0, 60.0, -4000.0))]
     line = summarise(design, rows, settings, 300.0, -40000.0, {})
-    assert line["cost_egg_mass_mg"] == pytest.approx(300.0 / 2 - 50.0)
-    assert line["cost_objective"] == pytest.approx(-3000.0 + 40000.0 / 2)
-    half = stats.t.ppf(0.975, 1) * np.std([100.0, 300.0], ddof=1) / np.sqrt(2)
-    assert line["net_value_objective"]["mean"] == pytest.approx(10 * 200.0 - 17000.0)
-    assert line["net_value_objective"]["ci"][0] == pytest.approx(10 * (200.0 - half) - 17000.0)
+    assert line["cost_egg_mass_mg"] == pytest.approx(150.0 - 50.0)
+    assert line["cost_objective"] == pytest.approx(-3000.0 + 20000.0)
+    half = 12.706204736 * 141.4213562 / np.sqrt(2)  # t(0.975, 1) x sd / sqrt(n)
+    assert line["net_value_objective"]["mean"] == pytest.approx(2000.0 - 17000.0)
+    assert line["net_value_objective"]["ci"][1] == pytest.approx(10 * (200.0 + half) - 17000.0)
+    assert line["evsi_objective"]["mean"] == 900.0
 
-    def fake(name, net_objective, net_eggs, evsi):
+    def fake(name, net_objective, evsi):
         return {"name": name, "net_value_objective": net_objective,
-                "net_value_egg_mass_mg": net_eggs, "evsi_objective": {"mean": evsi}}
+                "evsi_mean_objective": {"mean": evsi}}
 
-    eggs_only = fake("eggs", {"mean": 5.0, "ci": [-1.0, 11.0]}, {"mean": 90, "ci": [50, 130]},
-                     900.0)
-    tail = fake("tail", {"mean": 3.0, "ci": [1.0, 5.0]}, {"mean": -20, "ci": [-30, -10]}, 10.0)
-    assert recommend([eggs_only, tail]) == ("tail", "eggs")
-    assert recommend([eggs_only]) == (None, "eggs")
+    unsure = fake("unsure", {"mean": 5.0, "ci": [-1.0, 11.0]}, 900.0)
+    sure = fake("sure", {"mean": 3.0, "ci": [1.0, 5.0]}, 10.0)
+    assert recommend([unsure, sure]) == ("sure", "unsure")
+    assert recommend([unsure]) == (None, "unsure")
+    with pytest.raises(InputError, match="single cages"):
+        DesignSettings(DesignOCPSettings(cage_starts=(0, 4)))
 
 
 @pytest.mark.slow
@@ -183,6 +188,9 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
     best = result["recommended"]
     assert best is None or rows[best]["net_value_objective"]["ci"][0] > 0
+    for r in rows.values():  # in mean mode the plan's risk measure is the expectation
+        assert r["evsi_mean_objective"]["mean"] == pytest.approx(r["evsi_objective"]["mean"],
+                                                                 rel=1e-9, abs=1e-6)
 
 
 def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -213,7 +221,8 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     doc = json.loads((run / "design" / "design.json").read_text())
     keys = {"name", "temperature_c", "light_h", "feed", "n0", "days", "evsi_egg_mass_mg",
             "evsi_objective", "information_gain", "expected_egg_mass_mg", "cost_egg_mass_mg",
-            "net_value_egg_mass_mg", "cost_objective", "net_value_objective", "future_cages",
+            "net_value_egg_mass_mg", "cost_objective", "net_value_objective",
+            "evsi_mean_objective", "future_cages",
             "outcomes", "min_ess", "max_khat", "refits"}
     assert all(keys <= set(c) for c in doc["candidates"])
     assert doc["recommended"] in (None, *(c["name"] for c in doc["candidates"]))

@@ -36,8 +36,8 @@ EVSI is reported in the plan's objective and in egg mass per future cage, with a
 over the outcomes (Student's t), beside the information gain on the curve parameters (the
 expected log ratio of their sd before and after, Gaussian: nats), the experiment cage's
 own expected eggs against a production cage's (its cost) and the net value for K future
-cages, in egg mass and in the objective; candidates are ranked in the objective, the plan's
-own measure (:func:`study`). Units (candidate x outcome) run on
+cages, in egg mass and in the expected objective; candidates are ranked by the latter
+(:func:`recommend`). Units (candidate x outcome) run on
 :func:`bsf_robust.core.parallel.run_units`.
 """
 
@@ -63,17 +63,22 @@ from ..model.observation import ObservationNoise, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
-from .control import OCPSettings, ScheduleOptimizer, egg_loss, optimize, risk_measure
+from .control import EGG, OCPSettings, ScheduleOptimizer, egg_loss, optimize, risk_measure
+
+#: Version of a unit's result fields (:func:`outcome_value`): part of the units' key.
+UNIT_LAYOUT = 2
 
 
 @dataclass(frozen=True)
 class DesignOCPSettings(OCPSettings):
-    """The plan the experiment informs: a scenario plan (CVaR by default, as ``replan``),
-    over ``--plan-days`` (``--days`` is the experiment's)."""
+    """The plan the experiment informs: a scenario plan over ``--plan-days`` (``--days`` is
+    the experiment's), in mean mode by default: EVSI is then exactly SPEC section 10's
+    ``E_y[max_u E(J(u) | data, y)] - max_u E(J(u) | data)``, which CVaR mode is not (see the
+    module's docstring)."""
 
     n_days: int = option(14, "the plan's horizon in days", minimum=1, maximum=366,
                          flag="--plan-days", metavar="N")
-    mode: str = option("cvar", "mean or cvar (at --alpha): the plan over S new cages whose "
+    mode: str = option("mean", "mean or cvar (at --alpha): the plan over S new cages whose "
                        "value the experiment may raise (the worst case of a weighted sample "
                        "ignores its weights)", choices=("mean", "cvar"))
 
@@ -106,9 +111,17 @@ class DesignSettings(Settings):
     seed: int = option(0, "seed of the outcomes, the split and the cages")
     execution: Execution = group(Execution, "execution")
 
+    def __post_init__(self):
+        super().__post_init__()
+        if self.ocp.cage_starts != (0,):
+            # The experiment's cost compares one cage with one production cage.
+            raise InputError("the design step plans single cages: leave out --cage-starts")
+
     def unit_key(self) -> str:
-        """Hash of what a unit's result depends on (not where it runs)."""
+        """Hash of what a unit's result depends on (not where it runs), and the units'
+        layout (a partial study of another layout is not resumed)."""
         doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
+        doc["unit_layout"] = UNIT_LAYOUT
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -139,15 +152,18 @@ def candidates_of(census: CensusData) -> tuple[ExperimentDesign, ...]:
 
 
 def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, egg_sigma_log: np.ndarray,
-                 params: ParameterSet, rng: np.random.Generator) -> np.ndarray:
-    """One census (days + 1, 3) the design records in a new cage of the predictive: a draw
-    picked at random, a fresh cage effect, the observation noise (no blank cells)."""
+                 params: ParameterSet, rng: np.random.Generator
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """One census (days + 1, 3) the design records in a new cage of the predictive (a draw
+    picked at random, a fresh cage effect, the observation noise, no blank cells), and
+    that cage's egg mass per day without the noise (what it lays)."""
     k = rng.integers(len(draws))
     truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
     states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
                                                         design.schedule)
-    return ObservationNoise(missing_fraction=0.0).sample(
+    observed = ObservationNoise(missing_fraction=0.0).sample(
         measure(states), rng, egg_sigma_log[[k]], blanks=False)[0]
+    return observed, states[0, :, EGG]
 
 
 def psis(log_weights: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -283,8 +299,8 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
     """One unit: outcome j of candidate c, its posterior, the re-optimised plan and the
     paired difference of the two plans' values under that posterior."""
     s = ctx.settings
-    observed = draw_outcome(design, ctx.outcome_draws, ctx.outcome_sigma, ctx.params,
-                            np.random.default_rng([s.seed, 24, c, j]))
+    observed, laid = draw_outcome(design, ctx.outcome_draws, ctx.outcome_sigma, ctx.params,
+                                  np.random.default_rng([s.seed, 24, c, j]))
     log_w = _integral(ctx, design).log_likelihood(observed, ctx.sigma)
     w, khat, ess = psis(log_w)
     # Without the census (a posterior file with no observed_data, or toy draws) there is
@@ -337,12 +353,16 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             "evsi_objective": risk_measure(obj_old, mode, alpha, w_value)
             - risk_measure(obj_new, mode, alpha, w_value),
             "evsi_egg_mass_mg": float(w_value @ (eggs_new - eggs_old)),
+            # The expected objective's gain: the net value's (the objective's own, CVaR,
+            # is not additive over future cages).
+            "evsi_mean_objective": float(w_value @ (obj_old - obj_new)),
             "khat": khat, "ess": ess, "refit": refit, "refit_khat": refit_khat,
             "failed_plan": failed, "unvalued_cages": int((~finite).sum()),
             "information_gain": gain,
-            "experiment_egg_mass_mg": float(observed[-1, 2]),
-            # The experiment cage's own objective (its eggs and climate, as a plan's).
-            "experiment_objective": float(egg_loss(observed[:, 2], *s.ocp.egg_weights())
+            "experiment_egg_mass_mg": float(laid[-1]),
+            # The experiment cage's own objective (what it lays and its climate, as a
+            # plan's), beside a production cage's under the current plan.
+            "experiment_objective": float(egg_loss(laid, *s.ocp.egg_weights())
                                           + s.ocp.input_cost(design.schedule.temperature_c,
                                                              design.schedule.light_h)),
             "plan_temperature_c": plan.temperature_c.tolist()}
@@ -404,11 +424,12 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
     share = design.schedule.n_days / settings.ocp.n_days
     cost = production_egg_mass_mg * share - expected
     # The same in the objective (lower is better): the experiment cage's objective less a
-    # production cage's over as many days. A one-off, so its mean in either mode.
+    # production cage's over as many days (prorated: exact when the experiment runs as
+    # long as the plan, the default).
     cost_objective = float(np.mean([r["experiment_objective"] for r in rows])) \
         - production_objective * share
     k = settings.future_cages
-    objective = mean_ci([r["evsi_objective"] for r in rows])
+    expected_gain = mean_ci([r["evsi_mean_objective"] for r in rows])
     gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
              for n in rows[0]["information_gain"]}
     return {"name": design.name, "temperature_c": design.schedule.temperature_c.tolist(),
@@ -416,7 +437,8 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "n0": [design.cage.n_female_0, design.cage.n_male_0],
             "days": design.schedule.n_days,
             "evsi_egg_mass_mg": egg,
-            "evsi_objective": objective,
+            "evsi_objective": mean_ci([r["evsi_objective"] for r in rows]),
+            "evsi_mean_objective": expected_gain,
             "information_gain": gains,
             "posterior_sd_before": posterior_sd,
             "expected_egg_mass_mg": expected, "cost_egg_mass_mg": cost,
@@ -424,9 +446,9 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "net_value_egg_mass_mg": {"mean": k * egg["mean"] - cost,
                                       "ci": [k * egg["ci"][0] - cost, k * egg["ci"][1] - cost]},
             "cost_objective": cost_objective,
-            "net_value_objective": {"mean": k * objective["mean"] - cost_objective,
-                                    "ci": [k * objective["ci"][0] - cost_objective,
-                                           k * objective["ci"][1] - cost_objective]},
+            "net_value_objective": {"mean": k * expected_gain["mean"] - cost_objective,
+                                    "ci": [k * expected_gain["ci"][0] - cost_objective,
+                                           k * expected_gain["ci"][1] - cost_objective]},
             "outcomes": len(rows),
             "min_ess": float(min(r["ess"] for r in rows)),
             "median_ess": float(np.median([r["ess"] for r in rows])),
@@ -442,12 +464,12 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
 
 def recommend(rows: list[dict]) -> tuple[str | None, str]:
     """(recommended, largest EVSI) among :func:`summarise`'s lines: the largest net value
-    in the plan's objective whose 95 % CI lies above 0 (worth running: the future cages'
-    gain beats the experiment's cost with confidence), None if none does; and the largest
-    EVSI in the objective whatever its CI."""
+    in the expected objective whose 95 % CI lies above 0 (worth running: the K future
+    cages' expected gain beats the experiment's cost with confidence), None if none does;
+    and the largest EVSI in the expected objective whatever its CI."""
     positive = [r for r in rows if r["net_value_objective"]["ci"][0] > 0]
     best = max(positive, key=lambda r: r["net_value_objective"]["mean"], default=None)
-    largest = max(rows, key=lambda r: r["evsi_objective"]["mean"])
+    largest = max(rows, key=lambda r: r["evsi_mean_objective"]["mean"])
     return (best["name"] if best else None), largest["name"]
 
 
@@ -457,12 +479,12 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
           store=None, progress=None) -> dict:
     """EVSI of every candidate (``design.json``'s content): ``candidates``,
     ``recommended`` (the largest net value in the plan's objective for the K future cages
-    whose 95 % CI lies above 0; None if none does) and ``largest_evsi`` (in the objective,
-    whatever its CI), plus the current plan and its production cage's expected eggs and
-    objective. The ranking is in the objective the plan optimises: in CVaR mode a better
-    informed plan may lay fewer eggs on average and gain in its tail (on the shipped census
-    a cage at 38 C: -23 mg mean egg mass, +3,300 in CVaR of the objective), which a ranking
-    by mean egg mass would call harmful."""
+    whose 95 % CI lies above 0; None if none does) and ``largest_evsi`` (whatever its CI),
+    plus the current plan and its production cage's expected eggs and objective. The
+    ranking is in the expected objective, the plan's criterion in mean mode (the default):
+    egg mass alone leaves out the running eggs' weight and the climate's cost; in CVaR mode
+    the plan's own risk measure (``evsi_objective``) is reported beside it but does not add
+    up over future cages."""
     if not candidates:
         raise InputError("no candidate experiments")
     names = [d.name for d in candidates]

@@ -459,9 +459,10 @@ def plot_closed_loop(cages: list[dict], policies: tuple[str, ...], path: str | P
 
 def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
                 data_range_c: tuple[float, float] | None, path: str | Path) -> None:
-    """The design step: EVSI per future cage with its 95 % CI per candidate (the
-    recommended one filled), in egg mass and in the plan's objective (the ranking), and the
-    posterior egg-curve band with each candidate's hottest temperature: where the
+    """The design step: per candidate (the recommended one filled) EVSI in egg mass per
+    future cage and the net value in the expected objective for the K future cages, each
+    with its 95 % CI (the recommendation: the largest net value whose CI lies above 0), and
+    the posterior egg-curve band with each candidate's hottest temperature: where the
     experiments look and where the data stop."""
     rows = summary["candidates"]
     fig, (ax_eggs, ax_objective, ax_curve) = plt.subplots(
@@ -470,8 +471,9 @@ def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
     best = [r["name"] == summary["recommended"] for r in rows]
     for ax, key, label in (
             (ax_eggs, "evsi_egg_mass_mg", "EVSI: egg mass per future cage (mg)"),
-            (ax_objective, "evsi_objective",
-             f"EVSI: the plan's objective ({summary['mode']}), per future cage")):
+            (ax_objective, "net_value_objective",
+             "net value: expected objective of the K future cages less the experiment's "
+             "cost")):
         means = np.array([r[key]["mean"] for r in rows])
         lo, hi = (np.array([r[key]["ci"][k] for r in rows]) for k in (0, 1))
         ax.axvline(0, color="0.5", lw=0.8)
@@ -483,7 +485,7 @@ def plot_design(summary: dict, grid_c: np.ndarray, egg_band: np.ndarray,
                xlabel=f"{label}, 95 % CI")
         ax.grid(alpha=0.3)
     ax_eggs.set_title("Value of each experiment (red: recommended)")
-    ax_objective.set_title("... in the objective the plan optimises (ranks them)")
+    ax_objective.set_title("Net value in the objective (ranks them)")
     if data_range_c is not None:
         ax_curve.axvspan(*data_range_c, color="0.85", label="temperatures in the data")
     q05, q50, q95 = np.quantile(egg_band, [0.05, 0.5, 0.95], axis=0)

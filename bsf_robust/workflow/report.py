@@ -441,27 +441,30 @@ of {settings.cage.n0:g} + {settings.cage.n0:g} flies with {html.escape(settings.
 a new cage; each outcome's posterior (importance weights, Pareto-smoothed; a Laplace refit where
 k-hat > {settings.max_khat:g}) re-optimised the {html.escape(s['mode'])} plan over
 {settings.scenarios} new cages, valued against the current plan on other cages. EVSI is the
-mean gain with its 95 % CI over the outcomes, in egg mass and in the plan's objective (lower
-is better, so a gain is a drop); the net value counts {settings.future_cages} future cages
-against what the experiment's cage does not give as a production cage
-({s['production_egg_mass_mg']:.1f} mg under the current plan). Candidates are ranked by
-the net value in the objective, the measure the plan optimises: in CVaR mode a better
-informed plan may lay fewer eggs on average and more in its worst cages.
+mean gain (the current plan's value less the re-optimised one's, so positive is better) with
+its 95 % CI over the outcomes, in egg mass and in the expected objective (the paper's loss:
+eggs of every day and the climate's effort); the net value counts {settings.future_cages}
+future cages' expected gain against what the experiment's cage does not give as a
+production cage ({s['production_egg_mass_mg']:.1f} mg, objective
+{s['production_objective']:.4g} under the current plan). Candidates are ranked by that net
+value in the objective.
 {f"<b>Recommended: {html.escape(best)}</b>: run it (design.csv is its census sheet), append "
  "its census to the data, calibrate and plan again." if best else
  "<b>No candidate's net value lies above 0 with confidence</b>: the data already teach what "
  "the plan needs, the candidates do not reach it, or too few future cages would gain."}""")
     doc.table(["candidate", "hottest (C)", "EVSI mg/cage (95 % CI)",
-               "EVSI objective (95 % CI)", "info. gain T_let_egg (nats)", "cost (mg)",
-               "net value (mg)", "net value (objective)", "max k-hat", "refits (untrusted)",
-               "failed plans"], [
+               "EVSI expected objective (95 % CI)", "info. gain T_let_egg (nats)",
+               "cost (mg)", "cost (objective)", "net value (objective, 95 % CI)",
+               "max k-hat", "refits (untrusted)", "failed plans"], [
         [r["name"], f"{max(r['temperature_c']):g}",
          f"{r['evsi_egg_mass_mg']['mean']:.2f} ({r['evsi_egg_mass_mg']['ci'][0]:.3g} .. "
          f"{r['evsi_egg_mass_mg']['ci'][1]:.3g})",
-         f"{r['evsi_objective']['mean']:.4g} ({r['evsi_objective']['ci'][0]:.3g} .. "
-         f"{r['evsi_objective']['ci'][1]:.3g})",
+         f"{r['evsi_mean_objective']['mean']:.4g} ({r['evsi_mean_objective']['ci'][0]:.3g}"
+         f" .. {r['evsi_mean_objective']['ci'][1]:.3g})",
          _f(r["information_gain"].get("T_let_egg"), 3), _f(r["cost_egg_mass_mg"]),
-         _f(r["net_value_egg_mass_mg"]["mean"]), f"{r['net_value_objective']['mean']:.4g}",
+         f"{r['cost_objective']:.4g}",
+         f"{r['net_value_objective']['mean']:.4g} ({r['net_value_objective']['ci'][0]:.3g}"
+         f" .. {r['net_value_objective']['ci'][1]:.3g})",
          _f(r["max_khat"], 2), f"{r['refits']}/{r['outcomes']} ({r['untrusted']})",
          str(r["failed_plans"])]
         for r in s["candidates"]])

@@ -68,21 +68,26 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     name = best or summary["largest_evsi"]
     chosen = next(d for d in designs if d.name == name)
     row = next(r for r in summary["candidates"] if r["name"] == name)
-    evsi, objective = row["evsi_egg_mass_mg"], row["evsi_objective"]
+    evsi, objective = row["evsi_egg_mass_mg"], row["net_value_objective"]
+    # An EVSI resting on posteriors the refit could not correct is said so where it is used.
+    caution = (f"; {row['untrusted']} of its {row['outcomes']} outcomes' posteriors could not "
+               "be trusted (k-hat above the limit after the refit): treat its value as "
+               "uncertain beyond its CI" if row["untrusted"] else "")
     blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
     sheet = CensusData((experiment_of(chosen, blank),), (
         ("recommended" if best else "NOT recommended (no candidate's net value is above 0 "
          "with confidence), the largest EVSI")
-        + f" by bsf-robust design: EVSI {objective['mean']:.4g} in the plan's objective "
-        f"(95 % CI {objective['ci'][0]:.4g} .. {objective['ci'][1]:.4g}), "
-        f"{evsi['mean']:.3g} mg per future cage (95 % CI {evsi['ci'][0]:.3g} .. "
-        f"{evsi['ci'][1]:.3g})",
+        + f" by bsf-robust design: net value {objective['mean']:.4g} in the expected "
+        f"objective for {settings.future_cages} future cages (95 % CI "
+        f"{objective['ci'][0]:.4g} .. {objective['ci'][1]:.4g}), EVSI {evsi['mean']:.3g} mg "
+        f"per future cage (95 % CI {evsi['ci'][0]:.3g} .. {evsi['ci'][1]:.3g}){caution}",
         "fill in females_alive, males_alive and egg_mass_mg each day, append to the census "
         "and calibrate")).to_csv_text()
     limbs = {n: draws.values[:, draws.names.index(n)] for n in ("T_let_egg", "dT_egg")
              if n in draws.names}
     band = logan10_draws("egg", limbs, params.curve("egg"))
     figure = png(plot_design, summary, CURVE_GRID_C, band, draws.data_temperature_range_c)
-    say(progress, f"recommended: {best or 'none (no net value lies above 0 with confidence)'}")
+    say(progress, f"recommended: {best or 'none (no net value lies above 0 with confidence)'}"
+        f"{caution if best else ''}")
     return DesignArtefact(Manifest("design", to_dict(settings), provenance),
                           {"design.png": figure}, summary, sheet)
