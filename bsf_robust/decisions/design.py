@@ -63,7 +63,7 @@ from ..model.observation import ObservationNoise, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
-from .control import EGG, OCPSettings, ScheduleOptimizer, egg_loss, optimize, risk_measure
+from .control import EGG, OCPSettings, ScheduleOptimizer, optimize, risk_measure
 
 #: Version of a unit's result fields (:func:`outcome_value`): part of the units' key.
 UNIT_LAYOUT = 2
@@ -368,9 +368,7 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             "experiment_egg_mass_mg": float(laid[-1]),
             # The experiment cage's own objective (what it lays and its climate, as a
             # plan's), beside a production cage's under the current plan.
-            "experiment_objective": float(egg_loss(laid, *s.ocp.egg_weights())
-                                          + s.ocp.input_cost(design.schedule.temperature_c,
-                                                             design.schedule.light_h)),
+            "experiment_objective": float(s.ocp.objectives(design.schedule, laid[None, :])[0]),
             "plan_temperature_c": plan.temperature_c.tolist()}
 
 
@@ -436,6 +434,11 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
         - production_objective * share
     k = settings.future_cages
     expected_gain = mean_ci([r["evsi_mean_objective"] for r in rows])
+
+    def net(evsi: dict, cost: float) -> dict:
+        """K future cages' gain less the experiment's cost, with the gain's CI."""
+        return {"mean": k * evsi["mean"] - cost, "ci": [k * c - cost for c in evsi["ci"]]}
+
     gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
              for n in rows[0]["information_gain"]}
     return {"name": design.name, "temperature_c": design.schedule.temperature_c.tolist(),
@@ -449,12 +452,9 @@ def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettin
             "posterior_sd_before": posterior_sd,
             "expected_egg_mass_mg": expected, "cost_egg_mass_mg": cost,
             "future_cages": k,
-            "net_value_egg_mass_mg": {"mean": k * egg["mean"] - cost,
-                                      "ci": [k * egg["ci"][0] - cost, k * egg["ci"][1] - cost]},
+            "net_value_egg_mass_mg": net(egg, cost),
             "cost_objective": cost_objective,
-            "net_value_objective": {"mean": k * expected_gain["mean"] - cost_objective,
-                                    "ci": [k * expected_gain["ci"][0] - cost_objective,
-                                           k * expected_gain["ci"][1] - cost_objective]},
+            "net_value_objective": net(expected_gain, cost_objective),
             "outcomes": len(rows),
             "min_ess": float(min(r["ess"] for r in rows)),
             "median_ess": float(np.median([r["ess"] for r in rows])),
@@ -507,18 +507,18 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     done = run_units(outcome_value, units, settings.execution,
                      None if store is None else store / digest.hexdigest()[:16], progress)
     objectives, eggs = ctx.judge(ctx.current, ctx.value_theta())
-    production = float(eggs.mean())
+    production, production_objective = float(eggs.mean()), float(objectives.mean())
     sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
           for n in LIMB_NAMES if n in ctx.weighted.names}
     rows = [summarise(d, [done[f"{d.name}_{j:03d}"] for j in range(settings.outcomes)],
-                      settings, production, float(objectives.mean()), sd)
+                      settings, production, production_objective, sd)
             for d in candidates]
     best, largest = recommend(rows)
     return {"candidates": rows, "recommended": best, "largest_evsi": largest,
             "current_plan_temperature_c": ctx.current.temperature_c.tolist(),
             "current_plan_light_h": ctx.current.light_h.tolist(),
             "production_egg_mass_mg": production,
-            "production_objective": float(objectives.mean()),
+            "production_objective": production_objective,
             "weighted_draws": len(ctx.weighted), "outcome_draws": len(ctx.outcome_draws),
             "mode": settings.ocp.mode, "alpha": settings.ocp.alpha,
             "outcomes": list(done.values())}
