@@ -282,6 +282,33 @@ def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_censu
 
 
 
+def test_draws_at_a_point_are_that_points_values(small_calibration, small_census):
+    """The Laplace refit's draws (``draws_at``): the rate constants, cage_sd and the cage
+    effects of a raveled sampler point are the exponentials of its log coordinates, the same
+    point gives the same draw, and the log density at the point is what ``laplace_draws``
+    weighs. (Compiled with the random variables in place, the function returned prior draws
+    from an unseeded stream whatever the point: refitted outcomes were prior draws.)"""
+    from pymc.blocking import DictToArrayBijection
+
+    cal = small_calibration
+    start = cal.model.initial_point()
+    points = []
+    for shift in (0.0, 0.0, 0.1, -0.2):
+        point = {k: np.asarray(v, dtype=float) + shift for k, v in start.items()}
+        points.append(point)
+    x = np.stack([DictToArrayBijection.map(p).data for p in points])
+    draws = cal.draws_at(x, "test")
+    np.testing.assert_array_equal(draws.values[0], draws.values[1])
+    for row, point in enumerate(points):
+        for n in ("k1", "k_ovi", "gamma_m"):
+            assert draws.values[row, draws.names.index(n)] == pytest.approx(
+                np.exp(point[f"{n}_log__"]), rel=1e-12)
+        assert draws.cage_sd[row] == pytest.approx(np.exp(point["cage_sd_log__"]), rel=1e-12)
+        np.testing.assert_allclose(draws.cage_effects[row], np.exp(point["cage_log_effect"]),
+                                   rtol=1e-12)
+    assert draws.experiments == tuple(e.name for e in small_census)
+
+
 @pytest.mark.slow
 def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
     """The shipped census plus one cage of its world at 35 C (the experiment the design step

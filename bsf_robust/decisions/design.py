@@ -78,12 +78,6 @@ class DesignOCPSettings(OCPSettings):
 
     n_days: int = option(14, "the plan's horizon in days", minimum=1, maximum=366,
                          flag="--plan-days", metavar="N")
-    # One thread: on two, a refitted outcome's plan (a few heavy draws, a non-convex OCP)
-    # gave 15-77 mg of EVSI from run to run, probably the threaded map summing the
-    # scenarios' gradients in varying order; on one, two runs agree to every digit. The
-    # units run in parallel over --workers instead.
-    threads: int = option(1, "threads the compiled scenario function is mapped over (1: "
-                          "reproducible)", minimum=1)
     mode: str = option("mean", "mean or cvar (at --alpha): the plan over S new cages whose "
                        "value the experiment may raise (the worst case of a weighted sample "
                        "ignores its weights)", choices=("mean", "cvar"))

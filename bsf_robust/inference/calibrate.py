@@ -381,12 +381,15 @@ class Calibration:
 
     @cached_property
     def _values_fn(self):
-        """The parameters (and cage_sd, the cages' effects) of a sampler point, compiled once."""
+        """The parameters (and cage_sd, the cages' effects) of a sampler point, compiled once.
+
+        The random variables are replaced by their value variables first: compiled as they
+        are, they are draws of the prior from an unseeded stream, whatever the point."""
         outputs = [self.model[n] for n in self.settings.parameter_names()]
         if self.settings.cage_effects:
             outputs += [self.model[CAGE_SD_NAME], self.model[CAGE_EFFECT_NAME]]
-        return self.model.compile_fn(outputs, inputs=self.model.value_vars,
-                                     on_unused_input="ignore")
+        return self.model.compile_fn(self.model.replace_rvs_by_values(outputs),
+                                     inputs=self.model.value_vars, on_unused_input="ignore")
 
     def _negative_logp(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``(-logp, -gradient)`` on the raveled coordinates, +inf where either is not finite
