@@ -158,6 +158,24 @@ def test_serial_local_processes_and_dask_give_the_same_study(paper, tmp_path):
     assert runs["dask"].unit_key() == runs["serial"].unit_key()
 
 
+def test_study_keys_follow_the_settings_and_the_code_not_where_units_run(monkeypatch):
+    """A study's partial units are keyed by its settings (not ``execution``), its inputs and
+    the code: units finished by another version of the code are not resumed."""
+    import bsf_robust.core.parallel as parallel
+    from bsf_robust.core.parallel import study_key
+    from bsf_robust.decisions.closedloop import ClosedLoopSettings
+    from bsf_robust.decisions.design import DesignSettings
+
+    for settings in (ClosedLoopSettings(), DesignSettings()):
+        key = settings.unit_key()
+        assert replace(settings, execution=Execution(workers=2)).unit_key() == key
+        assert replace(settings, seed=1).unit_key() != key
+        assert study_key(settings, "a census") != study_key(settings, "another") != key
+        monkeypatch.setattr(parallel, "current_source", lambda: "another version")
+        assert settings.unit_key() != key
+        monkeypatch.undo()
+
+
 def test_an_interrupted_study_keeps_its_finished_units(tmp_path):
     """Units finished before a failure are on disk; the rerun runs only the others."""
     calls, failed = [], []

@@ -17,8 +17,9 @@ import pytest
 
 import bsf_robust.workflow.artefacts as artefacts
 from bsf_robust.core.errors import InputError, NumericalError
+from bsf_robust.core.io import PACKAGE, source_hash
 from bsf_robust.core.settings import to_dict
-from bsf_robust.workflow.artefacts import Artefact, Manifest, source_hash
+from bsf_robust.workflow.artefacts import Artefact, Manifest
 from bsf_robust.workflow.cli import main
 from bsf_robust.workflow.pipeline import PipelineSettings, pipeline_steps, run_pipeline
 from tests.conftest import DATA, REPO
@@ -136,7 +137,7 @@ def test_changed_source_code_reruns_everything(fake_run, monkeypatch):
 
 def test_source_hash_follows_every_source_file(tmp_path):
     package = tmp_path / "bsf_robust"
-    shutil.copytree(artefacts.PACKAGE, package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(PACKAGE, package, ignore=shutil.ignore_patterns("__pycache__"))
     original = before = source_hash(package)
     assert before == source_hash(package)  # deterministic
     for layer_file in ("model/equations.py", "core/errors.py"):  # every layer counts
@@ -144,7 +145,7 @@ def test_source_hash_follows_every_source_file(tmp_path):
         changed.write_text(changed.read_text() + "\n# changed\n")
         assert source_hash(package) != before
         before = source_hash(package)
-    assert source_hash(artefacts.PACKAGE) == original  # the copy was the installed code
+    assert source_hash(PACKAGE) == original  # the copy was the installed code
 
 
 @pytest.mark.parametrize("error", [NumericalError("IPOPT failed: Infeasible_Problem_Detected"),

@@ -15,9 +15,29 @@ import tempfile
 import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import cache
 from pathlib import Path
 
 from .errors import InputError
+
+#: The package whose sources :func:`source_hash` covers: bsf_robust, every layer.
+PACKAGE = Path(__file__).resolve().parents[1]
+
+
+def source_hash(package: Path = PACKAGE) -> str:
+    """SHA-256 over the package's Python sources (relative path and bytes of each file)."""
+    digest = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        digest.update(str(path.relative_to(package)).encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+@cache
+def current_source() -> str:
+    """The source hash of the running code (computed once per process)."""
+    return source_hash()
+
 
 #: What reading a user's file can raise; all of it is bad input (exit code 2).
 READ_ERRORS = (OSError, UnicodeDecodeError)

@@ -11,6 +11,7 @@ only on its arguments (each carries its own seed), so all three give the same re
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import shutil
 from collections.abc import Callable, Sequence
@@ -18,9 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError
-from .io import atomic_write_text
+from .io import atomic_write_text, current_source
 from .progress import steps
-from .settings import Settings, option
+from .settings import Settings, option, to_dict
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,15 @@ def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]],
                 atomic_write_text(store / f"{key}.json", json.dumps(result))
             advance(f"{len(done)}/{len(units)} units done ({key})")
     return {key: done[key] for key, _ in units}
+
+
+def study_key(settings: Settings, *inputs: str) -> str:
+    """Hash of what a study's units depend on: its settings but not where they run
+    (``execution``), its ``inputs`` (texts) and the code, so that a unit finished by another
+    version is never resumed into this one's results."""
+    doc = {k: v for k, v in to_dict(settings).items() if k != "execution"}
+    text = "\0".join((json.dumps(doc, sort_keys=True), *inputs, current_source()))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def partial_store(out: Path) -> Path:

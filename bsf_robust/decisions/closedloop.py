@@ -22,8 +22,6 @@ local processes or ``--scheduler ADDRESS`` (Dask); each finished cage is kept in
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,9 +29,9 @@ import numpy as np
 from scipy import stats
 
 from ..core.errors import InputError
-from ..core.parallel import Execution, run_units
+from ..core.parallel import Execution, run_units, study_key
 from ..core.progress import say
-from ..core.settings import Settings, group, option, to_dict
+from ..core.settings import Settings, group, option
 from ..inference.posterior import ParameterDraws
 from ..inference.priors import CAGE_EFFECT_ON
 from ..model.census import Experiment, World
@@ -81,13 +79,11 @@ class ClosedLoopSettings(Settings):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.ocp.cage_starts != (0,):
-            raise InputError("a closed-loop study runs single cages: leave out --cage-starts")
+        self.ocp.single_cage("a closed-loop study")
 
     def unit_key(self) -> str:
         """Hash of what a cage's result depends on (not where it runs)."""
-        doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
-        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+        return study_key(self)
 
 
 @dataclass(frozen=True)

@@ -239,6 +239,11 @@ class OCPSettings(Settings):
                              f"the {self.n_days}-day horizon, got {','.join(map(str, starts))}")
         object.__setattr__(self, "cage_starts", starts)
 
+    def single_cage(self, study: str) -> None:
+        """Refuse a room (``--cage-starts``) for a study of single cages."""
+        if self.cage_starts != (0,):
+            raise InputError(f"{study} runs single cages: leave out --cage-starts")
+
     def egg_weights(self) -> tuple[float, float]:
         """(Q, S) of :func:`egg_loss`: the paper's weights, or (0, value per g) for profit."""
         if self.objective == "paper":

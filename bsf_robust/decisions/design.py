@@ -52,8 +52,8 @@ from scipy import stats
 from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
-from ..core.parallel import Execution, run_units
-from ..core.settings import Settings, group, option, to_dict
+from ..core.parallel import Execution, run_units, study_key
+from ..core.settings import Settings, group, option
 from ..inference.posterior import ParameterDraws
 from ..inference.predictive import EffectIntegral, experiment_of
 from ..inference.priors import LIMB_NAMES, CalibrationSettings
@@ -64,9 +64,6 @@ from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
 from .control import EGG, OCPSettings, ScheduleOptimizer, optimize, risk_measure
-
-#: Version of a unit's result fields (:func:`outcome_value`): part of the units' key.
-UNIT_LAYOUT = 2
 
 
 @dataclass(frozen=True)
@@ -113,16 +110,12 @@ class DesignSettings(Settings):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.ocp.cage_starts != (0,):
-            # The experiment's cost compares one cage with one production cage.
-            raise InputError("the design step plans single cages: leave out --cage-starts")
+        # The experiment's cost compares one cage with one production cage.
+        self.ocp.single_cage("the design step")
 
     def unit_key(self) -> str:
-        """Hash of what a unit's result depends on (not where it runs), and the units'
-        layout (a partial study of another layout is not resumed)."""
-        doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
-        doc["unit_layout"] = UNIT_LAYOUT
-        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+        """Hash of what a unit's result depends on (not where it runs)."""
+        return study_key(self)
 
 
 def default_candidates(settings: DesignSettings,

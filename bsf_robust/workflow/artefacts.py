@@ -13,33 +13,14 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import dataclass, field, replace
-from functools import cache
 from pathlib import Path
 from typing import ClassVar
 
 from .. import __version__
 from ..core.errors import InputError
-from ..core.io import atomic_outputs, read_text, sha256_file
+from ..core.io import atomic_outputs, current_source, read_text, sha256_file
 
 MANIFEST = "manifest.json"
-PACKAGE = Path(__file__).resolve().parents[1]  # bsf_robust, every layer
-
-
-def source_hash(package: Path = PACKAGE) -> str:
-    """SHA-256 over the package's Python sources (relative path and bytes of each file)."""
-    digest = hashlib.sha256()
-    for path in sorted(package.rglob("*.py")):
-        digest.update(str(path.relative_to(package)).encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()
-
-
-@cache
-def current_source() -> str:
-    """The source hash of the running code (computed once per process)."""
-    return source_hash()
-
-
 def input_hash(path: str | Path | None) -> str:
     """What an input contributes to a key: the file's SHA-256, or for an artefact folder its
     manifest's content hash."""

@@ -4,15 +4,13 @@ by how well they predict what they were not fitted to (:mod:`bsf_robust.inferenc
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ...core.errors import InputError
-from ...core.parallel import Execution, run_units
+from ...core.parallel import Execution, run_units, study_key
 from ...core.progress import Progress, say
 from ...core.settings import Settings, group, option, to_dict
 from ...inference.criticism import (
@@ -27,7 +25,7 @@ from ...inference.criticism import (
 from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData
 from ...model.parameters import ParameterSet
-from ..artefacts import Artefact, Manifest, current_source
+from ..artefacts import Artefact, Manifest
 from ..plots import plot_compare, png
 from .calibrate import PosteriorArtefact, run_calibrate
 
@@ -71,10 +69,7 @@ class CompareSettings(Settings):
     def unit_key(self, census: CensusData, params: ParameterSet) -> str:
         """Hash of what a refit depends on: the settings (not where they run), the census's
         numbers, the parameter set the priors centre on and the code."""
-        doc = {k: v for k, v in to_dict(self).items() if k != "execution"}
-        text = (json.dumps(doc, sort_keys=True) + census.to_csv_text()
-                + params.theta().tobytes().hex() + current_source())
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return study_key(self, census.to_csv_text(), params.theta().tobytes().hex())
 
 
 @dataclass(frozen=True, eq=False)
