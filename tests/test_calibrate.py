@@ -285,8 +285,8 @@ def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_censu
 def test_draws_at_a_point_are_that_points_values(small_calibration, small_census):
     """The Laplace refit's draws (``draws_at``): the rate constants, cage_sd and the cage
     effects of a raveled sampler point are the exponentials of its log coordinates, the same
-    point gives the same draw, and the log density at the point is what ``laplace_draws``
-    weighs. (Compiled with the random variables in place, the function returned prior draws
+    point gives the same draw, and the log density ``laplace_draws`` weighs by is the
+    sampler's. (Compiled with the random variables in place, the function returned prior draws
     from an unseeded stream whatever the point: refitted outcomes were prior draws.)"""
     from pymc.blocking import DictToArrayBijection
 
@@ -307,6 +307,50 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
         np.testing.assert_allclose(draws.cage_effects[row], np.exp(point["cage_log_effect"]),
                                    rtol=1e-12)
     assert draws.experiments == tuple(e.name for e in small_census)
+    np.testing.assert_allclose(cal.log_density_at(x), [cal._logp_dlogp(row)[0] for row in x],
+                               rtol=1e-12)
+
+
+def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_calibration,
+                                                                small_census, paper):
+    """``raveled_start`` (the design's refits start at the census's mode): a point of the
+    model of the first cage alone, carried into the two-cage model, keeps every value and
+    puts the second cage's effect at the initial point's (the prior centre)."""
+    from bsf_robust.model.census import CensusData
+
+    first = CensusData(small_census.experiments[:1], small_census.provenance, "first cage")
+    one = Calibration(first, TINY, paper)
+    point = {k: np.asarray(v, dtype=float) + 0.3 for k, v in one.model.initial_point().items()}
+    both = small_calibration.point_at(small_calibration.raveled_start(point))
+    initial = small_calibration.model.initial_point()
+    for name, value in point.items():
+        if name == "cage_log_effect":
+            np.testing.assert_array_equal(both[name], [value[0], initial[name][1]])
+        else:
+            np.testing.assert_array_equal(both[name], value)
+
+
+@pytest.mark.slow
+def test_laplace_draws_are_the_gaussian_at_the_mode(small_calibration):
+    """The design's refit: ``laplace_draws``' parameter draws are the Laplace Gaussian's (log
+    k1 and log cage_sd have the mode's coordinate as mean and the covariance's sd, within
+    Monte Carlo error), and their log weights are the log density at those draws less the
+    Gaussian's (the same draws with the density recomputed apart)."""
+    cal, n = small_calibration, 1000
+    mode, cov, found = cal.laplace()
+    assert found
+    draws, log_w, at = cal.laplace_draws(n, seed=3)
+    np.testing.assert_array_equal(at, mode)
+    names = list(cal.model.initial_point())
+    for name, column in (("k1_log__", np.log(draws.values[:, draws.names.index("k1")])),
+                         ("cage_sd_log__", np.log(draws.cage_sd))):
+        i = names.index(name)  # scalars: the raveled coordinate is the name's position
+        sd = np.sqrt(cov[i, i])
+        assert column.mean() == pytest.approx(mode[i], abs=4 * sd / np.sqrt(n))
+        assert column.std() == pytest.approx(sd, rel=0.1)
+    z = np.random.default_rng([3, 11]).standard_normal((n, mode.size))
+    x = mode + z @ np.linalg.cholesky(cov).T
+    np.testing.assert_allclose(log_w, cal.log_density_at(x) + 0.5 * (z ** 2).sum(axis=1))
 
 
 @pytest.mark.slow

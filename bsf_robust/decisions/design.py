@@ -369,6 +369,22 @@ def _normalised(w: np.ndarray) -> np.ndarray:
 #: Each process's refit model of the candidates it has met (census plus one outcome of
 #: the candidate, observations as data).
 _REFITS: dict[tuple[str, str], object] = {}
+#: Each process's Laplace mode of the posterior's own census (a point), by context key.
+_CENSUS_MODES: dict[str, dict] = {}
+
+
+def _census_mode(ctx: Context) -> dict:
+    """The Laplace mode of the census the posterior was calibrated on, found once per
+    process from the prior centre: the refits start there (a fifth of the time from the
+    prior centre's, the same mode), and every unit from the same point whichever units
+    its process ran before."""
+    from ..inference.calibrate import Calibration
+
+    if ctx.key not in _CENSUS_MODES:
+        _CENSUS_MODES.clear()
+        cal = Calibration(ctx.census, ctx.calibration, ctx.params)
+        _CENSUS_MODES[ctx.key] = cal.point_at(cal.laplace()[0])
+    return _CENSUS_MODES[ctx.key]
 
 
 def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int, j: int
@@ -377,8 +393,9 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     approximation corrected by Pareto-smoothed importance weights; draws the model cannot
     simulate (invalid curves) or of no weight are left out (0 x NaN is NaN). One model per
     candidate and process, its observations swapped per outcome (no recompile); each
-    Laplace search starts from the prior centre, so a unit's result does not depend on
-    which units its process ran before (serial and parallel studies agree)."""
+    Laplace search starts from the census's own mode (:func:`_census_mode`) with the new
+    cage's effect at its prior centre, so a unit's result does not depend on which units
+    its process ran before (serial and parallel studies agree)."""
     from ..inference.calibrate import Calibration
 
     exp = experiment_of(design, observed)
@@ -392,7 +409,8 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     cal = _REFITS[key]
     cal.observe(census)
     draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
-                                        (ctx.settings.seed * 1000 + c) * 1000 + j)
+                                        (ctx.settings.seed * 1000 + c) * 1000 + j,
+                                        cal.raveled_start(_census_mode(ctx)))
     w, khat, _ = psis(log_w)
     keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
     return draws.subset(keep), _normalised(w[keep]), khat

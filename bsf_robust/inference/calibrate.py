@@ -474,18 +474,47 @@ class Calibration:
         chol = np.linalg.cholesky(cov)
         z = np.random.default_rng([seed, 11]).standard_normal((n, mode.size))
         x = mode + z @ chol.T
-        log_p = np.array([-self._negative_logp(row)[0] for row in x])
+        log_p = self.log_density_at(x)
         log_w = log_p + 0.5 * (z ** 2).sum(axis=1)  # log q up to a constant
         return (self.draws_at(x, f"Laplace approximation ({n} draws, seed {seed})"), log_w,
                 mode)
+
+    def point_at(self, x: np.ndarray) -> dict:
+        """The raveled sampler point ``x`` as the model's point (a dict by value variable)."""
+        info = DictToArrayBijection.map(self._initial_point).point_map_info
+        return DictToArrayBijection.rmap(RaveledVars(x, info))
+
+    def raveled_start(self, point: dict) -> np.ndarray:
+        """A raveled start from a point of a model of fewer cages (another census, whose
+        experiments come first in this one's, as the design's refits append theirs): its
+        values, and this model's initial point for the cages it lacks (their effects at the
+        prior's centre)."""
+        start = {}
+        for name, value in self._initial_point.items():
+            known = np.asarray(point[name], dtype=float)
+            value = np.asarray(value, dtype=float)
+            start[name] = known if value.ndim == 0 else np.concatenate(
+                [known, value[known.size:]])
+        return DictToArrayBijection.map(start).data
+
+    @cached_property
+    def _logp_fn(self):
+        """The log density alone, compiled once (its gradient, the census's adjoint, took
+        60 % of the time of weighing a refit's draws)."""
+        return self.model.compile_logp()
+
+    def log_density_at(self, x: np.ndarray) -> np.ndarray:
+        """The log density (as the sampler's, with the Jacobians) at raveled sampler points
+        ``x`` (n, dim); -inf where it is not finite (states that overflow, the guard)."""
+        values = np.array([float(self._logp_fn(self.point_at(row))) for row in x])
+        return np.where(np.isfinite(values), values, -np.inf)
 
     def draws_at(self, x: np.ndarray, source: str) -> ParameterDraws:
         """The model parameters (and cage_sd, the cages' effects) at raveled sampler points
         ``x`` (n, dim), through the model's own transforms and deterministics."""
         names = self.settings.parameter_names()
         fn = self._values_fn
-        info = DictToArrayBijection.map(self._initial_point).point_map_info
-        rows = [fn(DictToArrayBijection.rmap(RaveledVars(row, info))) for row in x]
+        rows = [fn(self.point_at(row)) for row in x]
         values = np.array([[float(v) for v in row[:len(names)]] for row in rows])
         temps = np.concatenate([e.schedule.temperature_c for e in self.census])
         span = (float(temps.min()), float(temps.max()))
@@ -510,7 +539,6 @@ class Calibration:
             print("warning: the Laplace step found no mode with a finite curvature: NUTS "
                   "starts with PyMC's jitter+adapt_diag (slower)", file=sys.stderr)
             return {"init": "jitter+adapt_diag", "target_accept": s.target_accept}
-        info = DictToArrayBijection.map(self._initial_point).point_map_info
         rng = np.random.default_rng([s.seed, 7])
         chol = np.linalg.cholesky(cov)
         starts = []
@@ -521,7 +549,7 @@ class Calibration:
                 if np.isfinite(self._logp_dlogp(candidate)[0]):
                     point = candidate
                     break
-            starts.append(DictToArrayBijection.rmap(RaveledVars(point, info)))
+            starts.append(self.point_at(point))
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", "QuadPotentialFullAdapt is an experimental")
             # After its first window PyMC estimates the matrix from that window's draws
