@@ -5,7 +5,8 @@ calibration's Laplace approximation corrected by Pareto-smoothed importance weig
 
 Run: `.venv/bin/python benchmarks/design_refit.py --posterior runs/ship/calibrate
 [--candidate constant_38C --outcomes 3 --draws 300]`. For each outcome of the candidate
-(drawn as the design step draws them): the refit's time, k-hat and ESS, and beside NUTS
+(drawn as the design step draws them; the refit started, as the design's, at the
+posterior's own census's Laplace mode): the refit's time, k-hat and ESS, and beside NUTS
 (2 chains x (draws + draws), the default model) the mean and sd of the egg limb and k_ovi,
 and the final egg mass a CVaR(0.1) plan over 100 new cages of each posterior lays under the
 NUTS posterior's new cages (the decision both would take, valued by the better posterior).
@@ -77,22 +78,32 @@ def grown_censuses(args):
                             census.provenance, f"census + outcome {j}"), params, settings
 
 
+def census_mode(args, settings: CalibrationSettings) -> dict:
+    """The Laplace mode of the posterior's own census: where the design's refits start."""
+    _, _, idata = load_posterior(Path(args.posterior))
+    cal = Calibration(census_of(idata), settings, paper_parameters())
+    return cal.point_at(cal.laplace()[0])
+
+
 def laplace_only(args) -> None:
     """k-hat, ESS and time of the Laplace refit per outcome and cage-effect coordinates."""
     rows = []
+    variants = [CalibrationSettings(cage_coordinates=coords, limb_coordinates=limbs)
+                for coords in args.cage_coordinates.split(",")
+                for limbs in args.limb_coordinates.split(",")]
+    modes = [census_mode(args, v) for v in variants]
     for j, grown, params, settings in grown_censuses(args):
-        for coords in args.cage_coordinates.split(","):
-            for limbs in args.limb_coordinates.split(","):
-                clock = time.perf_counter()
-                cal = Calibration(grown, CalibrationSettings(cage_coordinates=coords,
-                                                             limb_coordinates=limbs), params)
-                log_w = cal.laplace_draws(settings.refit_draws, j)[1]
-                _, khat, ess = psis(log_w)
-                rows.append({"outcome": j, "cage_coordinates": coords,
-                             "limb_coordinates": limbs, "khat": round(khat, 3),
-                             "ess": round(ess, 1),
-                             "seconds": round(time.perf_counter() - clock, 1)})
-                print(rows[-1], flush=True)
+        for variant, mode in zip(variants, modes, strict=True):
+            coords, limbs = variant.cage_coordinates, variant.limb_coordinates
+            clock = time.perf_counter()
+            cal = Calibration(grown, variant, params)
+            log_w = cal.laplace_draws(settings.refit_draws, j, cal.raveled_start(mode))[1]
+            _, khat, ess = psis(log_w)
+            rows.append({"outcome": j, "cage_coordinates": coords,
+                         "limb_coordinates": limbs, "khat": round(khat, 3),
+                         "ess": round(ess, 1),
+                         "seconds": round(time.perf_counter() - clock, 1)})
+            print(rows[-1], flush=True)
     Path(args.out).write_text(json.dumps({"candidate": args.candidate, "refits": rows},
                                          indent=1) + "\n")
 
@@ -115,11 +126,12 @@ def main() -> None:
         laplace_only(args)
         return
     rows = []
+    variant = CalibrationSettings(cage_coordinates=args.cage_coordinates)
+    mode = census_mode(args, variant)
     for j, grown, params, settings in grown_censuses(args):
         clock = time.perf_counter()
-        cal = Calibration(grown, CalibrationSettings(cage_coordinates=args.cage_coordinates),
-                          params)
-        laplace, log_w, _ = cal.laplace_draws(settings.refit_draws, j)
+        cal = Calibration(grown, variant, params)
+        laplace, log_w, _ = cal.laplace_draws(settings.refit_draws, j, cal.raveled_start(mode))
         w, khat, ess = psis(log_w)
         keep = np.flatnonzero(laplace.valid(params) & (w > 0))  # as the design step does
         laplace, w = laplace.subset(keep), w[keep] / w[keep].sum()
