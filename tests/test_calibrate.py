@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytensor
 import pytensor.tensor as pt
@@ -311,23 +313,29 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
                                rtol=1e-12)
 
 
-def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_calibration,
-                                                                small_census, paper):
+@pytest.mark.parametrize("options", [{}, {"cage_coordinates": "noncentred"},
+                                     {"likelihood": "beta-binomial"}])
+def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, paper, options):
     """``raveled_start`` (the design's refits start at the census's mode): a point of the
     model of the first cage alone, carried into the two-cage model, keeps every value and
-    puts the second cage's effect at the initial point's (the prior centre)."""
+    puts the second cage's effect at the initial point's (the prior centre), in either cage
+    coordinates and with a dispersion raveled after the cage vector; a point of another
+    layout is refused."""
     from bsf_robust.model.census import CensusData
 
+    settings = replace(TINY, **options)
     first = CensusData(small_census.experiments[:1], small_census.provenance, "first cage")
-    one = Calibration(first, TINY, paper)
+    one, two = Calibration(first, settings, paper), Calibration(small_census, settings, paper)
     point = {k: np.asarray(v, dtype=float) + 0.3 for k, v in one.model.initial_point().items()}
-    both = small_calibration.point_at(small_calibration.raveled_start(point))
-    initial = small_calibration.model.initial_point()
+    both = two.point_at(two.raveled_start(point))
+    initial = two.model.initial_point()
+    vectors = [n for n, v in initial.items() if np.ndim(v)]
+    assert len(vectors) == 1  # the cage effects, one per experiment
     for name, value in point.items():
-        if name == "cage_log_effect":
-            np.testing.assert_array_equal(both[name], [value[0], initial[name][1]])
-        else:
-            np.testing.assert_array_equal(both[name], value)
+        expected = [value[0], initial[name][1]] if name in vectors else value
+        np.testing.assert_array_equal(both[name], expected)
+    with pytest.raises(ValueError):
+        one.raveled_start(two.model.initial_point())  # more cages than the model has
 
 
 @pytest.mark.slow
@@ -336,15 +344,19 @@ def test_laplace_draws_are_the_gaussian_at_the_mode(small_calibration):
     k1 and log cage_sd have the mode's coordinate as mean and the covariance's sd, within
     Monte Carlo error), and their log weights are the log density at those draws less the
     Gaussian's (the same draws with the density recomputed apart)."""
+    from pymc.blocking import DictToArrayBijection
+
     cal, n = small_calibration, 1000
     mode, cov, found = cal.laplace()
     assert found
     draws, log_w, at = cal.laplace_draws(n, seed=3)
     np.testing.assert_array_equal(at, mode)
-    names = list(cal.model.initial_point())
+    offsets, at_ = {}, 0
+    for name, _, size, _ in DictToArrayBijection.map(cal.model.initial_point()).point_map_info:
+        offsets[name], at_ = at_, at_ + size
     for name, column in (("k1_log__", np.log(draws.values[:, draws.names.index("k1")])),
                          ("cage_sd_log__", np.log(draws.cage_sd))):
-        i = names.index(name)  # scalars: the raveled coordinate is the name's position
+        i = offsets[name]
         sd = np.sqrt(cov[i, i])
         assert column.mean() == pytest.approx(mode[i], abs=4 * sd / np.sqrt(n))
         assert column.std() == pytest.approx(sd, rel=0.1)

@@ -158,22 +158,40 @@ def test_serial_local_processes_and_dask_give_the_same_study(paper, tmp_path):
     assert runs["dask"].unit_key() == runs["serial"].unit_key()
 
 
-def test_study_keys_follow_the_settings_and_the_code_not_where_units_run(monkeypatch):
+def test_study_keys_follow_the_settings_inputs_and_code_not_where_units_run(monkeypatch,
+                                                                              paper):
     """A study's partial units are keyed by its settings (not ``execution``), its inputs and
-    the code: units finished by another version of the code are not resumed."""
+    the code: units of other inputs or of another version of the code are not resumed.
+    The design's key covers every input a unit reads (draws, their noise and cage sd, the
+    parameter set, the census and calibration settings of the refits)."""
     import bsf_robust.core.parallel as parallel
-    from bsf_robust.core.parallel import study_key
-    from bsf_robust.decisions.closedloop import ClosedLoopSettings
-    from bsf_robust.decisions.design import DesignSettings
+    from bsf_robust.decisions.design import DesignSettings, inputs_key
+    from bsf_robust.inference.priors import CalibrationSettings
+    from bsf_robust.model.census import default_designs, synthesize
 
     for settings in (ClosedLoopSettings(), DesignSettings()):
-        key = settings.unit_key()
-        assert replace(settings, execution=Execution(workers=2)).unit_key() == key
-        assert replace(settings, seed=1).unit_key() != key
-        assert study_key(settings, "a census") != study_key(settings, "another") != key
+        key = settings.unit_key("inputs")
+        assert replace(settings, execution=Execution(workers=2)).unit_key("inputs") == key
+        assert replace(settings, seed=1).unit_key("inputs") != key
+        assert settings.unit_key("other inputs") != key
         monkeypatch.setattr(parallel, "current_source", lambda: "another version")
-        assert settings.unit_key() != key
+        assert settings.unit_key("inputs") != key
         monkeypatch.undo()
+    rng = np.random.default_rng(0)
+    draws = ParameterDraws(("k_ovi",), rng.random((5, 1)), "test", rng.random(5),
+                           rng.random((5, 2)), ("a", "b"))
+    sigma, census = rng.random(5), synthesize(default_designs()[:1], paper, seed=1)
+    args = (DesignSettings(), draws, sigma, paper, census, CalibrationSettings())
+    key = inputs_key(*args)
+    assert inputs_key(*args) == key
+    changed = [replace(draws, cage_sd=draws.cage_sd + 1), sigma + 1,
+               replace(paper, T_ref_stage=26.0),
+               synthesize(default_designs()[:1], paper, seed=2),
+               CalibrationSettings(seed=1)]
+    for position, value in enumerate(changed, start=1):
+        other = list(args)
+        other[position] = value
+        assert inputs_key(*other) != key, position
 
 
 def test_an_interrupted_study_keeps_its_finished_units(tmp_path):

@@ -81,9 +81,10 @@ class ClosedLoopSettings(Settings):
         super().__post_init__()
         self.ocp.single_cage("a closed-loop study")
 
-    def unit_key(self) -> str:
-        """Hash of what a cage's result depends on (not where it runs)."""
-        return study_key(self)
+    def unit_key(self, *inputs: str) -> str:
+        """Hash of what a cage's result depends on (not where it runs): these settings and
+        the ``inputs`` (the hashes of the posterior, parameter set and world)."""
+        return study_key(self, *inputs)
 
 
 @dataclass(frozen=True)

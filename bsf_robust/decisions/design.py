@@ -54,7 +54,7 @@ from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
 from ..core.parallel import Execution, run_units, study_key
-from ..core.settings import Settings, group, option
+from ..core.settings import Settings, group, option, to_dict
 from ..inference.posterior import ParameterDraws
 from ..inference.predictive import EffectIntegral, experiment_of
 from ..inference.priors import LIMB_NAMES, CalibrationSettings
@@ -114,9 +114,10 @@ class DesignSettings(Settings):
         # The experiment's cost compares one cage with one production cage.
         self.ocp.single_cage("the design step")
 
-    def unit_key(self) -> str:
-        """Hash of what a unit's result depends on (not where it runs)."""
-        return study_key(self)
+    def unit_key(self, *inputs: str) -> str:
+        """Hash of what a unit's result depends on (not where it runs): these settings and
+        the ``inputs`` (texts; the draws are added by :class:`Context`)."""
+        return study_key(self, *inputs)
 
 
 def default_candidates(settings: DesignSettings,
@@ -173,6 +174,22 @@ def psis(log_weights: np.ndarray) -> tuple[np.ndarray, float, float]:
     return w, float(khat), float(1.0 / np.sum(w ** 2))
 
 
+def inputs_key(settings: DesignSettings, draws: ParameterDraws, sigma: np.ndarray,
+               params: ParameterSet, census: CensusData | None,
+               calibration: CalibrationSettings | None) -> str:
+    """Hash of everything a unit reads: the settings, the draws in the study's order (with
+    their cage sd and noise), the parameter set, and the census and calibration settings
+    of the refits."""
+    digest = hashlib.sha256(settings.unit_key(
+        params.theta().tobytes().hex(), "" if census is None else census.to_csv_text(),
+        json.dumps(None if calibration is None else to_dict(calibration), sort_keys=True)
+    ).encode())
+    for part in (draws.values, sigma, draws.cage_sd):
+        if part is not None:
+            digest.update(np.ascontiguousarray(part).tobytes())
+    return digest.hexdigest()[:16]
+
+
 @dataclass(frozen=True)
 class Context:
     """What every unit of a design study shares (pickled to the workers): the posterior's
@@ -207,12 +224,11 @@ class Context:
         used = min(settings.draws, (2 * order.size) // 3)
         weighted, rest = order[:used], order[used:]
         half = used // 2
-        digest = hashlib.sha256(settings.unit_key().encode())
-        digest.update(np.ascontiguousarray(draws.values[order]).tobytes())
         ctx = cls(settings, params, draws.subset(weighted), sigma[weighted],
                   np.arange(half), np.arange(half, used), draws.subset(rest), sigma[rest],
                   Schedule.benchmark(settings.ocp.n_days), census, calibration,
-                  digest.hexdigest()[:16])
+                  inputs_key(settings, draws.subset(order), sigma[order], params, census,
+                             calibration))
         uniform = np.full(half, 1.0 / half)
         current = ctx.plan(uniform, None, progress)  # the OCP's default starts
         return replace(ctx, current=current)
@@ -371,10 +387,10 @@ def _normalised(w: np.ndarray) -> np.ndarray:
 #: the candidate, observations as data).
 _REFITS: dict[tuple[str, str], object] = {}
 #: Each process's Laplace mode of the posterior's own census (a point), by context key.
-_CENSUS_MODES: dict[str, dict] = {}
+_CENSUS_MODES: dict[str, dict | None] = {}
 
 
-def _census_mode(ctx: Context) -> dict:
+def _census_mode(ctx: Context) -> dict | None:
     """The Laplace mode of the census the posterior was calibrated on, found once per
     process from the prior centre: the refits start there (a fifth of the time from the
     prior centre's, the same mode), and every unit from the same point whichever units
@@ -384,7 +400,9 @@ def _census_mode(ctx: Context) -> dict:
     if ctx.key not in _CENSUS_MODES:
         _CENSUS_MODES.clear()
         cal = Calibration(ctx.census, ctx.calibration, ctx.params)
-        _CENSUS_MODES[ctx.key] = cal.point_at(cal.laplace()[0])
+        mode, _, found = cal.laplace()
+        # Without a mode the refits search from the prior centre, as their own fallback.
+        _CENSUS_MODES[ctx.key] = cal.point_at(mode) if found else None
     return _CENSUS_MODES[ctx.key]
 
 
@@ -395,7 +413,8 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     simulate (invalid curves) or of no weight are left out (0 x NaN is NaN). One model per
     candidate and process, its observations swapped per outcome (no recompile); each
     Laplace search starts from the census's own mode (:func:`_census_mode`) with the new
-    cage's effect at its prior centre, so a unit's result does not depend on which units
+    cage's effect at its prior centre (from the prior centre if the search finds none
+    there), so a unit's result does not depend on which units
     its process ran before (serial and parallel studies agree)."""
     from ..inference.calibrate import Calibration
 
@@ -409,9 +428,10 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
         _REFITS[key] = Calibration(census, ctx.calibration, ctx.params, shared=True)
     cal = _REFITS[key]
     cal.observe(census)
+    mode = _census_mode(ctx)
     draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
                                         (ctx.settings.seed * 1000 + c) * 1000 + j,
-                                        cal.raveled_start(_census_mode(ctx)))
+                                        None if mode is None else cal.raveled_start(mode))
     w, khat, _ = psis(log_w)
     keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
     return draws.subset(keep), _normalised(w[keep]), khat

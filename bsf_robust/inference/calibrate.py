@@ -429,16 +429,17 @@ class Calibration:
     def laplace(self, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
         the negative Hessian there (the Laplace approximation): L-BFGS on the exact gradient
-        from the prior centre, again after damped gradient steps (:meth:`_damped_ascent`)
-        where that finds no mode, and central differences of the gradient at the mode.
+        from ``start`` (default: the prior centre), again after damped gradient steps
+        (:meth:`_damped_ascent`) where that finds no mode, the same from the prior centre if
+        a given start finds none, and central differences of the gradient at the mode.
         Eigenvalues are floored so a flat direction gets a wide metric rather than a singular
         one. The third value says whether a mode with a finite curvature was found (else the
         covariance is the identity: no metric to start from)."""
         from scipy.optimize import minimize
 
         fn = self._logp_dlogp
-        if start is None:
-            start = DictToArrayBijection.map(self._initial_point).data
+        centre = DictToArrayBijection.map(self._initial_point).data
+        starts = [centre] if start is None else [start, centre]
 
         def search(x):
             return minimize(self._negative_logp, x, jac=True, method="L-BFGS-B",
@@ -448,9 +449,12 @@ class Calibration:
             return bool(np.isfinite(result.fun)
                         and np.abs(result.jac).max() <= LAPLACE_GRADIENT_TOLERANCE)
 
-        result = search(start)
-        if not found(result):
-            result = search(self._damped_ascent(start))
+        for point in starts:  # a given start, then the prior centre where it finds none
+            result = search(point)
+            if not found(result):
+                result = search(self._damped_ascent(point))
+            if found(result):
+                break
         mode = result.x
         step = 1e-5
         rows = np.array([(fn(mode + step * e)[1] - fn(mode - step * e)[1]) / (2 * step)
@@ -479,20 +483,28 @@ class Calibration:
         return (self.draws_at(x, f"Laplace approximation ({n} draws, seed {seed})"), log_w,
                 mode)
 
+    @cached_property
+    def _point_info(self):
+        """The layout of the raveled sampler coordinates (variables, shapes, order)."""
+        return DictToArrayBijection.map(self._initial_point).point_map_info
+
     def point_at(self, x: np.ndarray) -> dict:
         """The raveled sampler point ``x`` as the model's point (a dict by value variable)."""
-        info = DictToArrayBijection.map(self._initial_point).point_map_info
-        return DictToArrayBijection.rmap(RaveledVars(x, info))
+        return DictToArrayBijection.rmap(RaveledVars(x, self._point_info))
 
     def raveled_start(self, point: dict) -> np.ndarray:
         """A raveled start from a point of a model of fewer cages (another census, whose
         experiments come first in this one's, as the design's refits append theirs): its
         values, and this model's initial point for the cages it lacks (their effects at the
         prior's centre)."""
+        if point.keys() != self._initial_point.keys():
+            raise ValueError(f"a point of other variables: {sorted(point)}")
         start = {}
         for name, value in self._initial_point.items():
             known = np.asarray(point[name], dtype=float)
             value = np.asarray(value, dtype=float)
+            if known.ndim != value.ndim or known.size > value.size:
+                raise ValueError(f"{name}: {known.shape} does not fit {value.shape}")
             start[name] = known if value.ndim == 0 else np.concatenate(
                 [known, value[known.size:]])
         return DictToArrayBijection.map(start).data

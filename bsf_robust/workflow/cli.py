@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -312,10 +313,10 @@ def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
     truths = (Truths.of_world(World.load(args.world), settings.cages, settings.seed, cage)
               if args.world else
               Truths.of_posterior(draws, params, settings.cages, settings.seed, cage))
-    store = partial_store(Path(args.out)) / settings.unit_key()
-    artefact = closed_loop(settings, draws, sigma, params, truths,
-                           _provenance(args, "params", "posterior",
-                                       *(["world"] if args.world else [])), store, say)
+    provenance = _provenance(args, "params", "posterior", *(["world"] if args.world else []))
+    store = partial_store(Path(args.out)) / settings.unit_key(
+        json.dumps(provenance, sort_keys=True))
+    artefact = closed_loop(settings, draws, sigma, params, truths, provenance, store, say)
     artefact.save(args.out, time.perf_counter() - clock)
     discard_partial(Path(args.out))
     s, eggs = artefact.summary, artefact.summary["final_egg_mass_mg"]
