@@ -7,7 +7,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 # ---
 
 # %% [markdown]
@@ -69,7 +69,7 @@ print("posterior:", POSTERIOR)
 # ## The design step
 # `bsf-robust all` runs it (step `design`, beside the calibration); here we reuse its result
 # when it is there, else run it (quick: 3 outcomes per candidate and small refits; the
-# default is 32 outcomes, about five minutes on two cores).
+# default is 32 outcomes, about six minutes on two cores).
 
 # %%
 folder = POSTERIOR.parent / "design"
@@ -172,8 +172,9 @@ show(fig)
 # uncertain and decisive. Run in the truth, the cage moves the CVaR plan towards the world's
 # best and its own prediction towards what the world lays (with quick settings the figures
 # are rough; `benchmarks/design_loop.py` measures it with the default ones and the README
-# quotes it). The posterior's sd of T_let_egg need not shrink much: a hot cage pins a
-# combination of T_let_egg and dT_egg, which is what the plan needs.
+# quotes it). The posterior's sd of T_let_egg shrinks (one 38 C cage took it from 1.9 C
+# to 0.5-1.5 C in NUTS refits), but what the plan needs is the combination of T_let_egg and
+# dT_egg a hot cage pins.
 #
 # **Try next.** `bsf-robust design --posterior runs/all/calibrate --out runs/design`, then fill
 # in `runs/design/design.csv` (here: synthesised), append it to the census and run
