@@ -13,7 +13,7 @@ Hessian at posterior draws whitened by their covariance (the largest eigenvalue'
 draws: the curvature a fixed mass matrix cannot follow). ``--coordinates log,softplus`` runs
 the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates),
 ``--cage-coordinates noncentred,centred`` the cage effects' (cage_coordinates),
-``--target-accept`` NUTS's target acceptance rate.
+``--target-accept`` NUTS's target acceptance rate, ``--seed`` the sampler's seed.
 """
 
 from __future__ import annotations
@@ -193,6 +193,9 @@ def main() -> None:
                              "(CalibrationSettings.cage_coordinates)")
     parser.add_argument("--target-accept", type=float,
                         default=CalibrationSettings().target_accept)
+    parser.add_argument("--seed", type=int, default=CalibrationSettings().seed,
+                        help="the sampler's seed (another seed: another Monte Carlo run of "
+                             "the same posterior, e.g. for a divergence rate over runs)")
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
     census = CensusData.load(DATA)
@@ -205,11 +208,12 @@ def main() -> None:
     for which, coords, cages in runs:
         settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
                                        limb_coordinates=coords, cage_coordinates=cages,
-                                       target_accept=args.target_accept)
+                                       target_accept=args.target_accept, seed=args.seed)
         # The first runs (non-centred cages) keep their keys.
         key = (f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
                + ("" if cages == "noncentred" else f":{cages}")
-               + ("" if args.target_accept == 0.9 else f":accept{args.target_accept:g}"))
+               + ("" if args.target_accept == 0.9 else f":accept{args.target_accept:g}")
+               + ("" if args.seed == CalibrationSettings().seed else f":seed{args.seed}"))
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "

@@ -393,8 +393,8 @@ _CENSUS_MODES: dict[str, dict | None] = {}
 def _census_mode(ctx: Context) -> dict | None:
     """The Laplace mode of the census the posterior was calibrated on, found once per
     process from the prior centre: the refits start there (a fifth of the time from the
-    prior centre's, the same mode), and every unit from the same point whichever units
-    its process ran before."""
+    prior centre's, the same mode to the search's tolerance), and every unit from the same
+    point whichever units its process ran before; None where it finds no mode."""
     from ..inference.calibrate import Calibration
 
     if ctx.key not in _CENSUS_MODES:
@@ -414,8 +414,8 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     candidate and process, its observations swapped per outcome (no recompile); each
     Laplace search starts from the census's own mode (:func:`_census_mode`) with the new
     cage's effect at its prior centre (from the prior centre if the search finds none
-    there), so a unit's result does not depend on which units
-    its process ran before (serial and parallel studies agree)."""
+    there), so a unit's result does not depend on which units its process ran before
+    (serial and parallel studies agree)."""
     from ..inference.calibrate import Calibration
 
     exp = experiment_of(design, observed)
