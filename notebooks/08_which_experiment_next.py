@@ -69,7 +69,7 @@ print("posterior:", POSTERIOR)
 # ## The design step
 # `bsf-robust all` runs it (step `design`, beside the calibration); here we reuse its result
 # when it is there, else run it (quick: 3 outcomes per candidate and small refits; the
-# default is 32 outcomes, about six minutes on two cores).
+# default is 32 outcomes, about four minutes on two workers).
 
 # %%
 folder = POSTERIOR.parent / "design"

@@ -33,6 +33,13 @@ class Execution(Settings):
     scheduler: str | None = option(None, "Dask scheduler address: run the units on that "
                                    "cluster", metavar="ADDRESS")
 
+    def unit_threads(self, threads: int) -> int:
+        """Threads a unit's compiled functions map over: ``threads`` when the units run here,
+        one when they run on several processes or a cluster, each worker a core (2 workers x
+        2 threads on 2 cores: a design study of 192 units took 332 s, on 1 thread each
+        237 s, the same results to the digit)."""
+        return threads if self.workers == 1 and self.scheduler is None else 1
+
 
 #: Serial, in this process.
 SERIAL = Execution()
