@@ -68,8 +68,9 @@ print("posterior:", POSTERIOR)
 # %% [markdown]
 # ## The design step
 # `bsf-robust all` runs it (step `design`, beside the calibration); here we reuse its result
-# when it is there, else run it (quick: 3 outcomes per candidate and small refits; the
-# default is 32 outcomes, about four minutes on two workers).
+# when it is there, else run it (quick: 3 outcomes per candidate and small refits;
+# `bsf-robust design` takes 32 outcomes by default, about four minutes with `--workers 2` on
+# two cores; `all`'s step takes 16 on 2 workers).
 
 # %%
 folder = POSTERIOR.parent / "design"

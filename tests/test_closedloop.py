@@ -177,11 +177,15 @@ def test_study_keys_follow_the_settings_inputs_and_code_not_where_units_run(monk
         monkeypatch.setattr(parallel, "current_source", lambda: "another version")
         assert settings.unit_key("inputs") != key
         monkeypatch.undo()
-    # Units on several processes map over one thread each (the results do not depend on it:
-    # the serial, local and Dask studies above agree with 2 threads against 1).
-    assert Execution().unit_threads(2) == 2
-    assert Execution(workers=2).unit_threads(2) == Execution(scheduler="tcp://x:1"
-                                                             ).unit_threads(2) == 1
+    # Units on local workers map over at most the cores each is left, on a cluster over one
+    # (the results do not depend on it: the serial, local and Dask studies above agree with
+    # 2 threads against 1).
+    for cores, threads in ((2, 1), (16, 2), (None, 1)):
+        monkeypatch.setattr(parallel.os, "cpu_count", lambda c=cores: c)
+        assert Execution().unit_threads(2) == 2
+        assert Execution(workers=2).unit_threads(2) == threads
+        assert Execution(scheduler="tcp://x:1").unit_threads(2) == 1
+    monkeypatch.undo()
     rng = np.random.default_rng(0)
     draws = ParameterDraws(("k_ovi",), rng.random((5, 1)), "test", rng.random(5),
                            rng.random((5, 2)), ("a", "b"))

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import os
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -34,11 +35,15 @@ class Execution(Settings):
                                    "cluster", metavar="ADDRESS")
 
     def unit_threads(self, threads: int) -> int:
-        """Threads a unit's compiled functions map over: ``threads`` when the units run here,
-        one when they run on several processes or a cluster, each worker a core (2 workers x
-        2 threads on 2 cores: a design study of 192 units took 332 s, on 1 thread each
-        237 s, the same results to the digit)."""
-        return threads if self.workers == 1 and self.scheduler is None else 1
+        """Threads a unit's compiled functions map over: ``threads`` when the units run here;
+        on local workers at most the cores each is left (2 workers x 2 threads on 2 cores: a
+        design study of 192 units took 332 s, on 1 thread each 237 s, the same results to
+        the digit); one on a cluster, whose workers' cores are not known here."""
+        if self.scheduler is not None:
+            return 1
+        if self.workers == 1:
+            return threads
+        return max(1, min(threads, (os.cpu_count() or 1) // self.workers))
 
 
 #: Serial, in this process.

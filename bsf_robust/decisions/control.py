@@ -223,8 +223,8 @@ class OCPSettings(Settings):
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
     economics: Economics = group(Economics, "economics (--objective profit, the energy report)")
     integrator: Integrator = DEFAULT_INTEGRATOR
-    threads: int = option(2, "threads the compiled scenario function is mapped over",
-                          minimum=1)
+    threads: int = option(2, "threads the compiled scenario function is mapped over (units "
+                          "on several workers: at most the cores each is left)", minimum=1)
 
     def __post_init__(self):
         super().__post_init__()

@@ -284,7 +284,7 @@ class Context:
     def judge(self, schedule: Schedule, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per valuation cage: the plan's objective (lower is better) and final egg mass."""
         return self.settings.ocp.judge(schedule, theta, BatchSimulator(
-            self.settings.ocp.n_days).run)
+            self.settings.ocp.n_days, threads=self.settings.ocp.threads).run)
 
 
 #: Each process's scenario OCP solver, by context key and S (one at a time).
@@ -301,7 +301,7 @@ def _integral(ctx: Context, design: ExperimentDesign) -> EffectIntegral:
         if len(_INTEGRALS) >= 4:
             _INTEGRALS.pop(next(iter(_INTEGRALS)))
         _INTEGRALS[key] = EffectIntegral.of(design, ctx.weighted, ctx.params,
-                                            ctx.settings.effect_nodes)
+                                            ctx.settings.effect_nodes, ctx.settings.ocp.threads)
     return _INTEGRALS[key]
 
 

@@ -48,12 +48,12 @@ class EffectIntegral:
 
     @classmethod
     def of(cls, design: ExperimentDesign, draws: ParameterDraws, params: ParameterSet,
-           nodes: int) -> EffectIntegral:
+           nodes: int, threads: int = 2) -> EffectIntegral:
         z = np.linspace(-4.5, 4.5, nodes) if draws.cage_sd is not None else np.zeros(1)
         each = np.repeat(np.arange(len(draws)), z.size)
         cages = draws.subset(each).with_cage_effects(np.tile(z, len(draws)), draws.source)
-        states = BatchSimulator(design.schedule.n_days).run(cages.theta(params, design.cage),
-                                                            design.schedule)
+        states = BatchSimulator(design.schedule.n_days, threads=threads).run(
+            cages.theta(params, design.cage), design.schedule)
         return cls(design, measure(states).reshape(len(draws), z.size, -1), z)
 
     def log_likelihood(self, observed: np.ndarray, egg_sigma_log: np.ndarray,
