@@ -139,7 +139,8 @@ def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: Close
         observed = noise.extend(observed, measure(sim.run(applied, truth).states), rng)
         exp = Experiment(f"cage_{k}", cage, applied, *observed.T)
         update = importance_update(exp, draws, egg_sigma_log, params,
-                                   settings.cage_effect_samples, settings.seed * 1009 + k)
+                                   settings.cage_effect_samples, settings.seed * 1009 + k,
+                                   ocp.threads)
         ess.append(update.effective_sample_size)
         theta = update.draws.theta(params, cage)[: settings.scenarios]
         schedule = optimize(theta, ocp, (schedule, Schedule.benchmark(n)),

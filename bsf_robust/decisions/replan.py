@@ -66,18 +66,21 @@ def running_cage(census: CensusData, name: str | None, n_days: int) -> Experimen
 
 
 def cage_log_likelihood(exp: Experiment, draws: ParameterDraws, params: ParameterSet,
-                        egg_sigma_log: np.ndarray) -> np.ndarray:
-    """log L of the running cage's census under each draw (its cage effect applied)."""
+                        egg_sigma_log: np.ndarray, threads: int = 2) -> np.ndarray:
+    """log L of the running cage's census under each draw (its cage effect applied), the
+    draws simulated over ``threads``."""
     pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
-    states = BatchSimulator(exp.n_days).run(draws.theta(params, exp.cage), exp.schedule)
+    states = BatchSimulator(exp.n_days, threads=threads).run(draws.theta(params, exp.cage),
+                                                             exp.schedule)
     levels = measure(states).reshape(len(draws), -1)  # day-major, as ObservationPairs
     return pairs.log_likelihood(levels, egg_sigma_log)
 
 
 def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.ndarray,
-                      params: ParameterSet, samples: int, seed: int) -> Update:
+                      params: ParameterSet, samples: int, seed: int, threads: int = 2) -> Update:
     """The fast path: posterior draws reweighted by this cage's likelihood, its own cage
-    effect integrated over ``samples`` standard-normal effects per draw."""
+    effect integrated over ``samples`` standard-normal effects per draw (simulated over
+    ``threads``)."""
     n = len(draws)
     rng = np.random.default_rng([seed, 9])
     each = np.repeat(np.arange(n), samples)
@@ -85,7 +88,8 @@ def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.
     def loglik(rows: ParameterDraws, sigma: np.ndarray, z: np.ndarray) -> np.ndarray:
         """log L of draw i of ``rows`` as the cage with effect z[i, m]: (n, samples)."""
         cages = rows.subset(each).with_cage_effects(z.ravel(), draws.source)
-        return cage_log_likelihood(exp, cages, params, sigma[each]).reshape(n, samples)
+        return cage_log_likelihood(exp, cages, params, sigma[each], threads).reshape(
+            n, samples)
 
     log_w = logsumexp(_finite(loglik(draws, egg_sigma_log, rng.standard_normal((n, samples)))),
                       axis=1) - np.log(samples)
