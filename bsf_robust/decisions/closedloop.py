@@ -197,10 +197,7 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, egg_sigma_log: np
                                               settings.seed)]
     say(progress, f"open-loop {settings.ocp.mode} plan over {len(scenarios)} new cages")
     open_loop = optimize(scenarios, settings.ocp).schedule
-    # The cages' replans on as many threads as the execution leaves each (results do not
-    # depend on it).
-    per_cage = replace(settings, ocp=replace(settings.ocp, threads=settings.execution
-                                             .unit_threads(settings.ocp.threads)))
+    per_cage = replace(settings, ocp=settings.ocp.for_units(settings.execution))
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, per_cage, open_loop, draws,
                                 egg_sigma_log, params)) for k in range(settings.cages)]
     results = list(run_units(run_cage, units, settings.execution, store,

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 
 from ..core.errors import InputError, NumericalError
+from ..core.parallel import Execution
 from ..core.settings import Settings, group, option
 from ..model.compiled import compiled
 from ..model.equations import (
@@ -35,7 +36,13 @@ from ..model.equations import (
     initial_state,
 )
 from ..model.schedule import Schedule
-from ..model.simulate import DEFAULT_INTEGRATOR, Integrator, day_step, horizon_function
+from ..model.simulate import (
+    DEFAULT_INTEGRATOR,
+    DEFAULT_THREADS,
+    Integrator,
+    day_step,
+    horizon_function,
+)
 
 MODES: tuple[str, ...] = ("nominal", "mean", "cvar", "worst")
 #: Box for the CVaR/epigraph variables, in units of the warm start's mean loss (losses are
@@ -223,8 +230,9 @@ class OCPSettings(Settings):
     weights: ObjectiveWeights = group(ObjectiveWeights, "paper objective weights")
     economics: Economics = group(Economics, "economics (--objective profit, the energy report)")
     integrator: Integrator = DEFAULT_INTEGRATOR
-    threads: int = option(2, "threads the compiled scenario function is mapped over (units "
-                          "on several workers: at most the cores each is left)", minimum=1)
+    threads: int = option(DEFAULT_THREADS, "threads the compiled scenario function is mapped "
+                          "over (units on several workers: at most the cores each is left)",
+                          minimum=1)
 
     def __post_init__(self):
         super().__post_init__()
@@ -238,6 +246,12 @@ class OCPSettings(Settings):
             raise InputError(f"--cage-starts must be distinct days 0..{self.n_days - 1} of "
                              f"the {self.n_days}-day horizon, got {','.join(map(str, starts))}")
         object.__setattr__(self, "cage_starts", starts)
+
+    def for_units(self, execution: Execution) -> OCPSettings:
+        """These settings as the units of a study on ``execution`` run them: on as many
+        threads as it leaves each (:meth:`Execution.unit_threads`; results do not depend on
+        it)."""
+        return replace(self, threads=execution.unit_threads(self.threads))
 
     def single_cage(self, study: str) -> None:
         """Refuse a room (``--cage-starts``) for a study of single cages."""

@@ -523,11 +523,9 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     if len(set(names)) != len(names):
         raise InputError("candidate experiments need distinct names")
     ctx = Context.of(settings, draws, sigma, params, census, calibration, progress)
-    # The units' plans on as many threads as the execution leaves each (the key and the
-    # results do not depend on it).
-    threads = settings.execution.unit_threads(settings.ocp.threads)
-    unit_ctx = replace(ctx, settings=replace(settings, ocp=replace(settings.ocp,
-                                                                   threads=threads)))
+    # The key comes from the settings as given; the units run on their own threads.
+    unit_ctx = replace(ctx, settings=replace(settings,
+                                             ocp=settings.ocp.for_units(settings.execution)))
     units = [(f"{d.name}_{j:03d}", (unit_ctx, c, d, j)) for c, d in enumerate(candidates)
              for j in range(settings.outcomes)]
     digest = hashlib.sha256(ctx.key.encode())

@@ -27,7 +27,7 @@ from ..model.census import CensusData, Experiment
 from ..model.observation import OBSERVED_COLUMNS, ObservationPairs, measure
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
-from ..model.simulate import BatchSimulator
+from ..model.simulate import DEFAULT_THREADS, BatchSimulator
 from .control import EGG
 
 
@@ -66,7 +66,7 @@ def running_cage(census: CensusData, name: str | None, n_days: int) -> Experimen
 
 
 def cage_log_likelihood(exp: Experiment, draws: ParameterDraws, params: ParameterSet,
-                        egg_sigma_log: np.ndarray, threads: int = 2) -> np.ndarray:
+                        egg_sigma_log: np.ndarray, threads: int = DEFAULT_THREADS) -> np.ndarray:
     """log L of the running cage's census under each draw (its cage effect applied), the
     draws simulated over ``threads``."""
     pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
@@ -77,7 +77,8 @@ def cage_log_likelihood(exp: Experiment, draws: ParameterDraws, params: Paramete
 
 
 def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.ndarray,
-                      params: ParameterSet, samples: int, seed: int, threads: int = 2) -> Update:
+                      params: ParameterSet, samples: int, seed: int,
+                      threads: int = DEFAULT_THREADS) -> Update:
     """The fast path: posterior draws reweighted by this cage's likelihood, its own cage
     effect integrated over ``samples`` standard-normal effects per draw (simulated over
     ``threads``)."""

@@ -20,7 +20,7 @@ from scipy.special import logsumexp
 from ..model.census import CensusData, Experiment, ExperimentDesign
 from ..model.observation import ObservationPairs, measure
 from ..model.parameters import ParameterSet
-from ..model.simulate import BatchSimulator
+from ..model.simulate import DEFAULT_THREADS, BatchSimulator
 from .posterior import ParameterDraws
 
 
@@ -48,7 +48,7 @@ class EffectIntegral:
 
     @classmethod
     def of(cls, design: ExperimentDesign, draws: ParameterDraws, params: ParameterSet,
-           nodes: int, threads: int = 2) -> EffectIntegral:
+           nodes: int, threads: int = DEFAULT_THREADS) -> EffectIntegral:
         z = np.linspace(-4.5, 4.5, nodes) if draws.cage_sd is not None else np.zeros(1)
         each = np.repeat(np.arange(len(draws)), z.size)
         cages = draws.subset(each).with_cage_effects(np.tile(z, len(draws)), draws.source)

@@ -213,6 +213,11 @@ def reference_trajectory(schedule: Schedule, theta: np.ndarray,
     return Trajectory(schedule, np.array(states))
 
 
+#: Threads compiled maps run over unless told otherwise (this machine's 2 cores; units on
+#: several workers get fewer: :meth:`bsf_robust.core.parallel.Execution.unit_threads`).
+DEFAULT_THREADS = 2
+
+
 class BatchSimulator:
     """Simulates many parameter sets (and, optionally, schedules) at once.
 
@@ -225,7 +230,7 @@ class BatchSimulator:
     chunk_size = 1024
 
     def __init__(self, n_days: int, options: ModelOptions = ModelOptions(),
-                 integrator: Integrator = DEFAULT_INTEGRATOR, threads: int = 2,
+                 integrator: Integrator = DEFAULT_INTEGRATOR, threads: int = DEFAULT_THREADS,
                  jit: bool | None = None):
         self.n_days = n_days
         self.threads = threads
