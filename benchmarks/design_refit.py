@@ -13,7 +13,7 @@ NUTS posterior's new cages (the decision both would take, valued by the better p
 Writes benchmarks/design_refit.json. ``--laplace-only --cage-coordinates
 noncentred,centred`` compares only the refit's k-hat and ESS in the two cage-effect
 coordinates (CalibrationSettings.cage_coordinates) on the same outcomes
-(benchmarks/design_refit_coordinates.json), ``--limb-coordinates softplus,rate`` those of the
+(benchmarks/design_refit_coordinates.json), ``--limb-coordinates softplus,log`` those of the
 curve limbs.
 """
 
@@ -78,11 +78,10 @@ def grown_censuses(args):
                             census.provenance, f"census + outcome {j}"), params, settings
 
 
-def census_mode(args, settings: CalibrationSettings) -> dict:
-    """The Laplace mode of the posterior's own census: where the design's refits start."""
-    _, _, idata = load_posterior(Path(args.posterior))
-    cal = Calibration(census_of(idata), settings, paper_parameters())
-    return cal.point_at(cal.laplace()[0])
+def census_modes(args, variants: list[CalibrationSettings]) -> list[dict | None]:
+    """The Laplace mode of the posterior's own census in each variant's coordinates."""
+    census = census_of(load_posterior(Path(args.posterior))[2])
+    return [Calibration(census, v, paper_parameters()).mode_point() for v in variants]
 
 
 def laplace_only(args) -> None:
@@ -91,7 +90,7 @@ def laplace_only(args) -> None:
     variants = [CalibrationSettings(cage_coordinates=coords, limb_coordinates=limbs)
                 for coords in args.cage_coordinates.split(",")
                 for limbs in args.limb_coordinates.split(",")]
-    modes = [census_mode(args, v) for v in variants]
+    modes = census_modes(args, variants)
     for j, grown, params, settings in grown_censuses(args):
         for variant, mode in zip(variants, modes, strict=True):
             coords, limbs = variant.cage_coordinates, variant.limb_coordinates
@@ -117,7 +116,7 @@ def main() -> None:
     parser.add_argument("--cage-coordinates", default="centred")
     parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
                         help="with --laplace-only: limb coordinates to compare, e.g. "
-                             "softplus,rate")
+                             "softplus,log")
     parser.add_argument("--laplace-only", action="store_true",
                         help="the refit's k-hat and ESS only (no NUTS, no plans)")
     parser.add_argument("--out", default="benchmarks/design_refit.json")
@@ -127,7 +126,7 @@ def main() -> None:
         return
     rows = []
     variant = CalibrationSettings(cage_coordinates=args.cage_coordinates)
-    mode = census_mode(args, variant)
+    (mode,) = census_modes(args, [variant])
     for j, grown, params, settings in grown_censuses(args):
         clock = time.perf_counter()
         cal = Calibration(grown, variant, params)

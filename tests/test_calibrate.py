@@ -313,8 +313,9 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
                                rtol=1e-12)
 
 
-@pytest.mark.parametrize("options", [{}, {"cage_coordinates": "noncentred"},
-                                     {"likelihood": "beta-binomial"}])
+@pytest.mark.parametrize("options", [
+    {}, pytest.param({"cage_coordinates": "noncentred"}, marks=pytest.mark.slow),
+    pytest.param({"likelihood": "beta-binomial"}, marks=pytest.mark.slow)])
 def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, paper, options):
     """``raveled_start`` (the design's refits start at the census's mode): a point of the
     model of the first cage alone, carried into the two-cage model, keeps every value and
@@ -336,6 +337,7 @@ def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, pap
         np.testing.assert_array_equal(both[name], expected)
     with pytest.raises(ValueError):
         one.raveled_start(two.model.initial_point())  # more cages than the model has
+    assert two.raveled_start(None) is None  # no mode: laplace() starts at the prior centre
 
 
 @pytest.mark.slow
@@ -351,6 +353,7 @@ def test_laplace_draws_are_the_gaussian_at_the_mode(small_calibration):
     assert found
     draws, log_w, at = cal.laplace_draws(n, seed=3)
     np.testing.assert_array_equal(at, mode)
+    np.testing.assert_array_equal(DictToArrayBijection.map(cal.mode_point()).data, mode)
     offsets, at_ = {}, 0
     for name, _, size, _ in DictToArrayBijection.map(cal.model.initial_point()).point_map_info:
         offsets[name], at_ = at_, at_ + size

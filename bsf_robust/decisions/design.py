@@ -399,10 +399,9 @@ def _census_mode(ctx: Context) -> dict | None:
 
     if ctx.key not in _CENSUS_MODES:
         _CENSUS_MODES.clear()
-        cal = Calibration(ctx.census, ctx.calibration, ctx.params)
-        mode, _, found = cal.laplace()
         # Without a mode the refits search from the prior centre, as their own fallback.
-        _CENSUS_MODES[ctx.key] = cal.point_at(mode) if found else None
+        _CENSUS_MODES[ctx.key] = Calibration(ctx.census, ctx.calibration,
+                                             ctx.params).mode_point()
     return _CENSUS_MODES[ctx.key]
 
 
@@ -428,10 +427,9 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
         _REFITS[key] = Calibration(census, ctx.calibration, ctx.params, shared=True)
     cal = _REFITS[key]
     cal.observe(census)
-    mode = _census_mode(ctx)
     draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
                                         (ctx.settings.seed * 1000 + c) * 1000 + j,
-                                        None if mode is None else cal.raveled_start(mode))
+                                        cal.raveled_start(_census_mode(ctx)))
     w, khat, _ = psis(log_w)
     keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
     return draws.subset(keep), _normalised(w[keep]), khat

@@ -467,6 +467,13 @@ class Calibration:
         cov = (vectors / np.maximum(eigenvalues, 1e-2)) @ vectors.T
         return mode, cov, True
 
+    def mode_point(self) -> dict | None:
+        """The Laplace mode (:meth:`laplace`, from the prior centre) as the model's point,
+        None where no mode is found: where refits of a census grown from this one start
+        (:meth:`raveled_start`)."""
+        mode, _, found = self.laplace()
+        return self.point_at(mode) if found else None
+
     def laplace_draws(self, n: int, seed: int, start: np.ndarray | None = None
                       ) -> tuple[ParameterDraws, np.ndarray, np.ndarray]:
         """``n`` draws of the Laplace approximation (:meth:`laplace`) as parameter draws, and
@@ -492,11 +499,13 @@ class Calibration:
         """The raveled sampler point ``x`` as the model's point (a dict by value variable)."""
         return DictToArrayBijection.rmap(RaveledVars(x, self._point_info))
 
-    def raveled_start(self, point: dict) -> np.ndarray:
+    def raveled_start(self, point: dict | None) -> np.ndarray | None:
         """A raveled start from a point of a model of fewer cages (another census, whose
         experiments come first in this one's, as the design's refits append theirs): its
         values, and this model's initial point for the cages it lacks (their effects at the
-        prior's centre)."""
+        prior's centre); None for no point (:meth:`laplace` then starts at the prior centre)."""
+        if point is None:
+            return None
         if point.keys() != self._initial_point.keys():
             raise ValueError(f"a point of other variables: {sorted(point)}")
         start = {}

@@ -151,6 +151,11 @@ def _ci(d: dict, digits: int = 4) -> str:
     return f"{d['ci_low']:.{digits}g} .. {d['ci_high']:.{digits}g}"
 
 
+def _mean_ci(d: dict, spec: str = ".4g") -> str:
+    """A design figure ``{"mean", "ci": [low, high]}`` as "mean (low .. high)"."""
+    return f"{d['mean']:{spec}} ({d['ci'][0]:.3g} .. {d['ci'][1]:.3g})"
+
+
 def render(run: RunArtefacts, provenance: dict[str, str] | None = None,
            settings: ReportSettings = ReportSettings()) -> ReportArtefact:
     """The report of a run, every number and setting from its artefacts."""
@@ -457,14 +462,9 @@ value in the objective.
                "cost (mg)", "cost (objective)", "net value (objective, 95 % CI)",
                "max k-hat", "refits (untrusted)", "failed plans"], [
         [r["name"], f"{max(r['temperature_c']):g}",
-         f"{r['evsi_egg_mass_mg']['mean']:.2f} ({r['evsi_egg_mass_mg']['ci'][0]:.3g} .. "
-         f"{r['evsi_egg_mass_mg']['ci'][1]:.3g})",
-         f"{r['evsi_mean_objective']['mean']:.4g} ({r['evsi_mean_objective']['ci'][0]:.3g}"
-         f" .. {r['evsi_mean_objective']['ci'][1]:.3g})",
+         _mean_ci(r["evsi_egg_mass_mg"], ".2f"), _mean_ci(r["evsi_mean_objective"]),
          _f(r["information_gain"].get("T_let_egg"), 3), _f(r["cost_egg_mass_mg"]),
-         f"{r['cost_objective']:.4g}",
-         f"{r['net_value_objective']['mean']:.4g} ({r['net_value_objective']['ci'][0]:.3g}"
-         f" .. {r['net_value_objective']['ci'][1]:.3g})",
+         f"{r['cost_objective']:.4g}", _mean_ci(r["net_value_objective"]),
          _f(r["max_khat"], 2), f"{r['refits']}/{r['outcomes']} ({r['untrusted']})",
          str(r["failed_plans"])]
         for r in s["candidates"]])
