@@ -10,10 +10,12 @@ dT_egg and the hot cage's effect), and the posterior geometry in the sampler's c
 correlations of the egg limb, k_ovi, cage_sd and the hot cage's effect, how much of each one a
 quadratic in the others explains beyond a straight line (a curved ridge), and the log density's
 Hessian at posterior draws whitened by their covariance (the largest eigenvalue's spread over the
-draws: the curvature a fixed mass matrix cannot follow). ``--coordinates log,softplus`` runs
-the first limb coordinates and today's side by side (CalibrationSettings.limb_coordinates),
-``--cage-coordinates noncentred,centred`` the cage effects' (cage_coordinates),
-``--target-accept`` NUTS's target acceptance rate, ``--seed`` the sampler's seed.
+draws: the curvature a fixed mass matrix cannot follow). ``--variants`` lists the sampler's
+coordinates to run side by side as ``limbs:cages`` pairs (CalibrationSettings.limb_coordinates
+and cage_coordinates; the same posterior in each): by default the first design (log limbs,
+non-centred cages), the centred cages of 2026-12-15, and today's default (softplus limbs,
+aligned cages). ``--target-accept`` is NUTS's target acceptance rate, ``--seed`` the sampler's
+seed. The JSON is written afresh with this run's records alone.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from pymc.blocking import DictToArrayBijection
 
+from bsf_robust.core.io import current_source
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
@@ -52,32 +55,6 @@ def with_hot_cage(census: CensusData, temperature_c: float, seed: int = 7) -> Ce
                       f"{census.source} + {HOT} at {temperature_c:g} C")
 
 
-def geometry(idata) -> dict:
-    """Correlations and curvature of the posterior in the sampler's coordinates."""
-    post = idata.posterior
-    effect = post["cage_effect"]
-    cols = {"log_dT_egg": np.log(post["dT_egg"].values.ravel()),
-            "log_margin_egg": np.log(post["T_let_egg_margin"].values.ravel()),
-            "log_k_ovi": np.log(post["k_ovi"].values.ravel()),
-            "log_cage_sd": np.log(post["cage_sd"].values.ravel())}
-    if HOT in effect["experiment"].values:
-        cols["log_effect_hot"] = np.log(effect.sel(experiment=HOT).values.ravel())
-    names = list(cols)
-    x = np.column_stack([cols[n] for n in names])
-    out = {"names": names, "correlation": np.round(np.corrcoef(x.T), 3).tolist(),
-           "r2_linear": {}, "r2_quadratic": {}}
-    for k, name in enumerate(names):
-        others = np.delete(x, k, axis=1)
-        linear = np.column_stack([np.ones(len(x)), others])
-        pairs = [others[:, i] * others[:, j] for i in range(others.shape[1])
-                 for j in range(i, others.shape[1])]
-        quadratic = np.column_stack([linear, *pairs])
-        for key, design in (("r2_linear", linear), ("r2_quadratic", quadratic)):
-            beta, *_ = np.linalg.lstsq(design, x[:, k], rcond=None)
-            out[key][name] = round(float(1 - np.var(x[:, k] - design @ beta) / np.var(x[:, k])), 3)
-    return out
-
-
 #: The sampler's transforms of positive variables, on numbers.
 FORWARD = {"log": np.log, "softplus": lambda v: np.log(np.expm1(v))}
 
@@ -93,21 +70,51 @@ def sampler_point(cal, post, chain: int, draw: int) -> np.ndarray:
     return DictToArrayBijection.map(point).data
 
 
-def whitened_curvature(cal, idata, points: int = 16, seed: int = 0) -> dict:
-    """The log density's Hessian at ``points`` posterior draws, whitened by the draws'
-    covariance (what an ideal fixed dense mass matrix sees): NUTS's step size is set by the
-    largest eigenvalue where it is largest, so the spread of lambda_max over the draws is
-    the curvature no fixed metric follows. Also the coordinates of the top eigenvector at
-    the worst draw."""
+def sampler_draws(cal, idata, per_chain: int = 250) -> tuple[np.ndarray, list[str]]:
+    """About ``per_chain`` draws of every chain in the sampler's raveled unconstrained
+    coordinates, and each column's label (``name[experiment]`` for the cage vector)."""
     post = idata.posterior
     chains, draws = post.sizes["chain"], post.sizes["draw"]
-    every = [(c, d) for c in range(chains) for d in range(0, draws, max(draws // 250, 1))]
-    x = np.array([sampler_point(cal, post, c, d) for c, d in every])
+    x = np.array([sampler_point(cal, post, c, d) for c in range(chains)
+                  for d in range(0, draws, max(draws // per_chain, 1))])
+    experiments = [e.name for e in cal.census]
+    info = DictToArrayBijection.map(cal._initial_point).point_map_info
+    labels = [f"{name}[{experiments[i]}]" if size > 1 else name for name, _, size, _ in info
+              for i in range(size)]
+    return x, labels
+
+
+def geometry(x: np.ndarray, labels: list[str]) -> dict:
+    """Correlations of the egg limb, k_ovi, cage_sd and the hot cage's coordinate in the
+    sampler's coordinates (whichever transforms the variant uses), and how much of each one a
+    quadratic in the others explains beyond a straight line (a curved ridge)."""
+    wanted = ("dT_egg_", "T_let_egg_margin_", "k_ovi_", "cage_sd_", f"[{HOT}]")
+    names = [next(label for label in labels if w in label) for w in wanted
+             if any(w in label for label in labels)]
+    x = x[:, [labels.index(n) for n in names]]
+    out = {"names": names, "correlation": np.round(np.corrcoef(x.T), 3).tolist(),
+           "r2_linear": {}, "r2_quadratic": {}}
+    for k, name in enumerate(names):
+        others = np.delete(x, k, axis=1)
+        linear = np.column_stack([np.ones(len(x)), others])
+        pairs = [others[:, i] * others[:, j] for i in range(others.shape[1])
+                 for j in range(i, others.shape[1])]
+        quadratic = np.column_stack([linear, *pairs])
+        for key, design in (("r2_linear", linear), ("r2_quadratic", quadratic)):
+            beta, *_ = np.linalg.lstsq(design, x[:, k], rcond=None)
+            out[key][name] = round(float(1 - np.var(x[:, k] - design @ beta) / np.var(x[:, k])), 3)
+    return out
+
+
+def whitened_curvature(cal, x: np.ndarray, labels: list[str], points: int = 16,
+                       seed: int = 0) -> dict:
+    """The log density's Hessian at ``points`` of the posterior draws ``x`` (sampler
+    coordinates), whitened by the draws' covariance (what an ideal fixed dense mass matrix
+    sees): NUTS's step size is set by the largest eigenvalue where it is largest, so the
+    spread of lambda_max over the draws is the curvature no fixed metric follows. Also the
+    coordinates of the top eigenvector at the worst draw."""
     w, v = np.linalg.eigh(np.cov(x.T))
     half = v @ np.diag(np.sqrt(np.maximum(w, 0))) @ v.T
-    info = DictToArrayBijection.map(cal._initial_point).point_map_info
-    labels = [f"{name}[{i}]" if size > 1 else name for name, _, size, _ in info
-              for i in range(size)]
     rng = np.random.default_rng(seed)
     largest, smallest, tops = [], [], []
     for k in rng.choice(len(x), points, replace=False):
@@ -161,6 +168,7 @@ def run(census: CensusData, settings: CalibrationSettings) -> dict:
     stats = idata.sample_stats
     ess = summary["ess_bulk"]
     hot = f"cage_effect[{HOT}]"
+    x, labels = sampler_draws(cal, idata)
     return {"seconds": round(seconds, 1),
             "steps_per_draw": round(float(stats["n_steps"].mean()), 1),
             "divergences": int(stats["diverging"].sum()),
@@ -175,7 +183,7 @@ def run(census: CensusData, settings: CalibrationSettings) -> dict:
             "dT_egg": [round(float(idata.posterior["dT_egg"].mean()), 2),
                        round(float(idata.posterior["dT_egg"].std()), 2)],
             "step_size": round(float(stats["step_size"].mean()), 4),
-            "geometry": geometry(idata), "curvature": whitened_curvature(cal, idata),
+            "geometry": geometry(x, labels), "curvature": whitened_curvature(cal, x, labels),
             "decision": plan_and_band(idata)}
 
 
@@ -186,11 +194,9 @@ def main() -> None:
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--hot-c", type=float, default=35.0)
     parser.add_argument("--cases", default="plain,hot")
-    parser.add_argument("--coordinates", default="log,softplus",
-                        help="limb coordinates to compare (CalibrationSettings.limb_coordinates)")
-    parser.add_argument("--cage-coordinates", default="noncentred",
-                        help="cage-effect coordinates to compare "
-                             "(CalibrationSettings.cage_coordinates)")
+    parser.add_argument("--variants", default="log:noncentred,softplus:centred,softplus:aligned",
+                        help="limbs:cages coordinate pairs to run side by side "
+                             "(CalibrationSettings.limb_coordinates, cage_coordinates)")
     parser.add_argument("--target-accept", type=float,
                         default=CalibrationSettings().target_accept)
     parser.add_argument("--seed", type=int, default=CalibrationSettings().seed,
@@ -201,19 +207,14 @@ def main() -> None:
     census = CensusData.load(DATA)
     data = {"plain": census, "hot": with_hot_cage(census, args.hot_c)}
     out = Path(args.out)
-    results = json.loads(out.read_text()) if out.exists() else {}
-    runs = [(which, coords, cages) for which in args.cases.split(",")
-            for coords in args.coordinates.split(",")
-            for cages in args.cage_coordinates.split(",")]
+    results = {"settings": vars(args), "source": current_source()}
+    runs = [(which, *variant.split(":")) for which in args.cases.split(",")
+            for variant in args.variants.split(",")]
     for which, coords, cages in runs:
         settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
                                        limb_coordinates=coords, cage_coordinates=cages,
                                        target_accept=args.target_accept, seed=args.seed)
-        # The first runs (non-centred cages) keep their keys.
-        key = (f"{which}:{coords}:{args.chains}x{args.tune}+{args.draws}"
-               + ("" if cages == "noncentred" else f":{cages}")
-               + ("" if args.target_accept == 0.9 else f":accept{args.target_accept:g}")
-               + ("" if args.seed == CalibrationSettings().seed else f":seed{args.seed}"))
+        key = f"{which}:{coords}:{cages}"
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "

@@ -284,7 +284,7 @@ def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_censu
 
 
 
-def test_draws_at_a_point_are_that_points_values(small_calibration, small_census):
+def test_draws_at_a_point_are_that_points_values(small_census, paper):
     """The Laplace refit's draws (``draws_at``): the rate constants, cage_sd and the cage
     effects of a raveled sampler point are the exponentials of its log coordinates, the same
     point gives the same draw, and the log density ``laplace_draws`` weighs by is the
@@ -292,7 +292,8 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
     from an unseeded stream whatever the point: refitted outcomes were prior draws.)"""
     from pymc.blocking import DictToArrayBijection
 
-    cal = small_calibration
+    # Centred: the effects are exp of the coordinate (aligned ones: the test below).
+    cal = Calibration(small_census, replace(TINY, cage_coordinates="centred"), paper)
     start = cal.model.initial_point()
     points = []
     for shift in (0.0, 0.0, 0.1, -0.2):
@@ -315,6 +316,7 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
 
 @pytest.mark.parametrize("options", [
     {}, pytest.param({"cage_coordinates": "noncentred"}, marks=pytest.mark.slow),
+    pytest.param({"cage_coordinates": "centred"}, marks=pytest.mark.slow),
     pytest.param({"likelihood": "beta-binomial"}, marks=pytest.mark.slow)])
 def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, paper, options):
     """``raveled_start`` (the design's refits start at the census's mode): a point of the
@@ -537,3 +539,41 @@ def test_centred_and_noncentred_cage_effects_are_one_density(small_census, paper
         float(logp["noncentred"](point)) - len(small_census) * np.log(0.2), rel=1e-10)
     assert Settings.of_manifest({}).cage_coordinates == "noncentred"
     assert Settings.of_manifest({"cage_coordinates": "centred"}).cage_coordinates == "centred"
+
+
+def test_aligned_cage_effects_are_the_centred_density(paper):
+    """cage_coordinates="aligned" samples level = log(effect) + shift, the shift being the
+    log of the egg curve's sum over the cage's days against the base curve's (here from
+    LoganCurve itself, for a cage at 25 C and one at 35 C where the limb acts): at matching
+    points the log density is the centred one (unit Jacobian), and the effects the same."""
+    from pymc.blocking import DictToArrayBijection
+
+    from bsf_robust.model.census import ExperimentDesign
+    from bsf_robust.model.parameters import Cage
+    from bsf_robust.model.schedule import Schedule
+
+    hot = ExperimentDesign("hot", Cage("water", 500, 500), Schedule.constant(35.0, 12.0, 14))
+    census = synthesize((default_designs()[0], hot), paper, seed=3)
+    models = {c: Calibration(census, CalibrationSettings(cage_coordinates=c), paper)
+              for c in ("centred", "aligned")}
+    rng = np.random.default_rng(5)
+    centred = models["centred"].model.initial_point()
+    centred["cage_sd_log__"] = np.log(0.2)
+    centred["cage_log_effect"] = 0.2 * rng.normal(size=len(census))
+    centred["T_let_egg_margin_softplus__"] = np.log(np.expm1(4.0))
+    centred["dT_egg_softplus__"] = np.log(np.expm1(3.0))
+    x = np.array([DictToArrayBijection.map(centred).data])
+    limb = models["centred"].draws_at(x, "test")
+    egg = replace(paper.curve("egg"), T_let=float(limb.values[0, limb.names.index("T_let_egg")]),
+                  dT=3.0)
+    shift = [np.log(egg(e.schedule.temperature_c).sum()
+                    / paper.curve("egg")(e.schedule.temperature_c).sum()) for e in census]
+    assert shift[1] < -0.2 and -0.01 < shift[0] < 0  # the limb acts at 35 C, hardly at 25 C
+    aligned = {k: v for k, v in centred.items() if k != "cage_log_effect"}
+    aligned["cage_egg_level"] = centred["cage_log_effect"] + np.array(shift)
+    logp = {c: m.model.compile_logp() for c, m in models.items()}
+    assert float(logp["aligned"](aligned)) == pytest.approx(float(logp["centred"](centred)),
+                                                            rel=1e-10)
+    x_aligned = np.array([DictToArrayBijection.map(aligned).data])
+    np.testing.assert_allclose(models["aligned"].draws_at(x_aligned, "test").cage_effects,
+                               limb.cage_effects, rtol=1e-10)

@@ -36,8 +36,10 @@ from ..model.compiled import PortableFunction
 from ..model.equations import (
     GUARD_TEMPERATURES_C,
     LOGAN_CURVES,
+    LOGAN_FIELDS,
     N_THETA,
     THETA_INDEX,
+    logan10,
     logan10_draws,
     logan_denominator,
     logan_t_let_max,
@@ -53,6 +55,7 @@ from ..model.parameters import ParameterSet, paper_parameters
 from ..model.simulate import BatchSimulator, day_step, horizon_function
 from .posterior import ParameterDraws
 from .priors import (
+    CAGE_COORDINATE_NAMES,
     CAGE_EFFECT_NAME,
     CAGE_EFFECT_ON,
     CAGE_SD_NAME,
@@ -281,12 +284,24 @@ class Calibration:
                 if s.cage_coordinates == "noncentred":
                     # The effects' scale and their shape sampled apart: no funnel when
                     # cage_sd is small and the data say little of each cage.
-                    z = pm.Normal("cage_z", 0.0, 1.0, dims="experiment")
+                    z = pm.Normal(CAGE_COORDINATE_NAMES["noncentred"], 0.0, 1.0,
+                                  dims="experiment")
                     log_effect = cage_sd * z
-                else:
+                elif s.cage_coordinates == "centred":
                     # Centred: where each cage's eggs pin its effect, the non-centred z is
                     # log(effect) / cage_sd, a banana in (z, cage_sd).
-                    log_effect = pm.Normal("cage_log_effect", 0.0, cage_sd, dims="experiment")
+                    log_effect = pm.Normal(CAGE_COORDINATE_NAMES["centred"], 0.0, cage_sd,
+                                           dims="experiment")
+                else:
+                    # Aligned: what a cage's eggs pin is log(effect) plus the log egg curve
+                    # at its temperatures. Above the data that curve bends with the limb, so
+                    # in (log effect, T_let_egg) the pinned set is a narrow bent ridge; in
+                    # (level, T_let_egg) it is a straight line. level ~ N(shift, cage_sd)
+                    # and log effect = level - shift is the same prior (unit Jacobian).
+                    shift = self._egg_level_shift(made)
+                    level = pm.Normal(CAGE_COORDINATE_NAMES["aligned"], shift, cage_sd,
+                                      dims="experiment")
+                    log_effect = level - shift
                 effect = pm.Deterministic(CAGE_EFFECT_NAME, pt.exp(log_effect),
                                           dims="experiment")
                 j = list(names).index(CAGE_EFFECT_ON)
@@ -299,6 +314,23 @@ class Calibration:
             pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma, self.shared,
                              dispersion)
         return model
+
+    def _egg_level_shift(self, made: dict):
+        """Per cage, how far the egg curve (Eq. 1, its sampled fields from ``made``) moves
+        the cage's log egg output from the base set's: ``log sum_d r_egg(T_d)`` minus the
+        same at the base curve, over the days of its schedule (Eq. 21 lays eggs at
+        ``r_egg k_ovi`` per fertile female). Without sampled egg-curve fields, zeros."""
+        fixed = self.base.curve("egg")
+        fields = {f: made.get(f"{f}_egg", getattr(fixed, f)) for f in LOGAN_FIELDS}
+        days = max(len(e.schedule.temperature_c) for e in self.census)
+        temps = np.full((len(self.census), days), fixed.T_R)
+        weight = np.zeros_like(temps)
+        for j, e in enumerate(self.census):
+            temps[j, :len(e.schedule.temperature_c)] = e.schedule.temperature_c
+            weight[j, :len(e.schedule.temperature_c)] = 1.0
+        rate = logan10(temps, *(fields[f] for f in LOGAN_FIELDS), exp=pt.exp)
+        return (pt.log(pt.sum(weight * rate, axis=1))
+                - np.log(np.sum(weight * fixed(temps), axis=1)))
 
     def _t_let(self, name: str, mu: float, sigma: float, made: dict):
         """A curve's lethal temperature: the positivity bound given the curve's other fields

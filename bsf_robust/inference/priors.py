@@ -23,6 +23,10 @@ EGG_SIGMA_NAME = "egg_sigma_log"
 DEATH_DISPERSION_NAME = "death_dispersion"
 CAGE_SD_NAME = "cage_sd"
 CAGE_EFFECT_NAME = "cage_effect"
+#: The variable each choice of CalibrationSettings.cage_coordinates samples per cage:
+#: log(effect) plus its egg-curve shift, log(effect), or log(effect) / cage_sd.
+CAGE_COORDINATE_NAMES = {"aligned": "cage_egg_level", "centred": "cage_log_effect",
+                         "noncentred": "cage_z"}
 #: The rate constant a cage's fecundity effect multiplies.
 CAGE_EFFECT_ON = "k_ovi"
 
@@ -83,12 +87,14 @@ class CalibrationSettings(Settings):
                                 "pools the cages")
     cage_sd_prior: float = option(0.3, "scale of the half-normal prior of cage_sd", above=0.0)
     cage_coordinates: str = option(
-        "centred", "the sampler's coordinates of the cage effects: 'centred' samples "
-        "log(effect) itself, better where each cage has many days of eggs (they pin its "
-        "effect, and the non-centred z = log(effect) / cage_sd bends into a banana with "
-        "cage_sd: a third fewer leapfrog steps on the shipped census plus a hot cage); "
-        "'noncentred' samples z, better where the data say little of each cage (no funnel)",
-        choices=("centred", "noncentred"))
+        "aligned", "the sampler's coordinates of the cage effects (the prior is the same): "
+        "'aligned' samples each cage's log effect plus the log egg curve at its "
+        "temperatures, what its eggs pin, so a cage above the data does not bend that into "
+        "a narrow ridge with T_let_egg (on the shipped census plus a hot cage: a tenth of "
+        "the divergences and six times the ESS of 'centred'); 'centred' samples "
+        "log(effect) itself; 'noncentred' samples z = log(effect) / cage_sd, better where "
+        "the data say little of each cage (no funnel), a banana with cage_sd where they do",
+        choices=tuple(CAGE_COORDINATE_NAMES))
     likelihood: str = option(
         "binomial", "deaths of a census day: 'binomial' survivors of the previous count, or "
         "'beta-binomial' with an estimated intra-cage correlation death_dispersion (cage-level "

@@ -12,7 +12,12 @@ from ...core.progress import Progress, say
 from ...core.settings import to_dict
 from ...inference.plausibility import plausibility
 from ...inference.posterior import ParameterDraws
-from ...inference.priors import CAGE_SD_NAME, DEATH_DISPERSION_NAME, LIMB_NAMES
+from ...inference.priors import (
+    CAGE_COORDINATE_NAMES,
+    CAGE_SD_NAME,
+    DEATH_DISPERSION_NAME,
+    LIMB_NAMES,
+)
 from ...model.census import CensusData
 from ...model.equations import (
     CURVE_GRID_C,
@@ -77,7 +82,7 @@ def prior_sensitivity(idata, names) -> dict:
     # The cage effects' own density is the hierarchy's, not a prior: power-scaling it too
     # would tilt cage_sd by cage_sd^(-cages (alpha - 1)) in the centred coordinates and not
     # in the non-centred ones.
-    top = [v for v in idata.log_prior.data_vars if v not in ("cage_z", "cage_log_effect")]
+    top = [v for v in idata.log_prior.data_vars if v not in CAGE_COORDINATE_NAMES.values()]
     prior = az.psens(idata, component="prior", component_var_names=top,
                      var_names=list(names))
     likelihood = az.psens(idata, component="likelihood", component_var_names="census",
