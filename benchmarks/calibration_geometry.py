@@ -14,8 +14,9 @@ draws: the curvature a fixed mass matrix cannot follow). ``--variants`` lists th
 coordinates to run side by side as ``limbs:cages`` pairs (CalibrationSettings.limb_coordinates
 and cage_coordinates; the same posterior in each): by default the first design (log limbs,
 non-centred cages), the centred cages of 2026-12-15, and today's default (softplus limbs,
-aligned cages). ``--target-accept`` is NUTS's target acceptance rate, ``--seed`` the sampler's
-seed. The JSON is written afresh with this run's records alone.
+aligned cages). ``--target-accept`` is NUTS's target acceptance rate, ``--seeds`` the sampler's
+seeds (``--seeds 1,2``: more Monte Carlo runs of the same posterior). The JSON is written
+afresh with this run's records alone.
 """
 
 from __future__ import annotations
@@ -199,22 +200,23 @@ def main() -> None:
                              "(CalibrationSettings.limb_coordinates, cage_coordinates)")
     parser.add_argument("--target-accept", type=float,
                         default=CalibrationSettings().target_accept)
-    parser.add_argument("--seed", type=int, default=CalibrationSettings().seed,
-                        help="the sampler's seed (another seed: another Monte Carlo run of "
-                             "the same posterior, e.g. for a divergence rate over runs)")
+    parser.add_argument("--seeds", default=str(CalibrationSettings().seed),
+                        help="the sampler's seeds, comma-separated (other seeds: other Monte "
+                             "Carlo runs of the same posterior, e.g. for a divergence rate)")
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
     census = CensusData.load(DATA)
     data = {"plain": census, "hot": with_hot_cage(census, args.hot_c)}
     out = Path(args.out)
     results = {"settings": vars(args), "source": current_source()}
-    runs = [(which, *variant.split(":")) for which in args.cases.split(",")
-            for variant in args.variants.split(",")]
-    for which, coords, cages in runs:
+    runs = [(which, *variant.split(":"), int(seed)) for which in args.cases.split(",")
+            for variant in args.variants.split(",") for seed in args.seeds.split(",")]
+    for which, coords, cages, seed in runs:
         settings = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains,
                                        limb_coordinates=coords, cage_coordinates=cages,
-                                       target_accept=args.target_accept, seed=args.seed)
-        key = f"{which}:{coords}:{cages}"
+                                       target_accept=args.target_accept, seed=seed)
+        key = f"{which}:{coords}:{cages}" + (
+            "" if seed == CalibrationSettings().seed else f":seed{seed}")
         results[key] = run(data[which], settings)
         r = results[key]
         print(f"{key}: {r['seconds']} s, {r['steps_per_draw']} steps/draw, {r['divergences']} "

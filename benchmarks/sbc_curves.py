@@ -25,7 +25,7 @@ import pymc as pm
 from bsf_robust.core.parallel import Execution, run_units
 from bsf_robust.inference.calibrate import Calibration, calibrate
 from bsf_robust.inference.posterior import ParameterDraws
-from bsf_robust.inference.priors import LIMB_NAMES, CalibrationSettings
+from bsf_robust.inference.priors import CAGE_COORDINATE_NAMES, LIMB_NAMES, CalibrationSettings
 from bsf_robust.model.census import default_designs, synthesize
 from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES
 from bsf_robust.model.parameters import paper_parameters
@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
                         choices=("softplus", "log"))
     parser.add_argument("--cage-coordinates", default=CalibrationSettings().cage_coordinates,
-                        choices=("centred", "noncentred"))
+                        choices=tuple(CAGE_COORDINATE_NAMES))
     parser.add_argument("--out", default="benchmarks/sbc_curves.json",
                         help="coverage per parameter, added under the run's settings")
     parser.add_argument("--workers", type=int, default=1,
@@ -116,7 +116,8 @@ def main() -> None:
         "rank_mean": {n: round(float(ranks[:, j].mean()), 3) for j, n in enumerate(WATCHED)},
         "all": [float(in50.mean()), float(in90.mean())],
         "divergences": [row["divergences"] for row in rows],
-        "max_r_hat": round(max(row["max_r_hat"] for row in rows), 3)}
+        "max_r_hat_per_replicate": [round(row["max_r_hat"], 3) for row in rows],
+        "truth_cage_sd": [round(t["cage_sd"], 4) for t in truths]}
     out.write_text(json.dumps(results, indent=1) + "\n")
 
 

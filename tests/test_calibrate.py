@@ -577,3 +577,13 @@ def test_aligned_cage_effects_are_the_centred_density(paper):
     x_aligned = np.array([DictToArrayBijection.map(aligned).data])
     np.testing.assert_allclose(models["aligned"].draws_at(x_aligned, "test").cage_effects,
                                limb.cage_effects, rtol=1e-10)
+    # What the coordinates are for: the hot cage's eggs pin its level, not its effect.
+    # Moving T_let_egg by 2 C at a fixed level changes their log likelihood a tenth as much
+    # as at a fixed effect.
+    eggs = {c: m.model.compile_logp(vars=[m.model["egg_log_increment"]])
+            for c, m in models.items()}
+    change = {}
+    for c, point in (("centred", centred), ("aligned", aligned)):
+        moved = dict(point, T_let_egg_margin_softplus__=np.log(np.expm1(6.0)))
+        change[c] = abs(float(eggs[c](moved)) - float(eggs[c](point)))
+    assert change["aligned"] < 0.1 * change["centred"]
