@@ -267,3 +267,33 @@ def test_compare_aggregates_the_refits_and_prefers_the_simplest_of_a_tie(tmp_pat
         "cage_0", "cage_1", "cage_2"}
     assert not summary["clear"] and summary["preferred"] == "binomial"
     assert "binomial" in summary["verdict"] and rows["binomial"]["coverage90"] == 0.9
+
+
+def test_leave_one_cage_out_refits_sample_chains_on_the_cores_a_worker_is_left(
+        tmp_path, monkeypatch, paper):
+    """With --workers 2 on 2 cores each refit samples its chains one after another (PyMC's
+    cores=1); serially on the calibration's own cores."""
+    import bsf_robust.core.parallel as parallel
+    import bsf_robust.workflow.stages.compare as stage
+    from bsf_robust.core.parallel import Execution
+    from bsf_robust.workflow.stages import run_compare
+
+    rng = np.random.default_rng(4)
+    census = synthesize(_designs(2, 4), paper, seed=1)
+    monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
+
+    class Posterior:
+        idata = _fake_idata(rng, rng.normal(-3.0, 0.2, (2, 100, 2, 4)))
+        diagnostics = {"predictive_coverage_90": 0.9, "max_r_hat": 1.0, "divergences": 0}
+
+    cores = []
+    monkeypatch.setattr(stage, "run_calibrate", lambda *a, **k: Posterior())
+    monkeypatch.setattr(stage, "run_units", lambda fn, units, *a: {
+        name: cores.append(args[3].cores) or {
+            "elpd": -1.0, "khat": 0.2, "coverage90": 0.8, "max_r_hat": 1.0,
+            "divergences": 0, "seconds": 0.0} for name, args in units})
+    for execution, expected in ((Execution(), 2), (Execution(workers=2), 1)):
+        cores.clear()
+        run_compare(CompareSettings(models=("binomial", "beta-binomial"),
+                                    execution=execution), census, paper, {})
+        assert cores == [expected] * 4

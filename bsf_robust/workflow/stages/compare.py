@@ -4,7 +4,7 @@ by how well they predict what they were not fitted to (:mod:`bsf_robust.inferenc
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +113,11 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
                      "coverage90": diag["predictive_coverage_90"],
                      "max_r_hat": diag["max_r_hat"], "divergences": diag["divergences"]})
     if settings.method == "loco":
-        units = [(f"{v.name}__{e.name}", (v, e.name, census, settings.calibration, params,
+        # A refit's chains in parallel only on the cores its worker is left (2 workers x 2
+        # chain processes on 2 cores oversubscribe); PyMC's draws do not depend on it.
+        refit = replace(settings.calibration, cores=settings.execution.unit_threads(
+            settings.calibration.cores))
+        units = [(f"{v.name}__{e.name}", (v, e.name, census, refit, params,
                                           settings.effect_nodes))
                  for v in models for e in census]
         say(progress, f"leave-one-cage-out: {len(units)} refits ({len(models)} models x "
