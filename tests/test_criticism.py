@@ -283,8 +283,10 @@ def test_leave_one_cage_out_refits_sample_chains_on_the_cores_a_worker_is_left(
     monkeypatch.setattr(parallel.os, "cpu_count", lambda: 2)
 
     class Posterior:
-        idata = _fake_idata(rng, rng.normal(-3.0, 0.2, (2, 100, 2, 4)))
-        diagnostics = {"predictive_coverage_90": 0.9, "max_r_hat": 1.0, "divergences": 0}
+        def __init__(self):
+            self.idata = _fake_idata(rng, rng.normal(-3.0, 0.2, (2, 100, 2, 4)))
+            self.diagnostics = {"predictive_coverage_90": 0.9, "max_r_hat": 1.0,
+                                "divergences": 0}
 
     cores = []
     monkeypatch.setattr(stage, "run_calibrate", lambda *a, **k: Posterior())
