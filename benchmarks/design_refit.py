@@ -11,7 +11,7 @@ posterior's own census's Laplace mode): the refit's time, k-hat and ESS, and bes
 and the final egg mass a CVaR(0.1) plan over 100 new cages of each posterior lays under the
 NUTS posterior's new cages (the decision both would take, valued by the better posterior).
 Writes benchmarks/design_refit.json. ``--laplace-only --cage-coordinates
-noncentred,centred`` compares only the refit's k-hat and ESS in the two cage-effect
+centred,aligned`` compares only the refit's k-hat and ESS in those cage-effect
 coordinates (CalibrationSettings.cage_coordinates) on the same outcomes
 (benchmarks/design_refit_coordinates.json), ``--limb-coordinates softplus,log`` those of the
 curve limbs.
@@ -113,7 +113,9 @@ def main() -> None:
     parser.add_argument("--candidate", default="constant_38C")
     parser.add_argument("--outcomes", type=int, default=3)
     parser.add_argument("--draws", type=int, default=300)
-    parser.add_argument("--cage-coordinates", default="centred")
+    parser.add_argument("--cage-coordinates", default=CalibrationSettings().cage_coordinates,
+                        help="the refits' cage-effect coordinates (with --laplace-only a "
+                             "comma-separated list to compare, e.g. centred,aligned)")
     parser.add_argument("--limb-coordinates", default=CalibrationSettings().limb_coordinates,
                         help="with --laplace-only: limb coordinates to compare, e.g. "
                              "softplus,log")
