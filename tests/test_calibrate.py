@@ -321,7 +321,8 @@ def test_draws_at_a_point_are_that_points_values(small_census, paper):
 def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, paper, options):
     """``raveled_start`` (the design's refits start at the census's mode): a point of the
     model of the first cage alone, carried into the two-cage model, keeps every value and
-    puts the second cage's effect at the initial point's (the prior centre), in either cage
+    puts the second cage's effect at the prior centre (1; in aligned coordinates its level
+    is the shift at the carried limb, not at the initial point's), in every cage
     coordinates and with a dispersion raveled after the cage vector; a point of another
     layout is refused."""
     from bsf_robust.model.census import CensusData
@@ -330,13 +331,13 @@ def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, pap
     first = CensusData(small_census.experiments[:1], small_census.provenance, "first cage")
     one, two = Calibration(first, settings, paper), Calibration(small_census, settings, paper)
     point = {k: np.asarray(v, dtype=float) + 0.3 for k, v in one.model.initial_point().items()}
-    both = two.point_at(two.raveled_start(point))
-    initial = two.model.initial_point()
-    vectors = [n for n, v in initial.items() if np.ndim(v)]
+    x = two.raveled_start(point)
+    both = two.point_at(x)
+    vectors = [n for n, v in two.model.initial_point().items() if np.ndim(v)]
     assert len(vectors) == 1  # the cage effects, one per experiment
     for name, value in point.items():
-        expected = [value[0], initial[name][1]] if name in vectors else value
-        np.testing.assert_array_equal(both[name], expected)
+        np.testing.assert_array_equal(both[name][:1] if name in vectors else both[name], value)
+    assert two.draws_at(x[None], "start").cage_effects[0, 1] == pytest.approx(1.0, rel=1e-12)
     with pytest.raises(ValueError):
         one.raveled_start(two.model.initial_point())  # more cages than the model has
     assert two.raveled_start(None) is None  # no mode: laplace() starts at the prior centre

@@ -91,7 +91,7 @@ class CalibrationSettings(Settings):
         "'aligned' samples each cage's log effect plus the log egg curve at its "
         "temperatures, what its eggs pin, so a cage above the data does not bend that into "
         "a narrow ridge with T_let_egg (on the shipped census plus a hot cage: a tenth of "
-        "the divergences and six times the ESS of 'centred'); 'centred' samples "
+        "the divergences of 'centred', 2.5 times its smallest ESS); 'centred' samples "
         "log(effect) itself; 'noncentred' samples z = log(effect) / cage_sd, better where "
         "the data say little of each cage (no funnel), a banana with cage_sd where they do",
         choices=tuple(CAGE_COORDINATE_NAMES))

@@ -80,8 +80,8 @@ def prior_sensitivity(idata, names) -> dict:
     import arviz as az
 
     # The cage effects' own density is the hierarchy's, not a prior: power-scaling it too
-    # would tilt cage_sd by cage_sd^(-cages (alpha - 1)) in the centred coordinates and not
-    # in the non-centred ones.
+    # would tilt cage_sd by cage_sd^(-cages (alpha - 1)) in the centred and aligned
+    # coordinates and not in the non-centred ones.
     top = [v for v in idata.log_prior.data_vars if v not in CAGE_COORDINATE_NAMES.values()]
     prior = az.psens(idata, component="prior", component_var_names=top,
                      var_names=list(names))
