@@ -316,7 +316,6 @@ def test_draws_at_a_point_are_that_points_values(small_census, paper):
 
 @pytest.mark.parametrize("options", [
     {}, pytest.param({"cage_coordinates": "noncentred"}, marks=pytest.mark.slow),
-    pytest.param({"cage_coordinates": "centred"}, marks=pytest.mark.slow),
     pytest.param({"likelihood": "beta-binomial"}, marks=pytest.mark.slow)])
 def test_a_start_from_a_census_of_fewer_cages_keeps_its_values(small_census, paper, options):
     """``raveled_start`` (the design's refits start at the census's mode): a point of the

@@ -24,8 +24,8 @@ learning alone brings. Per outcome:
   the calibration's Laplace approximation, importance-corrected to the exact posterior
   (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`). On cages far above
   the data that correction's own k-hat is often above the limit too
-  (benchmarks/design_refit.py at 38 C: 0.67-0.80; its means NUTS's, its egg-limb sd 40-60 %
-  of NUTS's, its plans at most 0.95 mg short of NUTS's): such outcomes are counted as
+  (benchmarks/design_refit.py at 38 C: 0.65-0.73; its means NUTS's, its egg-limb sd 64-85 %
+  of NUTS's, its plans at most 0.94 mg short of NUTS's): such outcomes are counted as
   ``untrusted``, beside the refits.
 * The draws are split, seeded, into a planning half (S new cages resampled by weight) and a
   valuation half (new cages of fixed effects, weighted): a plan is never valued on the
