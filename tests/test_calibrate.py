@@ -284,7 +284,7 @@ def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_censu
 
 
 
-def test_draws_at_a_point_are_that_points_values(small_census, paper):
+def test_draws_at_a_point_are_that_points_values(small_calibration, small_census):
     """The Laplace refit's draws (``draws_at``): the rate constants, cage_sd and the cage
     effects of a raveled sampler point are the exponentials of its log coordinates, the same
     point gives the same draw, and the log density ``laplace_draws`` weighs by is the
@@ -292,8 +292,7 @@ def test_draws_at_a_point_are_that_points_values(small_census, paper):
     from an unseeded stream whatever the point: refitted outcomes were prior draws.)"""
     from pymc.blocking import DictToArrayBijection
 
-    # Centred: the effects are exp of the coordinate (aligned ones: the test below).
-    cal = Calibration(small_census, replace(TINY, cage_coordinates="centred"), paper)
+    cal = small_calibration
     start = cal.model.initial_point()
     points = []
     for shift in (0.0, 0.0, 0.1, -0.2):
@@ -307,8 +306,9 @@ def test_draws_at_a_point_are_that_points_values(small_census, paper):
             assert draws.values[row, draws.names.index(n)] == pytest.approx(
                 np.exp(point[f"{n}_log__"]), rel=1e-12)
         assert draws.cage_sd[row] == pytest.approx(np.exp(point["cage_sd_log__"]), rel=1e-12)
-        np.testing.assert_allclose(draws.cage_effects[row], np.exp(point["cage_log_effect"]),
-                                   rtol=1e-12)
+        # Aligned coordinates: log(effect) = level - shift (the shift: the test below).
+        np.testing.assert_allclose(draws.cage_effects[row], np.exp(
+            point["cage_egg_level"] - cal._level_shift_fn(point)[0]), rtol=1e-12)
     assert draws.experiments == tuple(e.name for e in small_census)
     np.testing.assert_allclose(cal.log_density_at(x), [cal._logp_dlogp(row)[0] for row in x],
                                rtol=1e-12)
