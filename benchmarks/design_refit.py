@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bsf_robust.core.io import current_source
 from bsf_robust.decisions.control import EGG, OCPSettings, optimize
 from bsf_robust.decisions.design import (
     DesignSettings,
@@ -103,7 +104,8 @@ def laplace_only(args) -> None:
                          "ess": round(ess, 1),
                          "seconds": round(time.perf_counter() - clock, 1)})
             print(rows[-1], flush=True)
-    Path(args.out).write_text(json.dumps({"candidate": args.candidate, "refits": rows},
+    Path(args.out).write_text(json.dumps({"candidate": args.candidate, "source": current_source(),
+                                         "refits": rows},
                                          indent=1) + "\n")
 
 
@@ -154,7 +156,8 @@ def main() -> None:
                "plan_value_under_nuts_mg": value}
         rows.append(row)
         print(row, flush=True)
-        Path(args.out).write_text(json.dumps({"candidate": args.candidate, "outcomes": rows},
+        Path(args.out).write_text(json.dumps({"candidate": args.candidate,
+                                              "source": current_source(), "outcomes": rows},
                                              indent=1) + "\n")
 
 
