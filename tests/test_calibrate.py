@@ -284,7 +284,16 @@ def test_a_curve_without_a_positivity_bound_is_centred_below_the_cap(small_censu
 
 
 
-def test_draws_at_a_point_are_that_points_values(small_calibration, small_census):
+def _egg_shift(census, paper, T_let_egg: float, dT_egg: float) -> np.ndarray:
+    """Per cage, the log of the egg curve's sum over its days with this limb against the
+    parameter set's (the aligned coordinates' shift), from LoganCurve itself."""
+    egg = replace(paper.curve("egg"), T_let=float(T_let_egg), dT=float(dT_egg))
+    return np.array([np.log(egg(e.schedule.temperature_c).sum()
+                            / paper.curve("egg")(e.schedule.temperature_c).sum())
+                     for e in census])
+
+
+def test_draws_at_a_point_are_that_points_values(small_calibration, small_census, paper):
     """The Laplace refit's draws (``draws_at``): the rate constants, cage_sd and the cage
     effects of a raveled sampler point are the exponentials of its log coordinates, the same
     point gives the same draw, and the log density ``laplace_draws`` weighs by is the
@@ -306,9 +315,10 @@ def test_draws_at_a_point_are_that_points_values(small_calibration, small_census
             assert draws.values[row, draws.names.index(n)] == pytest.approx(
                 np.exp(point[f"{n}_log__"]), rel=1e-12)
         assert draws.cage_sd[row] == pytest.approx(np.exp(point["cage_sd_log__"]), rel=1e-12)
-        # Aligned coordinates: log(effect) = level - shift (the shift: the test below).
+        # Aligned coordinates: log(effect) = level - shift, the shift from LoganCurve.
+        limb = {n: draws.values[row, draws.names.index(n)] for n in ("T_let_egg", "dT_egg")}
         np.testing.assert_allclose(draws.cage_effects[row], np.exp(
-            point["cage_egg_level"] - cal._level_shift_fn(point)[0]), rtol=1e-12)
+            point["cage_egg_level"] - _egg_shift(small_census, paper, **limb)), rtol=1e-12)
     assert draws.experiments == tuple(e.name for e in small_census)
     np.testing.assert_allclose(cal.log_density_at(x), [cal._logp_dlogp(row)[0] for row in x],
                                rtol=1e-12)
@@ -564,13 +574,10 @@ def test_aligned_cage_effects_are_the_centred_density(paper):
     centred["dT_egg_softplus__"] = np.log(np.expm1(3.0))
     x = np.array([DictToArrayBijection.map(centred).data])
     limb = models["centred"].draws_at(x, "test")
-    egg = replace(paper.curve("egg"), T_let=float(limb.values[0, limb.names.index("T_let_egg")]),
-                  dT=3.0)
-    shift = [np.log(egg(e.schedule.temperature_c).sum()
-                    / paper.curve("egg")(e.schedule.temperature_c).sum()) for e in census]
+    shift = _egg_shift(census, paper, limb.values[0, limb.names.index("T_let_egg")], 3.0)
     assert shift[1] < -0.2 and -0.01 < shift[0] < 0  # the limb acts at 35 C, hardly at 25 C
     aligned = {k: v for k, v in centred.items() if k != "cage_log_effect"}
-    aligned["cage_egg_level"] = centred["cage_log_effect"] + np.array(shift)
+    aligned["cage_egg_level"] = centred["cage_log_effect"] + shift
     logp = {c: m.model.compile_logp() for c, m in models.items()}
     assert float(logp["aligned"](aligned)) == pytest.approx(float(logp["centred"](centred)),
                                                             rel=1e-10)

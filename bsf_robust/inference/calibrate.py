@@ -299,7 +299,6 @@ class Calibration:
                     # (level, T_let_egg) it is a straight line. level ~ N(shift, cage_sd)
                     # and log effect = level - shift is the same prior (unit Jacobian).
                     shift = self._egg_level_shift(made)
-                    self._level_shift = shift
                     level = pm.Normal(CAGE_COORDINATE_NAMES["aligned"], shift, cage_sd,
                                       dims="experiment")
                     log_effect = level - shift
@@ -551,17 +550,12 @@ class Calibration:
                 [known, value[known.size:]])
         level = CAGE_COORDINATE_NAMES["aligned"]
         if level in start:
-            # The initial point's level is the shift at the prior centre's limb; the new
-            # cages' effects are at 1 with the shift at the carried limb.
+            # The initial point's level is the shift at the prior centre's limb; at the
+            # carried limb the new cages' effects are exp(level - shift), so taking their
+            # log off the level leaves the shift there: effects at 1.
             cages = np.asarray(point[level]).size
-            start[level][cages:] = self._level_shift_fn(start)[0][cages:]
+            start[level][cages:] -= np.log(self._values_fn(start)[-1][cages:])
         return DictToArrayBijection.map(start).data
-
-    @cached_property
-    def _level_shift_fn(self):
-        """The cages' egg-level shifts (aligned coordinates) at a model point."""
-        return self.model.compile_fn(self.model.replace_rvs_by_values([self._level_shift]),
-                                     inputs=self.model.value_vars, on_unused_input="ignore")
 
     @cached_property
     def _logp_fn(self):
