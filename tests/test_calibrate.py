@@ -463,12 +463,18 @@ def test_the_egg_limb_is_flagged_prior_driven_on_the_shipped_census(quick_run):
 def test_a_shared_model_takes_another_census_of_its_design(small_census, small_calibration,
                                                            paper):
     """The design step's refits: a model built with shared observations takes another
-    census of the same design (observe: its log density changes) and, given its own census
-    back, has the log density and gradient of a model built on it afresh, at any point; a
-    census of another design is refused."""
+    census of the same lengths and cells (observe: its log density changes) and, given its
+    own census back, has the log density and gradient of a model built on it afresh, at any
+    point; so it has for a census whose first cage has another climate and feed (the
+    design's candidates share one model), and its prior centre moves with it (the aligned
+    levels are the shifts at the new climate). Other lengths, or other cells observed, are
+    refused."""
     from dataclasses import replace as swap
 
     from pymc.blocking import DictToArrayBijection
+
+    from bsf_robust.model.parameters import Cage
+    from bsf_robust.model.schedule import Schedule
 
     shared = Calibration(small_census, TINY, paper, shared=True)
     x = DictToArrayBijection.map(shared._initial_point).data
@@ -479,14 +485,28 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
                                 *small_census.experiments[1:]))
     shared.observe(other)
     assert shared._logp_dlogp(x)[0] != pytest.approx(before)
-    shared.observe(small_census)
-    for shift in (0.0, 0.05):
-        value, grad = shared._logp_dlogp(x + shift)
-        expected, expected_grad = small_calibration._logp_dlogp(x + shift)
-        assert value == pytest.approx(expected, rel=1e-12)
-        np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
-    with pytest.raises(Exception, match="another design"):
+    hot = Schedule(first.schedule.temperature_c + 8.0, first.schedule.light_h[::-1].copy())
+    moved = type(small_census)((swap(first, schedule=hot, cage=Cage("milk", 450.0, 520.0)),
+                                *small_census.experiments[1:]))
+    for census, fresh in ((small_census, small_calibration),
+                          (moved, Calibration(moved, TINY, paper))):
+        shared.observe(census)
+        centre = DictToArrayBijection.map(fresh._initial_point).data
+        np.testing.assert_allclose(DictToArrayBijection.map(shared._initial_point).data,
+                                   centre, rtol=1e-12, atol=1e-12)
+        for shift in (0.0, 0.05):
+            value, grad = shared._logp_dlogp(centre + shift)
+            expected, expected_grad = fresh._logp_dlogp(centre + shift)
+            assert value == pytest.approx(expected, rel=1e-12)
+            np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
+    assert shared._logp_dlogp(x)[0] != pytest.approx(before)  # the climate is in
+    with pytest.raises(Exception, match="other experiment lengths"):
         shared.observe(type(small_census)(small_census.experiments[:1]))
+    blank = first.egg_mass_mg.copy()
+    blank[3] = np.nan
+    with pytest.raises(Exception, match="another design"):
+        shared.observe(type(small_census)((swap(first, egg_mass_mg=blank),
+                                           *small_census.experiments[1:])))
 
 
 @pytest.mark.slow

@@ -383,8 +383,8 @@ def _normalised(w: np.ndarray) -> np.ndarray:
     return w / total
 
 
-#: Each process's refit model of the candidates it has met (census plus one outcome of
-#: the candidate, observations as data).
+#: Each process's refit models (census plus one new cage, its climate, cage and
+#: observations as data), by context key and the new cage's days.
 _REFITS: dict[tuple[str, str], object] = {}
 #: Each process's Laplace mode of the posterior's own census (a point), by context key.
 _CENSUS_MODES: dict[str, dict | None] = {}
@@ -410,7 +410,8 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     """The posterior given the census plus this outcome, by the calibration's Laplace
     approximation corrected by Pareto-smoothed importance weights; draws the model cannot
     simulate (invalid curves) or of no weight are left out (0 x NaN is NaN). One model per
-    candidate and process, its observations swapped per outcome (no recompile); each
+    experiment length and process, the new cage's climate, feed and observations swapped
+    per candidate and outcome (:meth:`Calibration.observe`: no recompile); each
     Laplace search starts from the census's own mode (:func:`_census_mode`) with the new
     cage's effect at its prior centre (from the prior centre if the search finds none
     there), so a unit's result does not depend on which units its process ran before
@@ -420,7 +421,7 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
     exp = experiment_of(design, observed)
     census = CensusData((*ctx.census.experiments, exp), ctx.census.provenance,
                         f"{ctx.census.source} + outcome {j} of {design.name}")
-    key = (ctx.key, design.name)
+    key = (ctx.key, design.schedule.n_days)
     if key not in _REFITS:
         if len(_REFITS) >= 2:
             _REFITS.pop(next(iter(_REFITS)))

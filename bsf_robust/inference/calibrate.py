@@ -27,10 +27,11 @@ import pymc as pm
 import pytensor.tensor as pt
 from pymc.blocking import DictToArrayBijection, RaveledVars
 from pymc.distributions.transforms import LogExpM1
+from pytensor.gradient import DisconnectedType
 from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 
-from ..core.errors import NumericalError
+from ..core.errors import InputError, NumericalError
 from ..model.census import CensusData
 from ..model.compiled import PortableFunction
 from ..model.equations import (
@@ -98,17 +99,33 @@ class CensusModel:
     :data:`OBSERVED_COLUMNS`, as :class:`ObservationPairs` indexes them) from per-experiment
     values, through :func:`experiment_functions` mapped over the experiments of equal length.
 
+    What the experiments are (their parameter vectors ``theta``, feed and start counts, and
+    their ``climate``, 2 x the days of all experiments) are inputs beside the values, by
+    default the census's own (:meth:`inputs`): a census of the same lengths with other
+    climates or cages (the design step's candidates) needs no new model.
+
     Pickles as the paths of the compiled functions plus the census's numbers, so sampler
     worker processes reload rather than rebuild or recompile.
     """
 
     def __init__(self, census: CensusData, names: Sequence[str], base: ParameterSet):
         self.names = tuple(names)
-        self.theta = np.stack([base.theta(exp.cage) for exp in census])
-        self.controls = [exp.schedule.controls() for exp in census]
+        self.base = base
         self.n_days = [exp.n_days for exp in census]
         self.offsets = np.cumsum([0] + [3 * (n + 1) for n in self.n_days])
+        self.days_offsets = np.cumsum([0, *self.n_days])
+        self.theta, self.climate = self.inputs(census)
         self._load()
+
+    def inputs(self, census: CensusData) -> tuple[np.ndarray, np.ndarray]:
+        """``theta`` (experiments x N_THETA: the base set at each cage) and ``climate``
+        (2 x all days, experiment after experiment) of a census of this model's lengths."""
+        if [exp.n_days for exp in census] != self.n_days:
+            raise InputError(f"a census of other experiment lengths "
+                             f"({[exp.n_days for exp in census]}; the model's {self.n_days})",
+                             census.source)
+        return (np.stack([self.base.theta(exp.cage) for exp in census]),
+                np.hstack([exp.schedule.controls() for exp in census]))
 
     def _load(self) -> None:
         self._groups = []
@@ -116,8 +133,9 @@ class CensusModel:
             rows = [e for e, m in enumerate(self.n_days) if m == n]
             predict, vjp = (f.load().map(len(rows)) for f in
                             experiment_functions(n, self.names))
-            controls = np.hstack([self.controls[e] for e in rows])
-            self._groups.append((rows, predict, vjp, controls))
+            columns = np.concatenate([np.arange(self.days_offsets[e], self.days_offsets[e + 1])
+                                      for e in rows])
+            self._groups.append((rows, predict, vjp, columns))
 
     def __getstate__(self):
         return {k: v for k, v in self.__dict__.items() if k != "_groups"}
@@ -130,41 +148,58 @@ class CensusModel:
     def size(self) -> int:
         return int(self.offsets[-1])
 
-    def predict(self, values: np.ndarray) -> np.ndarray:
-        """values: (experiments, len(names)) -> the stacked census measurements."""
+    def predict(self, values: np.ndarray, theta: np.ndarray | None = None,
+                climate: np.ndarray | None = None) -> np.ndarray:
+        """values: (experiments, len(names)) -> the stacked census measurements (of the
+        census's own experiments unless ``theta`` and ``climate`` are given)."""
+        theta = self.theta if theta is None else theta
+        climate = self.climate if climate is None else climate
         out = np.empty(self.size)
-        for rows, predict, _, controls in self._groups:
-            levels = np.asarray(predict(values[rows].T, self.theta[rows].T, controls))
+        for rows, predict, _, columns in self._groups:
+            levels = np.asarray(predict(values[rows].T, theta[rows].T, climate[:, columns]))
             for k, e in enumerate(rows):
                 out[self.offsets[e]:self.offsets[e + 1]] = levels[:, k]
         return out
 
-    def vjp(self, values: np.ndarray, cotangent: np.ndarray) -> np.ndarray:
-        """Gradient of ``cotangent . predict(values)`` with respect to ``values``."""
+    def vjp(self, values: np.ndarray, cotangent: np.ndarray, theta: np.ndarray | None = None,
+            climate: np.ndarray | None = None) -> np.ndarray:
+        """Gradient of ``cotangent . predict(values, theta, climate)`` in ``values``."""
+        theta = self.theta if theta is None else theta
+        climate = self.climate if climate is None else climate
         out = np.empty_like(values)
-        for rows, _, vjp, controls in self._groups:
+        for rows, _, vjp, columns in self._groups:
             cot = np.stack([cotangent[self.offsets[e]:self.offsets[e + 1]] for e in rows], 1)
-            out[rows] = np.asarray(vjp(values[rows].T, self.theta[rows].T, controls, cot)).T
+            out[rows] = np.asarray(vjp(values[rows].T, theta[rows].T, climate[:, columns],
+                                       cot)).T
         return out
 
 
 class CensusOp(Op):
-    """PyTensor Op: per-experiment values (experiments x parameters) -> stacked census
-    measurements of :class:`CensusModel`; gradient by its compiled VJP."""
+    """PyTensor Op: per-experiment values (experiments x parameters), and optionally the
+    experiments' ``theta`` and ``climate`` (data, no gradient; default the census's own) ->
+    stacked census measurements of :class:`CensusModel`; gradient by its compiled VJP."""
 
     __props__ = ("model",)
 
     def __init__(self, model: CensusModel):
         self.model = model
 
-    def make_node(self, values):
-        return Apply(self, [pt.as_tensor_variable(values, dtype="float64")], [pt.dvector()])
+    def make_node(self, values, theta=None, climate=None):
+        theta = self.model.theta if theta is None else theta
+        climate = self.model.climate if climate is None else climate
+        inputs = [pt.as_tensor_variable(v, dtype="float64") for v in (values, theta, climate)]
+        return Apply(self, inputs, [pt.dvector()])
 
     def perform(self, node, inputs, outputs):
-        outputs[0][0] = self.model.predict(inputs[0])
+        outputs[0][0] = self.model.predict(*inputs)
+
+    def connection_pattern(self, node):
+        return [[True], [False], [False]]
 
     def grad(self, inputs, output_grads):
-        return [_CensusVJPOp(self.model)(inputs[0], output_grads[0])]
+        values, theta, climate = inputs
+        return [_CensusVJPOp(self.model)(values, output_grads[0], theta, climate),
+                DisconnectedType()(), DisconnectedType()()]
 
 
 class _CensusVJPOp(Op):
@@ -173,12 +208,12 @@ class _CensusVJPOp(Op):
     def __init__(self, model: CensusModel):
         self.model = model
 
-    def make_node(self, values, cotangent):
-        return Apply(self, [pt.as_tensor_variable(values), pt.as_tensor_variable(cotangent)],
-                     [pt.dmatrix()])
+    def make_node(self, values, cotangent, theta, climate):
+        return Apply(self, [pt.as_tensor_variable(v) for v in (values, cotangent, theta,
+                                                              climate)], [pt.dmatrix()])
 
     def perform(self, node, inputs, outputs):
-        outputs[0][0] = self.model.vjp(inputs[0], inputs[1])
+        outputs[0][0] = self.model.vjp(*inputs)
 
 
 #: Where T_let's margin is measured from when the curve stays positive for any T_let (no
@@ -213,6 +248,10 @@ class _Softplus(LogExpM1):
 
 
 _SOFTPLUS = _Softplus()
+
+#: The data containers of the experiments' cages and climates in a model built with
+#: ``shared=True`` (:meth:`Calibration.observe`), as :meth:`CensusModel.inputs` gives them.
+SHARED_DESIGN = ("census_theta", "census_climate")
 
 
 @dataclass
@@ -266,6 +305,12 @@ class Calibration:
         pairs = ObservationPairs.of(self.census)
         experiments = [exp.name for exp in self.census]
         with pm.Model(coords={"experiment": experiments}) as model:
+            theta, climate = self.census_model.theta, self.census_model.climate
+            if self.shared:
+                # The experiments' cages and climates as data too: the design's candidates
+                # (one new cage of another schedule each) share one compiled model.
+                theta, climate = (pm.Data(n, v) for n, v in zip(
+                    SHARED_DESIGN, (theta, climate), strict=True))
             made = {}
             for name in sorted(names, key=lambda n: n.startswith("T_let_")):  # T_let last
                 family, mu, sigma = self.prior(name)
@@ -298,7 +343,7 @@ class Calibration:
                     # in (log effect, T_let_egg) the pinned set is a narrow bent ridge; in
                     # (level, T_let_egg) it is a straight line. level ~ N(shift, cage_sd)
                     # and log effect = level - shift is the same prior (unit Jacobian).
-                    shift = self._egg_level_shift(made)
+                    shift = self._egg_level_shift(made, climate[0])
                     level = pm.Normal(CAGE_COORDINATE_NAMES["aligned"], shift, cage_sd,
                                       dims="experiment")
                     log_effect = level - shift
@@ -311,26 +356,31 @@ class Calibration:
             dispersion = (pm.HalfNormal(DEATH_DISPERSION_NAME,
                                         sigma=self.prior(DEATH_DISPERSION_NAME)[2])
                           if s.likelihood == "beta-binomial" else None)
-            pairs.likelihood(CensusOp(self.census_model)(values), egg_sigma, self.shared,
+            pairs.likelihood(CensusOp(self.census_model)(values, theta, climate), egg_sigma,
+                             self.shared,
                              dispersion)
         return model
 
-    def _egg_level_shift(self, made: dict):
+    def _egg_level_shift(self, made: dict, temperature_c):
         """Per cage, how far the egg curve (Eq. 1, its sampled fields from ``made``) moves
         the cage's log egg output from the base set's: ``log sum_d r_egg(T_d)`` minus the
-        same at the base curve, over the days of its schedule (Eq. 21 lays eggs at
-        ``r_egg k_ovi`` per fertile female). Without sampled egg-curve fields, zeros."""
+        same at the base curve, over the days of its schedule (``temperature_c``: all
+        experiments' days one after another; Eq. 21 lays eggs at ``r_egg k_ovi`` per fertile
+        female). Without sampled egg-curve fields, zeros."""
         fixed = self.base.curve("egg")
-        fields = {f: made.get(f"{f}_egg", getattr(fixed, f)) for f in LOGAN_FIELDS}
-        days = max(len(e.schedule.temperature_c) for e in self.census)
-        temps = np.full((len(self.census), days), fixed.T_R)
-        weight = np.zeros_like(temps)
-        for j, e in enumerate(self.census):
-            temps[j, :len(e.schedule.temperature_c)] = e.schedule.temperature_c
-            weight[j, :len(e.schedule.temperature_c)] = 1.0
-        rate = logan10(temps, *(fields[f] for f in LOGAN_FIELDS), exp=pt.exp)
-        return (pt.log(pt.sum(weight * rate, axis=1))
-                - np.log(np.sum(weight * fixed(temps), axis=1)))
+        offsets = self.census_model.days_offsets
+        days = np.zeros((len(self.census), offsets[-1]))  # which days are whose
+        for j in range(len(self.census)):
+            days[j, offsets[j]:offsets[j + 1]] = 1.0
+
+        def log_output(fields):
+            # A sum of products, not pt.dot: PyTensor warns once per process where it
+            # finds no BLAS to link a dot product to.
+            rate = logan10(temperature_c, *fields, exp=pt.exp)
+            return pt.log(pt.sum(days * rate[None, :], axis=1))
+
+        return (log_output([made.get(f"{f}_egg", getattr(fixed, f)) for f in LOGAN_FIELDS])
+                - log_output([getattr(fixed, f) for f in LOGAN_FIELDS]))
 
     def _t_let(self, name: str, mu: float, sigma: float, made: dict):
         """A curve's lethal temperature: the positivity bound given the curve's other fields
@@ -451,12 +501,21 @@ class Calibration:
         return x
 
     def observe(self, census: CensusData) -> None:
-        """Calibrate on ``census`` from now on: the same design (experiments, climates,
-        observed cells) with other observations; needs ``shared=True``."""
+        """Calibrate on ``census`` from now on: experiments of the same lengths and observed
+        cells, with other observations, cages (feed, start counts) or climates; needs
+        ``shared=True``."""
         if not self.shared:
             raise ValueError("observe() needs a Calibration built with shared=True")
-        ObservationPairs.of(census).observe(self.model)
+        inputs = self.census_model.inputs(census)  # checks before anything changes
+        ObservationPairs.of(census).observe(self.model, ObservationPairs.of(self.census))
+        for name, value in zip(SHARED_DESIGN, inputs, strict=True):
+            self.model[name].set_value(value)
+        self.model.set_dim("experiment", len(census), [exp.name for exp in census])
         self.census = census
+        if "_initial_point" in self.__dict__:
+            # The prior centre's levels are the shifts at the climates the model was built
+            # with; at these climates the centre has them where its effects are 1.
+            self._initial_point = self._unit_effects(self._initial_point, 0)
 
     def laplace(self, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
@@ -549,13 +608,21 @@ class Calibration:
             start[name] = known if value.ndim == 0 else np.concatenate(
                 [known, value[known.size:]])
         level = CAGE_COORDINATE_NAMES["aligned"]
-        if level in start:
-            # The initial point's level is the shift at the prior centre's limb; at the
-            # carried limb the new cages' effects are exp(level - shift), so taking their
-            # log off the level leaves the shift there: effects at 1.
-            cages = np.asarray(point[level]).size
-            start[level][cages:] -= np.log(self._values_fn(start)[-1][cages:])
-        return DictToArrayBijection.map(start).data
+        cages = np.asarray(point[level]).size if level in start else 0
+        return DictToArrayBijection.map(self._unit_effects(start, cages)).data
+
+    def _unit_effects(self, point: dict, first: int) -> dict:
+        """``point`` with the cage effects of experiments ``first``.. at 1 (their prior's
+        centre). In aligned coordinates a level is the shift of the point's limb at its own
+        climate only where the effect is 1: the effect is ``exp(level - shift)``, so taking
+        its log off the level leaves the shift (a new cage, a new climate)."""
+        level = CAGE_COORDINATE_NAMES["aligned"]
+        if level not in point:
+            return point
+        point = dict(point)
+        point[level] = np.array(point[level], dtype=float)
+        point[level][first:] -= np.log(self._values_fn(point)[-1][first:])
+        return point
 
     @cached_property
     def _logp_fn(self):

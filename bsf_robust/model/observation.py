@@ -310,15 +310,17 @@ class ObservationPairs:
                   mu=self.log_increment(levels, lambda v: pt.maximum(v, 0), offset),
                   sigma=egg_sigma_log, observed=eggs, dims="egg_pair")
 
-    def observe(self, model) -> None:
-        """Put these pairs' numbers into a model built with ``shared=True`` from pairs of
-        the same census design (the same cells observed)."""
+    def observe(self, model, built: ObservationPairs) -> None:
+        """Put these pairs' numbers into a model built with ``shared=True`` from the pairs
+        ``built``, which must observe the same cells (the model indexes its levels by
+        them)."""
+        cells = ("count_prev", "count_now", "egg_prev", "egg_now")
+        if any(not np.array_equal(getattr(self, f), getattr(built, f)) for f in cells):
+            raise InputError(f"a census of another design: it observes other cells "
+                             f"({self.count_obs.size} count and {self.egg_obs.size} egg pairs, "
+                             f"the model {built.count_obs.size} and {built.egg_obs.size})")
         for name, field in SHARED.items():
             container = model[name]
-            if container.get_value().shape != getattr(self, field).shape:
-                raise InputError(f"a census of another design: {name} has "
-                                 f"{getattr(self, field).size} values, the model "
-                                 f"{container.get_value().size}")
             container.set_value(np.asarray(getattr(self, field),
                                            dtype=container.get_value().dtype))
 
