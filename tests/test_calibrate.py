@@ -467,8 +467,8 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
     own census back, has the log density and gradient of a model built on it afresh, at any
     point; so it has for a census whose first cage has another climate and feed (the
     design's candidates share one model), and its prior centre moves with it (the aligned
-    levels are the shifts at the new climate). Other lengths, or other cells observed, are
-    refused."""
+    levels are the shifts at the new climate), to the bit as in a shared model built on that
+    census. Other lengths, or other cells observed, are refused."""
     from dataclasses import replace as swap
 
     from pymc.blocking import DictToArrayBijection
@@ -500,6 +500,13 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
             assert value == pytest.approx(expected, rel=1e-12)
             np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
     assert shared._logp_dlogp(x)[0] != pytest.approx(before)  # the climate is in
+    # Whichever census a shared model was built with, it gives the same numbers to the bit
+    # (the design's units agree however they fall on processes).
+    built = Calibration(moved, TINY, paper, shared=True)
+    mine, theirs = (DictToArrayBijection.map(c._initial_point).data for c in (shared, built))
+    assert mine.tobytes() == theirs.tobytes()
+    assert shared._logp_dlogp(mine + 0.05)[1].tobytes() == \
+        built._logp_dlogp(mine + 0.05)[1].tobytes()
     with pytest.raises(Exception, match="other experiment lengths"):
         shared.observe(type(small_census)(small_census.experiments[:1]))
     blank = first.egg_mass_mg.copy()

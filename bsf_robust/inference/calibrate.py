@@ -458,8 +458,16 @@ class Calibration:
         return fn
 
     @cached_property
+    def _initial_point_fn(self):
+        """The model's initial point (its prior's centre) as a function compiled once:
+        :meth:`observe` moves it with the data."""
+        from pymc.initial_point import make_initial_point_fn
+
+        return make_initial_point_fn(model=self.model, return_transformed=True)
+
+    @cached_property
     def _initial_point(self) -> dict:
-        return self.model.initial_point()
+        return pm.Point(self._initial_point_fn(None), model=self.model)
 
     @cached_property
     def _values_fn(self):
@@ -512,10 +520,10 @@ class Calibration:
             self.model[name].set_value(value)
         self.model.set_dim("experiment", len(census), [exp.name for exp in census])
         self.census = census
-        if "_initial_point" in self.__dict__:
-            # The prior centre's levels are the shifts at the climates the model was built
-            # with; at these climates the centre has them where its effects are 1.
-            self._initial_point = self._unit_effects(self._initial_point, 0)
+        # The prior centre's aligned levels are the shifts at the new climates: evaluated
+        # afresh, the same numbers whichever census the model was built with (a unit's
+        # result does not depend on which candidates its process met before).
+        self.__dict__.pop("_initial_point", None)
 
     def laplace(self, start: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, bool]:
         """The posterior mode in the sampler's unconstrained coordinates and the inverse of
@@ -608,21 +616,13 @@ class Calibration:
             start[name] = known if value.ndim == 0 else np.concatenate(
                 [known, value[known.size:]])
         level = CAGE_COORDINATE_NAMES["aligned"]
-        cages = np.asarray(point[level]).size if level in start else 0
-        return DictToArrayBijection.map(self._unit_effects(start, cages)).data
-
-    def _unit_effects(self, point: dict, first: int) -> dict:
-        """``point`` with the cage effects of experiments ``first``.. at 1 (their prior's
-        centre). In aligned coordinates a level is the shift of the point's limb at its own
-        climate only where the effect is 1: the effect is ``exp(level - shift)``, so taking
-        its log off the level leaves the shift (a new cage, a new climate)."""
-        level = CAGE_COORDINATE_NAMES["aligned"]
-        if level not in point:
-            return point
-        point = dict(point)
-        point[level] = np.array(point[level], dtype=float)
-        point[level][first:] -= np.log(self._values_fn(point)[-1][first:])
-        return point
+        if level in start:
+            # The initial point's level is the shift at the prior centre's limb; at the
+            # carried limb the new cages' effects are exp(level - shift), so taking their
+            # log off the level leaves the shift there: effects at 1.
+            cages = np.asarray(point[level]).size
+            start[level][cages:] -= np.log(self._values_fn(start)[-1][cages:])
+        return DictToArrayBijection.map(start).data
 
     @cached_property
     def _logp_fn(self):
