@@ -53,13 +53,29 @@ def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
     return Truths.of_world(world, n, seed, Cage()).theta
 
 
+def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
+                     cages: int = 25, seed: int = 5) -> np.ndarray:
+    """The mean egg mass of a new cage under the plan, per posterior draw: ``n`` draws
+    spread over the posterior, each the mean over ``cages`` fresh cage effects. Its spread
+    is what the posterior leaves open about the population mean the truth is."""
+    rows = np.linspace(0, len(draws) - 1, n).round().astype(int)
+    cage = draws.subset(np.repeat(rows, cages)).new_cages(seed, stream=41)
+    laid = BatchSimulator(schedule.n_days).run(cage.theta(paper_parameters()), schedule)
+    return laid[:, -1, EGG].reshape(n, cages).mean(axis=1)
+
+
 def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray) -> dict:
-    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth and its own prediction."""
+    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth and its own prediction,
+    with the posterior's 90 % interval of the population mean (:func:`population_means`)
+    and where the truth falls in it."""
     plan = run_optimize(OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1), "100",
                                          held_out=1000), paper_parameters(), draws, {})
-    truth = BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG]
-    return {"truth_mg": float(truth.mean()),
+    truth = float(BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG].mean())
+    means = population_means(draws, plan.schedule)
+    return {"truth_mg": truth,
             "predicted_mg": plan.summary["held_out"]["egg_mass_mg"],
+            "predicted_90_interval_mg": np.quantile(means, [0.05, 0.95]).tolist(),
+            "truth_quantile": float(np.mean(means < truth)),
             "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c]}
 
 

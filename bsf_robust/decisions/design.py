@@ -79,6 +79,10 @@ class DesignOCPSettings(OCPSettings):
     mode: str = option("mean", "mean or cvar (at --alpha): the plan over S new cages whose "
                        "value the experiment may raise (the worst case of a weighted sample "
                        "ignores its weights)", choices=("mean", "cvar"))
+    # Each outcome's replan is one solve warm from the current plan; at 1e-6 against the
+    # planner's 1e-8 an outcome's EVSI moves by 1e-4 mg at most and a candidate's by 1e-5,
+    # in 0.94 x the time (J = 32, benchmarks/design_time.py).
+    tol: float = option(1e-6, "IPOPT tolerance", above=0.0)
 
 
 @dataclass(frozen=True)
