@@ -54,14 +54,18 @@ def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
 
 
 def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
-                     cages: int = 25, seed: int = 5) -> np.ndarray:
+                     nodes: int = 10) -> np.ndarray:
     """The mean egg mass of a new cage under the plan, per posterior draw: ``n`` draws
-    spread over the posterior, each the mean over ``cages`` fresh cage effects. Its spread
-    is what the posterior leaves open about the population mean the truth is."""
+    spread over the posterior, each one's cage effect integrated out by Gauss-Hermite
+    quadrature on ``nodes`` points (a Monte Carlo mean over a few fresh effects would add
+    its own noise to the spread). Their spread is what the posterior leaves open about the
+    population mean the truth is (a few of the 400 may be among the plan's 100 scenario
+    draws; the prediction beside it is on held-out ones)."""
+    z, weights = np.polynomial.hermite_e.hermegauss(nodes)
     rows = np.linspace(0, len(draws) - 1, n).round().astype(int)
-    cage = draws.subset(np.repeat(rows, cages)).new_cages(seed, stream=41)
-    laid = BatchSimulator(schedule.n_days).run(cage.theta(paper_parameters()), schedule)
-    return laid[:, -1, EGG].reshape(n, cages).mean(axis=1)
+    cages = draws.subset(np.repeat(rows, nodes)).with_cage_effects(np.tile(z, n), "quadrature")
+    laid = BatchSimulator(schedule.n_days).run(cages.theta(paper_parameters()), schedule)
+    return laid[:, -1, EGG].reshape(n, nodes) @ (weights / weights.sum())
 
 
 def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray) -> dict:

@@ -486,7 +486,8 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
     shared.observe(other)
     assert shared._logp_dlogp(x)[0] != pytest.approx(before)
     hot = Schedule(first.schedule.temperature_c + 8.0, first.schedule.light_h[::-1].copy())
-    moved = type(small_census)((swap(first, schedule=hot, cage=Cage("milk", 450.0, 520.0)),
+    moved = type(small_census)((swap(first, name="hot", schedule=hot,
+                                     cage=Cage("milk", 450.0, 520.0)),
                                 *small_census.experiments[1:]))
     for census, fresh in ((small_census, small_calibration),
                           (moved, Calibration(moved, TINY, paper))):
@@ -500,6 +501,10 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
             assert value == pytest.approx(expected, rel=1e-12)
             np.testing.assert_allclose(grad, expected_grad, rtol=1e-9)
     assert shared._logp_dlogp(x)[0] != pytest.approx(before)  # the climate is in
+    assert shared.model.coords["experiment"][0] == "hot"
+    assert shared.model.coords["count_pair"][0].startswith("experiment 'hot'")
+    np.testing.assert_array_equal(shared.census_model.climate[0, :first.n_days],
+                                  hot.temperature_c)
     # Whichever census a shared model was built with, it gives the same numbers to the bit
     # (the design's units agree however they fall on processes).
     built = Calibration(moved, TINY, paper, shared=True)
@@ -511,7 +516,7 @@ def test_a_shared_model_takes_another_census_of_its_design(small_census, small_c
         shared.observe(type(small_census)(small_census.experiments[:1]))
     blank = first.egg_mass_mg.copy()
     blank[3] = np.nan
-    with pytest.raises(Exception, match="another design"):
+    with pytest.raises(Exception, match=r"another design.*first: experiment .*, days 2-4"):
         shared.observe(type(small_census)((swap(first, egg_mass_mg=blank),
                                            *small_census.experiments[1:])))
 

@@ -261,8 +261,9 @@ class Calibration:
     census: CensusData
     settings: CalibrationSettings
     base: ParameterSet
-    #: Observed numbers as data containers, so :meth:`observe` swaps in another census of
-    #: the same design without a rebuild or a recompile (the design step's refits).
+    #: Observed numbers, the experiments' cages and climates as data containers, so
+    #: :meth:`observe` swaps in another census of the same lengths and observed cells
+    #: without a rebuild or a recompile (the design step's refits).
     shared: bool = False
     model: pm.Model = field(init=False)
     census_model: CensusModel = field(init=False)
@@ -518,6 +519,8 @@ class Calibration:
         ObservationPairs.of(census).observe(self.model, ObservationPairs.of(self.census))
         for name, value in zip(SHARED_DESIGN, inputs, strict=True):
             self.model[name].set_value(value)
+        # The census model's own inputs too: check_start names impossible cells with them.
+        self.census_model.theta, self.census_model.climate = inputs
         self.model.set_dim("experiment", len(census), [exp.name for exp in census])
         self.census = census
         # The prior centre's aligned levels are the shifts at the new climates: evaluated

@@ -314,15 +314,23 @@ class ObservationPairs:
         """Put these pairs' numbers into a model built with ``shared=True`` from the pairs
         ``built``, which must observe the same cells (the model indexes its levels by
         them)."""
-        cells = ("count_prev", "count_now", "egg_prev", "egg_now")
-        if any(not np.array_equal(getattr(self, f), getattr(built, f)) for f in cells):
-            raise InputError(f"a census of another design: it observes other cells "
-                             f"({self.count_obs.size} count and {self.egg_obs.size} egg pairs, "
-                             f"the model {built.count_obs.size} and {built.egg_obs.size})")
+        for cells, where in ((("count_prev", "count_now"), "count_where"),
+                             (("egg_prev", "egg_now"), "egg_where")):
+            mine, theirs = (np.stack([getattr(p, f) for f in cells], 1) for p in (self, built))
+            if not np.array_equal(mine, theirs):
+                n = min(len(mine), len(theirs))
+                differ = np.flatnonzero((mine[:n] != theirs[:n]).any(axis=1))
+                first = differ[0] if differ.size else n  # or where the shorter one ends
+                at = getattr(self if first < len(mine) else built, where)[first]
+                raise InputError(f"a census of another design: it observes other cells "
+                                 f"(first: {at})")
         for name, field in SHARED.items():
             container = model[name]
             container.set_value(np.asarray(getattr(self, field),
                                            dtype=container.get_value().dtype))
+        # The pairs' labels name the census's experiments (shared dims, as the cages').
+        model.set_dim("count_pair", len(self.count_where), self.count_where)
+        model.set_dim("egg_pair", len(self.egg_where), self.egg_where)
 
     def cells(self, counts: np.ndarray, eggs: np.ndarray, shape: tuple[int, int]
               ) -> dict[str, np.ndarray]:

@@ -118,8 +118,9 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
                                                    seed=seed + 5,
                                                    held_out=validation["held_out"]),
              params, ("calibrate",)),
-        # Quick: three outcomes per candidate and no refits (each candidate's refit model
-        # compiles: most of a quick step's time; its outcomes then count as untrusted);
+        # Quick: three outcomes per candidate and no refits (a refit model's compile and the
+        # census's Laplace mode, about 20 s per process, would be most of a quick step's
+        # time; its outcomes then count as untrusted);
         # default: 16 outcomes on 2 workers (`bsf-robust design` takes 32).
         Step("design", "design", DesignSettings(
             DesignOCPSettings(mode="mean"), outcomes=3, scenarios=10, draws=200,
