@@ -79,11 +79,6 @@ class DesignOCPSettings(OCPSettings):
     mode: str = option("mean", "mean or cvar (at --alpha): the plan over S new cages whose "
                        "value the experiment may raise (the worst case of a weighted sample "
                        "ignores its weights)", choices=("mean", "cvar"))
-    # The current plan's and each outcome's: an outcome's replan is one solve warm from the
-    # current plan, which an outcome that does not move the weights leaves at once. At
-    # 1e-6 against the planner's 1e-8 an outcome's EVSI moves by 1e-4 mg at most and a
-    # candidate's by 1e-5, in 0.94 x the time (J = 32, benchmarks/design_time.json).
-    tol: float = option(1e-6, "IPOPT tolerance", above=0.0)
 
 
 @dataclass(frozen=True)
