@@ -49,7 +49,8 @@ def test_op_gradient_matches_finite_differences(small_calibration, paper):
     census_model = small_calibration.census_model
     values = pt.dmatrix("values")
     weights = np.random.default_rng(0).standard_normal(census_model.size)
-    objective = pt.sum(weights * CensusOp(census_model)(values))
+    objective = pt.sum(weights * CensusOp(census_model)(values, census_model.theta,
+                                                         census_model.climate))
     f = pytensor.function([values], objective)
     g = pytensor.function([values], pytensor.grad(objective, values))
     base = np.array([paper.theta()[THETA_INDEX[n]] for n in census_model.names])

@@ -175,18 +175,16 @@ class CensusModel:
 
 
 class CensusOp(Op):
-    """PyTensor Op: per-experiment values (experiments x parameters), and optionally the
-    experiments' ``theta`` and ``climate`` (data, no gradient; default the census's own) ->
-    stacked census measurements of :class:`CensusModel`; gradient by its compiled VJP."""
+    """PyTensor Op: per-experiment values (experiments x parameters) and the experiments'
+    ``theta`` and ``climate`` (data, no gradient: :meth:`CensusModel.inputs`) -> stacked
+    census measurements of :class:`CensusModel`; gradient by its compiled VJP."""
 
     __props__ = ("model",)
 
     def __init__(self, model: CensusModel):
         self.model = model
 
-    def make_node(self, values, theta=None, climate=None):
-        theta = self.model.theta if theta is None else theta
-        climate = self.model.climate if climate is None else climate
+    def make_node(self, values, theta, climate):
         inputs = [pt.as_tensor_variable(v, dtype="float64") for v in (values, theta, climate)]
         return Apply(self, inputs, [pt.dvector()])
 
@@ -358,8 +356,7 @@ class Calibration:
                                         sigma=self.prior(DEATH_DISPERSION_NAME)[2])
                           if s.likelihood == "beta-binomial" else None)
             pairs.likelihood(CensusOp(self.census_model)(values, theta, climate), egg_sigma,
-                             self.shared,
-                             dispersion)
+                             self.shared, dispersion)
         return model
 
     def _egg_level_shift(self, made: dict, temperature_c):
