@@ -1,9 +1,10 @@
 """Where a posterior's egg-mass level comes from (issue 22's loop: the prediction stays about
 5 % high): the benchmark schedule's mean final egg mass over new cages of the posterior,
 against the same over new cages of the reference world's truth, and again with one parameter
-(or curve limb) of every draw set to its truth, the cage effects kept.
+(or curve limb, or k5 with k_ovi) of every draw set to its truth, the cage effects kept; with
+the truth's cage sd; and the posterior's own 90 % interval of that level.
 
-Run: `.venv/bin/python benchmarks/level_bias.py --posterior runs/ship/calibrate`. Writes
+Run: `.venv/bin/python benchmarks/level_bias.py --posterior runs/all/calibrate`. Writes
 benchmarks/level_bias.json.
 """
 
@@ -11,9 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from design_loop import population_means  # this folder's: the same interval as the loop's
 
 from bsf_robust.core.io import current_source
 from bsf_robust.decisions.closedloop import Truths
@@ -36,7 +39,8 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/level_bias.json")
     args = parser.parse_args()
     world = World.load(WORLD)
-    draws = load_posterior(Path(args.posterior))[0].new_cages(seed=3)
+    posterior = load_posterior(Path(args.posterior))[0]
+    draws = posterior.new_cages(seed=3)
     simulator, schedule = BatchSimulator(14), Schedule.benchmark()
     truth = world.params.theta(Cage())
     theta = draws.theta(world.params, Cage())
@@ -48,7 +52,11 @@ def main() -> None:
            "truth_mg": mean_egg_mass(Truths.of_world(world, 2000, 1, Cage()).theta),
            "posterior_mg": mean_egg_mass(theta), "with_truth_of": {}}
     groups = [[n] for n in draws.names if not n.startswith(("T_let_", "dT_"))]
-    for names in [*groups, ["T_let_energy", "dT_energy"], ["T_let_egg", "dT_egg"]]:
+    # The census's eggs pin k_ovi / (k5 + mortality) (Eqs. 18, 21: a fertile female lays at
+    # k_ovi for about 1 / (k5 + mu_f) days), so the two move together: one at a time, either
+    # leaves that ridge; jointly, the ridge's own error shows.
+    for names in [*groups, ["k5", "k_ovi"], ["T_let_energy", "dT_energy"],
+                  ["T_let_egg", "dT_egg"]]:
         th = theta.copy()
         for name in names:
             j = THETA_INDEX[name]
@@ -61,6 +69,22 @@ def main() -> None:
         out["with_truth_of"]["+".join(names)] = {"mg": mean_egg_mass(th),
                                                  "posterior_mean_and_truth": means}
         print(names, out["with_truth_of"]["+".join(names)], flush=True)
+    # The new cages' spread: each draw's fresh effects with the truth's cage sd (the same
+    # standard normals), against the posterior's (its sd, the census's eight cages').
+    spread = replace(posterior, cage_sd=np.full(len(posterior), world.cage_sd)).new_cages(seed=3)
+    out["with_truth_cage_sd"] = {
+        "mg": mean_egg_mass(spread.theta(world.params, Cage())),
+        "posterior_mean_and_truth": [round(float(posterior.cage_sd.mean()), 4), world.cage_sd]}
+    # The census's own cages: the mean of their log effects in the posterior, against the
+    # truth's draws (the census file's header), and the sd of the latter.
+    effects = np.log(posterior.cage_effects).mean(axis=1)
+    out["census_cages_mean_log_effect"] = round(float(effects.mean()), 4)
+    # How far the posterior itself leaves the level open: its 90 % interval of the
+    # benchmark's population mean, and where the truth falls in it.
+    means = population_means(posterior, schedule)
+    out["posterior_90_interval_mg"] = np.quantile(means, [0.05, 0.95]).round(1).tolist()
+    out["truth_quantile"] = float(np.mean(means < out["truth_mg"]))
+    print(out["with_truth_cage_sd"], out["census_cages_mean_log_effect"])
     print(f"posterior {out['posterior_mg']} mg, truth {out['truth_mg']} mg")
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
 
