@@ -1,0 +1,70 @@
+"""How well a census of the reference world's design tells the level of a new cage (issue
+22's loop: is a 5 % prediction error luck or bias?): K censuses of the world (its generator:
+the shipped one, seed 20261213, and seeds 1..K-1), each calibrated, and per census the posterior's
+prediction of the benchmark schedule's mean egg mass over new cages, its 90 % interval
+(benchmarks/design_loop.py's :func:`population_means`) and where the truth falls in it.
+A posterior that is right about its own uncertainty puts the truth's quantiles uniform and
+inside its 90 % intervals 9 times in 10.
+
+Run: `.venv/bin/python benchmarks/level_coverage.py [--censuses 8 --draws 500 --chains 2]`.
+Writes benchmarks/level_coverage.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from design_loop import WORLD, population_means, truth_cages
+
+from bsf_robust.core.io import current_source
+from bsf_robust.decisions.control import EGG
+from bsf_robust.inference.calibrate import calibrate
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import World
+from bsf_robust.model.schedule import Schedule
+from bsf_robust.model.simulate import BatchSimulator
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--censuses", type=int, default=8)
+    parser.add_argument("--draws", type=int, default=500)
+    parser.add_argument("--chains", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/level_coverage.json")
+    args = parser.parse_args()
+    world, schedule = World.load(WORLD), Schedule.benchmark()
+    truth = float(BatchSimulator(14).run(truth_cages(world, 2000, 1), schedule)[:, -1, EGG]
+                  .mean())
+    settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=args.chains)
+    rows = []
+    for seed in (20261213, *range(1, args.censuses)):
+        clock = time.perf_counter()
+        idata, diag, _, _ = calibrate(world.synthesize(seed), settings, progressbar=False)
+        means = population_means(ParameterDraws.from_idata(idata), schedule)
+        lo, hi = np.quantile(means, [0.05, 0.95])
+        rows.append({"seed": seed, "predicted_mg": float(means.mean()),
+                     "interval_90_mg": [float(lo), float(hi)],
+                     "error": float(means.mean() / truth - 1),
+                     "truth_quantile": float(np.mean(means < truth)),
+                     "max_r_hat": diag.max_r_hat, "divergences": diag.divergences,
+                     "seconds": round(time.perf_counter() - clock, 1)})
+        print(rows[-1], flush=True)
+    errors = np.array([r["error"] for r in rows])
+    out = {"source": current_source(), "world": str(WORLD.name), "truth_mg": truth,
+           "settings": {"draws": args.draws, "chains": args.chains},
+           "mean_error": float(errors.mean()), "sd_error": float(errors.std(ddof=1)),
+           "within_5_percent": int(np.sum(np.abs(errors) <= 0.05)),
+           "inside_90_interval": int(sum(r["interval_90_mg"][0] <= truth
+                                         <= r["interval_90_mg"][1] for r in rows)),
+           "censuses": rows}
+    print({k: v for k, v in out.items() if k != "censuses"})
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
