@@ -16,10 +16,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from design_loop import population_means  # this folder's: the same interval as the loop's
+from design_loop import WORLD, population_means, truth_cages  # this folder's loop
 
 from bsf_robust.core.io import current_source
-from bsf_robust.decisions.closedloop import Truths
 from bsf_robust.decisions.control import EGG
 from bsf_robust.decisions.replan import load_posterior
 from bsf_robust.inference.priors import CAGE_EFFECT_ON
@@ -28,9 +27,6 @@ from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
-
-ROOT = Path(__file__).resolve().parents[1]
-WORLD = ROOT / "data" / "worlds" / "reference.toml"
 
 
 def main() -> None:
@@ -49,7 +45,7 @@ def main() -> None:
         return round(float(simulator.run(th, schedule)[:, -1, EGG].mean()), 1)
 
     out = {"source": current_source(), "posterior": args.posterior,
-           "truth_mg": mean_egg_mass(Truths.of_world(world, 2000, 1, Cage()).theta),
+           "truth_mg": mean_egg_mass(truth_cages(world, 2000, 1)),
            "posterior_mg": mean_egg_mass(theta), "with_truth_of": {}}
     groups = [[n] for n in draws.names if not n.startswith(("T_let_", "dT_"))]
     # The census's eggs pin k_ovi / (k5 + mortality) (Eqs. 18, 21: a fertile female lays at
