@@ -37,7 +37,7 @@ from bsf_robust.decisions.replan import census_of, load_posterior
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
-from bsf_robust.model.census import CensusData, World, synthesize
+from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
@@ -68,19 +68,48 @@ def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
     return laid[:, -1, EGG].reshape(n, nodes) @ (weights / weights.sum())
 
 
-def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray) -> dict:
-    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth and its own prediction,
-    with the posterior's 90 % interval of the population mean (:func:`population_means`)
-    and where the truth falls in it."""
+def references(world: World) -> tuple[np.ndarray, float, float]:
+    """The judge's 2,000 new cages of the truth, and on them the mean egg mass of the world's
+    best plan (mean mode over 100 other new cages of it) and of the benchmark."""
+    judge_theta = truth_cages(world, 2000, 1)
+    best_plan = optimize(truth_cages(world, 100, 2), OCPSettings(mode="mean")).schedule
+    best = float(BatchSimulator(14).run(judge_theta, best_plan)[:, -1, EGG].mean())
+    bench = float(BatchSimulator(14).run(judge_theta, Schedule.benchmark())[:, -1, EGG].mean())
+    return judge_theta, best, bench
+
+
+def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray, best: float) -> dict:
+    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth (and its ratio to the
+    world's ``best``) and its own prediction, with the posterior's 90 % interval of the
+    population mean (:func:`population_means`) and where the truth falls in it."""
     plan = run_optimize(OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1), "100",
                                          held_out=1000), paper_parameters(), draws, {})
     truth = float(BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG].mean())
     means = population_means(draws, plan.schedule)
-    return {"truth_mg": truth,
-            "predicted_mg": plan.summary["held_out"]["egg_mass_mg"],
+    predicted = plan.summary["held_out"]["egg_mass_mg"]
+    return {"truth_mg": truth, "ratio_to_best": truth / best, "predicted_mg": predicted,
+            "prediction_error": predicted / truth - 1,
             "predicted_90_interval_mg": np.quantile(means, [0.05, 0.95]).tolist(),
             "truth_quantile": float(np.mean(means < truth)),
             "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c]}
+
+
+def after_experiment(world: World, census: CensusData, cage: ExperimentDesign, k: int,
+                     calibration: CalibrationSettings, judge_theta: np.ndarray,
+                     best: float) -> dict:
+    """The loop's second half for one experiment: the cage synthesised in the TRUTH (its own
+    cage effect and noise, seeded by ``k``), appended to the census, recalibrated, and the
+    CVaR plan judged (:func:`plan_and_judge`) against the world's ``best``."""
+    effect = np.exp(world.cage_sd * np.random.default_rng([7, k]).standard_normal(1))
+    new = synthesize((cage,), world.params, seed=100 + k, observation=world.noise,
+                     cage_effects=effect)
+    grown = CensusData((*census.experiments, *new.experiments), census.provenance,
+                       f"census + {cage.name}")
+    clock = time.perf_counter()
+    idata, diag, _, _ = calibrate(grown, calibration, progressbar=False)
+    result = plan_and_judge(ParameterDraws.from_idata(idata), judge_theta, best)
+    return result | {"calibration_seconds": round(time.perf_counter() - clock, 1),
+                     "divergences": diag.divergences, "max_r_hat": diag.max_r_hat}
 
 
 def main() -> None:
@@ -108,10 +137,7 @@ def main() -> None:
     print(f"design: {seconds:.0f} s, recommended {summary['recommended']}")
     draws, _, idata = load_posterior(Path(args.posterior))
     census = census_of(idata)
-    judge_theta = truth_cages(world, 2000, 1)
-    best_plan = optimize(truth_cages(world, 100, 2), OCPSettings(mode="mean")).schedule
-    best = float(BatchSimulator(14).run(judge_theta, best_plan)[:, -1, EGG].mean())
-    bench = float(BatchSimulator(14).run(judge_theta, Schedule.benchmark())[:, -1, EGG].mean())
+    judge_theta, best, bench = references(world)
     out = {"design_seconds": round(seconds, 1), "recommended": summary["recommended"],
            "evsi": {r["name"]: {"egg_mass_mg": r["evsi_egg_mass_mg"],
                                 "objective": r["evsi_objective"],
@@ -122,27 +148,15 @@ def main() -> None:
                                 "information_gain": r["information_gain"]}
                     for r in summary["candidates"]},
            "world_best_mg": best, "benchmark_mg": bench, "plans": {}}
-    before = plan_and_judge(draws, judge_theta)
-    out["plans"]["no experiment"] = before | {"ratio_to_best": before["truth_mg"] / best}
+    before = plan_and_judge(draws, judge_theta, best)
+    out["plans"]["no experiment"] = before
     print(f"before: {before}, best {best:.1f}, benchmark {bench:.1f}", flush=True)
     hottest = draws.data_temperature_range_c[1]
     designs = {d.name: d for d in default_candidates(settings, draws.data_temperature_range_c)}
     chosen = [summary["recommended"], "constant_25C", f"constant_{hottest:g}C"]
     for k, name in enumerate(dict.fromkeys(n for n in chosen if n)):
-        cage = designs[name]
-        effect = np.exp(world.cage_sd * np.random.default_rng([7, k]).standard_normal(1))
-        new = synthesize((cage,), world.params, seed=100 + k, observation=world.noise,
-                         cage_effects=effect)
-        grown = CensusData((*census.experiments, *new.experiments),
-                           census.provenance, f"census + {name}")
-        clock = time.perf_counter()
-        idata2, diag, _, _ = calibrate(grown, CalibrationSettings(
-            draws=args.draws, tune=args.draws, chains=args.chains), progressbar=False)
-        result = plan_and_judge(ParameterDraws.from_idata(idata2), judge_theta)
-        result |= {"ratio_to_best": result["truth_mg"] / best,
-                   "prediction_error": result["predicted_mg"] / result["truth_mg"] - 1,
-                   "calibration_seconds": round(time.perf_counter() - clock, 1),
-                   "divergences": diag.divergences, "max_r_hat": diag.max_r_hat}
+        result = after_experiment(world, census, designs[name], k, CalibrationSettings(
+            draws=args.draws, tune=args.draws, chains=args.chains), judge_theta, best)
         out["plans"][name] = result
         print(f"{name}: {result}", flush=True)
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")

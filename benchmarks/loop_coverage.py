@@ -1,0 +1,125 @@
+"""The design loop over census draws of the reference world (issue 22's validation: is the
+loop's result, and its prediction's 5 % error, a property of the tool or of the shipped
+census's draw?).
+
+Per census (the world's generator: the shipped census, seed 20261213, then seeds 1..K-1),
+the whole loop as a user runs it:
+
+1. ``calibrate`` (``--chains`` x (``--draws`` + ``--draws``)), saved to ``--runs``/seed;
+2. ``design`` on that posterior with the default candidates and settings (J = ``--outcomes``);
+3. the recommended experiment synthesised in the TRUTH, appended, recalibrated, and the CVaR
+   plan made and judged (benchmarks/design_loop.py's :func:`after_experiment`); where no
+   candidate is recommended the loop stops at step 2 and the plan is the one without;
+4. beside it the plan without any experiment (the before).
+
+Each plan is judged on 2,000 new cages of the truth against the world's best plan, with its
+own prediction against the truth and the truth's quantile in the posterior's 90 % interval of
+the population mean. Writes benchmarks/loop_coverage.json after every census (a stopped run
+keeps what it finished; ``--resume`` skips the censuses already there).
+
+Run: `.venv/bin/python benchmarks/loop_coverage.py [--censuses 8 --outcomes 32 --workers 2
+--draws 1000 --chains 2]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from design_loop import WORLD, after_experiment, plan_and_judge, references
+
+from bsf_robust.core.io import current_source
+from bsf_robust.core.parallel import Execution
+from bsf_robust.decisions.design import DesignSettings, default_candidates
+from bsf_robust.inference.posterior import ParameterDraws
+from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.model.census import World
+from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.workflow.stages import run_design
+from bsf_robust.workflow.stages.calibrate import run_calibrate
+
+SHIPPED_SEED = 20261213
+
+
+def one_census(world: World, seed: int, k: int, args, judge_theta: np.ndarray,
+               best: float) -> dict:
+    """The loop on the census of ``seed``: the plan without experiment and the plan after the
+    recommended one, whose cage is drawn in the truth with the ``k``-th effect and noise (the
+    shipped census's k = 0 is design_loop.py's)."""
+    params, clock = paper_parameters(), time.perf_counter()
+    census = world.synthesize(seed)
+    calibration = CalibrationSettings(draws=args.draws, tune=args.draws, chains=args.chains)
+    folder = Path(args.runs) / str(seed)
+    posterior = run_calibrate(calibration, census, params, {}, progressbar=False,
+                              figures=False)
+    posterior.save(folder)
+    draws = ParameterDraws.from_idata(posterior.idata)
+    row = {"seed": seed, "calibration_max_r_hat": posterior.diagnostics["max_r_hat"],
+           "before": plan_and_judge(draws, judge_theta, best)}
+    settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
+    design = run_design(settings, folder, params, None, {}).summary
+    name = design["recommended"]
+    row |= {"recommended": name, "evsi_egg_mass_mg": {
+        r["name"]: r["evsi_egg_mass_mg"]["mean"] for r in design["candidates"]}}
+    if name is None:
+        row["after"] = row["before"]
+    else:
+        cage = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
+                    if d.name == name)
+        row["after"] = after_experiment(world, census, cage, k, calibration, judge_theta, best)
+    row["seconds"] = round(time.perf_counter() - clock, 1)
+    return row
+
+
+def tally(rows: list[dict], key: str) -> dict:
+    """The issue's criteria over the censuses for the plans under ``key``."""
+    ratio = np.array([r[key]["ratio_to_best"] for r in rows])
+    error = np.array([r[key]["prediction_error"] for r in rows])
+    inside = [lo <= r[key]["truth_mg"] <= hi
+              for r in rows for lo, hi in [r[key]["predicted_90_interval_mg"]]]
+    return {"censuses": len(rows), "at_least_0.98_of_best": int(np.sum(ratio >= 0.98)),
+            "ratio_to_best_mean": float(ratio.mean()), "ratio_to_best_min": float(ratio.min()),
+            "within_5_percent": int(np.sum(np.abs(error) <= 0.05)),
+            "prediction_error_mean": float(error.mean()),
+            "prediction_error_sd": float(error.std(ddof=1)) if len(rows) > 1 else None,
+            "truth_inside_90_interval": int(sum(inside)),
+            "truth_quantiles": [r[key]["truth_quantile"] for r in rows]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--censuses", type=int, default=8)
+    parser.add_argument("--outcomes", type=int, default=32)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--chains", type=int, default=2)
+    parser.add_argument("--runs", default="runs/loop_coverage",
+                        help="where each census's posterior is kept")
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--out", default="benchmarks/loop_coverage.json")
+    args = parser.parse_args()
+    world, out_path = World.load(WORLD), Path(args.out)
+    judge_theta, best, bench = references(world)
+    rows = (json.loads(out_path.read_text())["censuses"]
+            if args.resume and out_path.exists() else [])
+    done = {r["seed"] for r in rows}
+    for k, seed in enumerate((SHIPPED_SEED, *range(1, args.censuses))):
+        if seed in done:
+            continue
+        rows.append(one_census(world, seed, k, args, judge_theta, best))
+        print({k: v for k, v in rows[-1].items() if k != "evsi_egg_mass_mg"}, flush=True)
+        out = {"source": current_source(), "world": WORLD.name, "world_best_mg": best,
+               "benchmark_mg": bench,
+               "settings": {"draws": args.draws, "chains": args.chains,
+                            "outcomes": args.outcomes, "workers": args.workers},
+               "after": tally(rows, "after"), "before": tally(rows, "before"),
+               "censuses": rows}
+        out_path.write_text(json.dumps(out, indent=1) + "\n")
+    print({k: v for k, v in json.loads(out_path.read_text()).items() if k != "censuses"})
+
+
+if __name__ == "__main__":
+    main()
