@@ -29,7 +29,7 @@ def main() -> None:
     parser.add_argument("--scenarios", type=int, default=20)
     args = parser.parse_args()
     params = paper_parameters()
-    draws, sigma, _ = load_posterior(Path(args.posterior))
+    draws, noise, _ = load_posterior(Path(args.posterior))
     settings = ClosedLoopSettings(cages=args.cages, replan_every=1, draws=args.draws,
                                   scenarios=args.scenarios, cage_effect_samples=8)
     truths = Truths.of_world(World.load(args.world), settings.cages, settings.seed,
@@ -38,7 +38,7 @@ def main() -> None:
     for name, workers in (("serial", 1), ("2 workers", 2)):
         clock = time.perf_counter()
         results[name] = closed_loop(replace(settings, execution=Execution(workers=workers)),
-                                    draws, sigma, params, truths, {})
+                                    draws, noise, params, truths, {})
         seconds[name] = time.perf_counter() - clock
         print(f"{name}: {seconds[name]:.1f} s", flush=True)
     differences = relative_differences(results["serial"].cages, results["2 workers"].cages)

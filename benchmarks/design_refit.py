@@ -67,13 +67,13 @@ def cvar_plan(draws: ParameterDraws, weights: np.ndarray | None, seed: int):
 def grown_censuses(args):
     """The census plus each of ``args.outcomes`` outcomes of the candidate, drawn as the
     design step draws them: (j, census, parameter set, design settings)."""
-    draws, sigma, idata = load_posterior(Path(args.posterior))
+    draws, noise, idata = load_posterior(Path(args.posterior))
     census, params = census_of(idata), paper_parameters()
     settings = DesignSettings()
     design = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
                   if d.name == args.candidate)
     for j in range(args.outcomes):
-        observed, _ = draw_outcome(design, draws, sigma, params,
+        observed, _ = draw_outcome(design, draws, noise, params,
                                    np.random.default_rng([0, 24, 99, j]))
         yield j, CensusData((*census.experiments, experiment_of(design, observed)),
                             census.provenance, f"census + outcome {j}"), params, settings

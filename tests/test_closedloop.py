@@ -23,7 +23,7 @@ from bsf_robust.decisions.closedloop import (
 from bsf_robust.decisions.control import optimize
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
-from bsf_robust.model.observation import ObservationNoise
+from bsf_robust.model.observation import NoiseDraws, ObservationNoise
 from bsf_robust.model.parameters import Cage
 from bsf_robust.workflow.cli import main
 from bsf_robust.workflow.stages import closed_loop
@@ -76,7 +76,7 @@ def test_posterior_truths_are_no_draws_the_planner_holds(paper, monkeypatch):
 
     monkeypatch.setattr(closedloop, "run_units", spy_units)
     monkeypatch.setattr(closedloop, "optimize", spy_optimize)
-    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    s = closed_loop(settings, draws, NoiseDraws(np.full(DRAWS, 0.1)), paper, truths, {}).summary
     planner = held[0].theta(paper, cage)
     assert len(rows(draws.theta(paper, cage))) == DRAWS
     assert len(rows(truths.theta)) == settings.cages
@@ -92,6 +92,17 @@ def test_posterior_truths_are_no_draws_the_planner_holds(paper, monkeypatch):
     assert f"holds {DRAWS - settings.cages} of the {DRAWS} draws" in s["notes"][0]
 
 
+def test_posterior_truths_of_a_beta_binomial_posterior_die_overdispersed(paper):
+    """A beta-binomial posterior's virtual cages draw their deaths beta-binomial at its
+    median dispersion; a binomial posterior's stay binomial (the default noise)."""
+    draws = distinct(paper, 40)
+    rho = np.linspace(0.01, 0.05, 40)
+    truths = Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(np.full(40, 0.1), rho))
+    assert truths.noise.dispersion() == pytest.approx(0.03)
+    assert Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(np.full(40, 0.1))
+                               ).noise == ObservationNoise()
+
+
 def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
     """Too few draws for a truth each beside the planner's 10: the cages share the draws
     the planner does not need (each its own cage effect); too few for even that, or truths
@@ -105,7 +116,7 @@ def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
     settings, draws, world = study(paper, 2, 0.0)
     crowded = replace(world, origins=np.arange(DRAWS - 9))
     with pytest.raises(InputError, match="the planner needs 10"):
-        closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, crowded, {})
+        closed_loop(settings, draws, NoiseDraws(np.full(DRAWS, 0.1)), paper, crowded, {})
 
 
 def test_the_ci_over_the_cages_covers_at_its_rate_for_few_cages():
@@ -123,7 +134,7 @@ def test_perfect_information_leaves_nothing_to_replan(paper):
     """No parameter uncertainty and identical cages: the update changes nothing, so the
     replanned schedule is the open-loop one and the value of replanning is zero."""
     settings, draws, truths = study(paper, 3, 0.0)
-    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    s = closed_loop(settings, draws, NoiseDraws(np.full(DRAWS, 0.1)), paper, truths, {}).summary
     scale = abs(s["objective"]["open_loop"]["mean"])
     assert abs(s["value_of_replanning"]["mean"]) < 1e-6 * scale
     assert s["effective_sample_size_min"] == pytest.approx(DRAWS)
@@ -135,7 +146,7 @@ def test_strong_cage_effects_make_replanning_pay(paper):
     changes what is worth spending on its remaining days; the value of replanning is
     positive with its 95 % CI above 0."""
     settings, draws, truths = study(paper, 6, 0.5)
-    s = closed_loop(settings, draws, np.full(DRAWS, 0.1), paper, truths, {}).summary
+    s = closed_loop(settings, draws, NoiseDraws(np.full(DRAWS, 0.1)), paper, truths, {}).summary
     assert s["value_of_replanning"]["ci"][0] > 0, s["value_of_replanning"]
 
 
@@ -152,7 +163,8 @@ def test_serial_local_processes_and_dask_give_the_same_study(paper, tmp_path):
                       dashboard_address=None) as cluster:
         runs["dask"] = replace(settings,
                                execution=Execution(scheduler=cluster.scheduler_address))
-        cages = {name: closed_loop(s, draws, np.full(DRAWS, 0.1), paper, truths, {}).cages
+        noise = NoiseDraws(np.full(DRAWS, 0.1))
+        cages = {name: closed_loop(s, draws, noise, paper, truths, {}).cages
                  for name, s in runs.items()}
     assert cages["workers"] == cages["serial"] == cages["dask"]
     assert runs["dask"].unit_key() == runs["serial"].unit_key()
@@ -189,11 +201,12 @@ def test_study_keys_follow_the_settings_inputs_and_code_not_where_units_run(monk
     rng = np.random.default_rng(0)
     draws = ParameterDraws(("k_ovi",), rng.random((5, 1)), "test", rng.random(5),
                            rng.random((5, 2)), ("a", "b"))
-    sigma, census = rng.random(5), synthesize(default_designs()[:1], paper, seed=1)
+    sigma, census = NoiseDraws(rng.random(5)), synthesize(default_designs()[:1], paper, seed=1)
     args = (DesignSettings(), draws, sigma, paper, census, CalibrationSettings())
     key = inputs_key(*args)
     assert inputs_key(*args) == key
-    changed = [replace(draws, cage_sd=draws.cage_sd + 1), sigma + 1,
+    changed = [replace(draws, cage_sd=draws.cage_sd + 1),
+               NoiseDraws(sigma.egg_sigma_log + 1),
                replace(paper, T_ref_stage=26.0),
                synthesize(default_designs()[:1], paper, seed=2),
                CalibrationSettings(seed=1)]

@@ -299,3 +299,35 @@ def test_leave_one_cage_out_refits_sample_chains_on_the_cores_a_worker_is_left(
         run_compare(CompareSettings(models=("binomial", "beta-binomial"),
                                     execution=execution), census, paper, {})
         assert cores == [expected] * 4
+
+
+@pytest.mark.slow
+def test_replan_design_and_closed_loop_take_a_beta_binomial_posterior(worlds, tmp_path):
+    """What compare may recommend, the downstream commands take: a beta-binomial posterior
+    (pooled, fixed curves) is replanned from a running cage, designed for and studied in
+    closed loop (the updates' arithmetic is tested in test_replan and test_design)."""
+    post = tmp_path / "bb"
+    assert main(["calibrate", "--quiet", "--data", str(worlds["overdispersed"]), "--out",
+                 str(post), "--likelihood", "beta-binomial", "--no-cage-effects",
+                 "--fixed-curves", "--draws", "100", "--tune", "100", "--chains", "2",
+                 "--seed", "3"]) == 0
+    running = tmp_path / "running.csv"
+    synthesize((ExperimentDesign("running", Cage("water", 300, 300),
+                                 Schedule.constant(25.0, 14.0, 4)),), seed=5,
+               observation=ObservationNoise(likelihood="beta-binomial",
+                                            death_dispersion=0.01)).save(running)
+    assert main(["replan", "--quiet", "--census", str(running), "--posterior", str(post),
+                 "--out", str(tmp_path / "replan"), "--mode", "mean", "--scenarios",
+                 "20", "--min-ess", "10"]) == 0
+    update = json.loads((tmp_path / "replan" / "summary.json").read_text())["update"]
+    assert update["method"] == "importance" and update["effective_sample_size"] > 1
+    assert main(["design", "--quiet", "--posterior", str(post), "--out",
+                 str(tmp_path / "design"), "--outcomes", "2", "--draws", "60",
+                 "--scenarios", "10", "--days", "6", "--n0", "300"]) == 0
+    rows = json.loads((tmp_path / "design" / "design.json").read_text())["candidates"]
+    assert rows and all(np.isfinite(r["evsi_egg_mass_mg"]["mean"]) for r in rows)
+    assert main(["closed-loop", "--quiet", "--posterior", str(post), "--out",
+                 str(tmp_path / "loop"), "--cages", "1", "--scenarios", "10", "--draws",
+                 "60", "--replan-every", "7", "--cage-effect-samples", "2"]) == 0
+    assert "new cages of" in json.loads((tmp_path / "loop" / "closed_loop.json")
+                                        .read_text())["truth"]

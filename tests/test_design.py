@@ -14,6 +14,7 @@ from bsf_robust.decisions.design import (
     DesignOCPSettings,
     DesignSettings,
     default_candidates,
+    draw_outcome,
     psis,
     recommend,
     study,
@@ -23,7 +24,7 @@ from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.predictive import EffectIntegral, experiment_of
 from bsf_robust.model.census import CensusData, ExperimentDesign
 from bsf_robust.model.equations import THETA_INDEX
-from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure
+from bsf_robust.model.observation import NoiseDraws, ObservationNoise, ObservationPairs, measure
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
@@ -52,6 +53,26 @@ def outcome(design: ExperimentDesign, draws: ParameterDraws, row: int, z: float,
         cage.theta(paper_parameters(), design.cage), design.schedule)
     return ObservationNoise(missing_fraction=0.0).sample(
         measure(states), np.random.default_rng(seed), np.array([0.1]), blanks=False)[0]
+
+
+@pytest.mark.parametrize("rho", [None, 0.05])
+def test_an_outcomes_deaths_have_its_draws_dispersion(rho):
+    """The predictive's census of a new cage (:func:`draw_outcome`) under a beta-binomial
+    posterior: the day-1 survivors' variance over 400 outcomes is
+    ``n S (1 - S) (1 + (n - 1) rho)`` (26 x the binomial's at rho 0.05 and n 500), S the
+    model's survival; binomial without a dispersion."""
+    design = ExperimentDesign("hot", Cage(), Schedule.constant(36.0, 12.0, 2))
+    draws = ParameterDraws(("k_ovi",), np.full((5, 1), 0.79), "toy")
+    noise = NoiseDraws(np.full(5, 0.1), None if rho is None else np.full(5, rho))
+    rng = np.random.default_rng(3)
+    survivors = np.array([draw_outcome(design, draws, noise, paper_parameters(), rng)[0][1, 0]
+                          for _ in range(400)])
+    states = BatchSimulator(2).run(draws.subset([0]).theta(paper_parameters(), design.cage),
+                                   design.schedule)
+    n, alive = measure(states)[0, :2, 0]
+    survival = alive / n
+    variance = n * survival * (1 - survival) * (1 + (n - 1) * (rho or 0.0))
+    assert 0.75 < survivors.var(ddof=1) / variance < 1.3, (survivors.var(ddof=1), variance)
 
 
 @pytest.mark.parametrize("z", [0.3, -3.0])
@@ -173,13 +194,14 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     cage = Cage()
     hot = ExperimentDesign("hot_36C", cage, Schedule.constant(36.0, 12.0, 8))
     mild = ExperimentDesign("mild_25C", cage, Schedule.constant(25.0, 12.0, 8))
-    sigma = np.full(700, 0.1)
+    sigma = NoiseDraws(np.full(700, 0.1))
     known = toy_draws(700, 2, t_let_sd=0.0, dt_sd=0.0)
-    result = study(settings, (hot,), known, sigma[:len(known)], paper_parameters(), None, None)
+    result = study(settings, (hot,), known, sigma.subset(slice(len(known))),
+                   paper_parameters(), None, None)
     lo, hi = result["candidates"][0]["evsi_egg_mass_mg"]["ci"]
     assert lo <= 0.0 <= hi, (lo, hi)
     uncertain = toy_draws(700, 2)
-    result = study(settings, (hot, mild), uncertain, sigma[:len(uncertain)],
+    result = study(settings, (hot, mild), uncertain, sigma.subset(slice(len(uncertain))),
                    paper_parameters(), None, None)
     rows = {r["name"]: r for r in result["candidates"]}
     value = {k: r["evsi_egg_mass_mg"]["mean"] for k, r in rows.items()}

@@ -14,10 +14,10 @@ from benchmarks.replan_speed import running_census as benchmark_census
 from bsf_robust.core.errors import NumericalError
 from bsf_robust.decisions import replan as replan_module
 from bsf_robust.inference.posterior import ParameterDraws
-from bsf_robust.model.census import CensusData, World
+from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
 from bsf_robust.model.equations import THETA_INDEX
-from bsf_robust.model.observation import ObservationPairs, measure
-from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure
+from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
 from bsf_robust.workflow.cli import main
@@ -108,13 +108,13 @@ def test_importance_weights_are_the_integrated_likelihood(quick_run, tmp_path):
     exp = CensusData.load(census).experiments[0]
     draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
     pick = np.array([0, 50, 100, 150])
-    draws, sigma = draws.subset(pick), sigma[pick]
+    draws, sigma = draws.subset(pick), sigma.subset(pick)
     update = replan_module.importance_update(exp, draws, sigma, paper_parameters(), 4000, 1)
     nodes = np.linspace(-6.0, 6.0, 2401)
     weights = np.exp(-nodes ** 2 / 2)  # the standard normal density, up to a constant
     log_l = np.array([replan_module.cage_log_likelihood(
         exp, draws.subset(np.full(nodes.size, i)).with_cage_effects(nodes, "quadrature"),
-        paper_parameters(), np.full(nodes.size, sigma[i])) for i in range(len(draws))])
+        paper_parameters(), sigma.subset(np.full(nodes.size, i))) for i in range(len(draws))])
     log_w = np.log(np.exp(log_l - log_l.max()) @ weights)
     expected = np.exp(log_w - log_w.max())
     expected /= expected.sum()
@@ -130,7 +130,7 @@ def test_a_draw_that_cannot_be_simulated_gets_weight_zero(quick_run, tmp_path):
     running_census(census, 3)
     exp = CensusData.load(census).experiments[0]
     draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
-    draws, sigma = draws.subset(np.arange(40)), sigma[:40]
+    draws, sigma = draws.subset(np.arange(40)), sigma.subset(np.arange(40))
     values = draws.values.copy()
     values[7, draws.names.index("k1")] = np.nan
     broken = replace(draws, values=values)
@@ -234,23 +234,33 @@ def test_a_census_no_model_can_produce_is_refused_in_one_line(quick_run, tmp_pat
 
 
 
-@pytest.mark.parametrize("command", ["replan", "design"])
-def test_a_beta_binomial_posterior_is_refused_by_the_binomial_updates(tmp_path, capsys,
-                                                                       command):
-    """replan, closed-loop and design weight a new census by binomial deaths: given a
-    posterior with death_dispersion they say so in one line instead of updating too
-    narrowly."""
+def test_a_beta_binomial_posterior_weighs_a_census_by_each_draws_dispersion(tmp_path):
+    """Three draws alike but for their deaths' intra-cage correlation (0.001, 0.03, 0.3) and
+    a census drawn with 0.03: the update's weights are the beta-binomial likelihoods of the
+    day-to-day survivors, computed here from the model's survival ratios with scipy (the
+    egg terms are alike and cancel). Binomial deaths would weigh the three alike."""
     import arviz as az
+    from scipy import stats
 
-    rng = np.random.default_rng(0)
-    post = {"k_ovi": rng.normal(0.79, 0.01, (1, 20)), "egg_sigma_log": np.full((1, 20), 0.1),
-            "death_dispersion": np.full((1, 20), 0.01)}
+    rho = np.array([0.001, 0.03, 0.3])
+    post = {"k_ovi": np.full((1, 3), 0.79), "egg_sigma_log": np.full((1, 3), 0.1),
+            "death_dispersion": rho[None, :]}
     path = tmp_path / "posterior.nc"
     az.from_dict(posterior=post).to_netcdf(str(path), engine="h5netcdf")
-    args = {"replan": ["--census", str(DATA), "--experiment", "base_25C_16h_water",
-                       "--days", "20"],
-            "design": []}[command]
-    assert main([command, "--posterior", str(path), *args, "--out",
-                 str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "beta-binomial posterior" in err[0]
+    draws, noise, _ = replan_module.load_posterior(path)
+    np.testing.assert_array_equal(noise.death_dispersion, rho)
+    design = ExperimentDesign("overdispersed", Cage(), Schedule.constant(30.0, 12.0, 8))
+    exp = synthesize((design,), seed=4, observation=ObservationNoise(
+        likelihood="beta-binomial", death_dispersion=0.03, missing_fraction=0.0)).experiments[0]
+    update = replan_module.importance_update(exp, draws, noise, paper_parameters(), 4, 1)
+    theta = paper_parameters().theta(exp.cage)
+    theta[THETA_INDEX["k_ovi"]] = 0.79
+    model = measure(Simulator().run(exp.schedule, theta).states)
+    survival = model[1:, :2] / model[:-1, :2]
+    counts = np.column_stack([exp.females_alive, exp.males_alive])
+    kappa = (1 - rho) / rho
+    log_l = np.array([stats.betabinom.logpmf(counts[1:], counts[:-1], survival * k,
+                                             (1 - survival) * k).sum() for k in kappa])
+    expected = np.exp(log_l - log_l.max()) / np.exp(log_l - log_l.max()).sum()
+    np.testing.assert_allclose(update.weights, expected, rtol=1e-6)
+    assert update.weights[1] > 0.99  # the census's own; binomial deaths: 1/3 each

@@ -36,7 +36,7 @@ from ..inference.posterior import ParameterDraws
 from ..inference.priors import CAGE_EFFECT_ON
 from ..model.census import Experiment, World
 from ..model.equations import THETA_INDEX
-from ..model.observation import ObservationNoise, measure
+from ..model.observation import NoiseDraws, ObservationNoise, measure
 from ..model.parameters import Cage, CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import Simulator
@@ -109,10 +109,12 @@ class Truths:
 
     @classmethod
     def of_posterior(cls, draws: ParameterDraws, params: ParameterSet, n: int, seed: int,
-                     cage: Cage) -> Truths:
+                     cage: Cage, noise: NoiseDraws | None = None) -> Truths:
         """n new cages of the posterior, each on a draw of its own while that leaves the
         planner :data:`MIN_PLANNER_DRAWS` others; a short posterior's cages share the draws
-        the planner does not need (each of them used, each cage with its own effect)."""
+        the planner does not need (each of them used, each cage with its own effect). Their
+        censuses are drawn with the default observation noise, with the deaths of a
+        beta-binomial posterior (``noise`` with a dispersion) at its median dispersion."""
         valid = np.flatnonzero(draws.valid(params))
         distinct = min(n, valid.size - MIN_PLANNER_DRAWS)
         if distinct < 1:
@@ -123,13 +125,18 @@ class Truths:
         pool = rng.choice(valid, distinct, replace=False)
         pick = np.concatenate([pool, rng.choice(pool, n - distinct)])
         cages = draws.subset(pick).new_cages(seed, stream=7).theta(params, cage)
-        return cls(cages, ObservationNoise(), f"new cages of {draws.source}", pick)
+        observation = ObservationNoise()
+        if noise is not None and noise.death_dispersion is not None:
+            observation = ObservationNoise(likelihood="beta-binomial", death_dispersion=float(
+                np.median(noise.death_dispersion)))
+        return cls(cages, observation, f"new cages of {draws.source}", pick)
 
 
 def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: ClosedLoopSettings,
-             open_loop: Schedule, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+             open_loop: Schedule, draws: ParameterDraws, draws_noise: NoiseDraws,
              params: ParameterSet) -> dict:
-    """One virtual cage under the three policies; the replanned one day by day."""
+    """One virtual cage under the three policies; the replanned one day by day (its census
+    drawn with the truth's ``noise``, weighed with the planner's ``draws_noise``)."""
     ocp, n, cage = settings.ocp, settings.ocp.n_days, settings.cage.cage()
     sim = Simulator()
     rng = np.random.default_rng([settings.seed, 11, k])
@@ -138,7 +145,7 @@ def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: Close
         applied = Schedule(schedule.temperature_c[:day], schedule.light_h[:day])
         observed = noise.extend(observed, measure(sim.run(applied, truth).states), rng)
         exp = Experiment(f"cage_{k}", cage, applied, *observed.T)
-        update = importance_update(exp, draws, egg_sigma_log, params,
+        update = importance_update(exp, draws, draws_noise, params,
                                    settings.cage_effect_samples, settings.seed * 1009 + k,
                                    ocp.threads)
         ess.append(update.effective_sample_size)
@@ -180,7 +187,7 @@ def open_loop_scenarios(n: int, size: int, seed: int) -> np.ndarray:
 
 
 
-def study(settings: ClosedLoopSettings, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+def study(settings: ClosedLoopSettings, draws: ParameterDraws, noise: NoiseDraws,
           params: ParameterSet, truths: Truths, store: Path | None = None,
           progress=None) -> tuple[dict, list[dict]]:
     """Run the study (see the module docstring): its summary (``closed_loop.json``) and one
@@ -191,7 +198,7 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, egg_sigma_log: np
     notes = _notes(truths, keep.size, valid.size, settings)
     for note in notes:
         say(progress, f"note: {note}")
-    draws, egg_sigma_log = draws.subset(keep), egg_sigma_log[keep]
+    draws, noise = draws.subset(keep), noise.subset(keep)
     scenarios = draws.new_cages(settings.seed, stream=1).theta(params, cage)
     scenarios = scenarios[open_loop_scenarios(len(scenarios), settings.scenarios,
                                               settings.seed)]
@@ -199,7 +206,7 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, egg_sigma_log: np
     open_loop = optimize(scenarios, settings.ocp).schedule
     per_cage = replace(settings, ocp=settings.ocp.for_units(settings.execution))
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, per_cage, open_loop, draws,
-                                egg_sigma_log, params)) for k in range(settings.cages)]
+                                noise, params)) for k in range(settings.cages)]
     results = list(run_units(run_cage, units, settings.execution, store,
                              progress).values())
     value = np.array([c["open_loop"]["objective"] - c["replanned"]["objective"]

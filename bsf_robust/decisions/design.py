@@ -60,7 +60,7 @@ from ..inference.predictive import EffectIntegral, experiment_of
 from ..inference.priors import LIMB_NAMES, CalibrationSettings
 from ..model.census import CensusData, ExperimentDesign
 from ..model.equations import TEMPERATURE_BOUNDS_C
-from ..model.observation import ObservationNoise, measure
+from ..model.observation import NoiseDraws, ObservationNoise, measure
 from ..model.parameters import CageOptions, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import BatchSimulator
@@ -146,18 +146,20 @@ def candidates_of(census: CensusData) -> tuple[ExperimentDesign, ...]:
     return tuple(ExperimentDesign(e.name, e.cage, e.schedule) for e in census)
 
 
-def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, noise: NoiseDraws,
                  params: ParameterSet, rng: np.random.Generator
                  ) -> tuple[np.ndarray, np.ndarray]:
     """One census (days + 1, 3) the design records in a new cage of the predictive (a draw
-    picked at random, a fresh cage effect, the observation noise, no blank cells), and
-    that cage's egg mass per day without the noise (what it lays)."""
+    picked at random, a fresh cage effect, that draw's observation noise, no blank cells),
+    and that cage's egg mass per day without the noise (what it lays)."""
     k = rng.integers(len(draws))
     truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
     states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
                                                         design.schedule)
     observed = ObservationNoise(missing_fraction=0.0).sample(
-        measure(states), rng, egg_sigma_log[[k]], blanks=False)[0]
+        measure(states), rng, noise.egg_sigma_log[[k]], blanks=False,
+        death_dispersion=None if noise.death_dispersion is None else noise.death_dispersion[[k]]
+    )[0]
     return observed, states[0, :, EGG]
 
 
@@ -174,7 +176,7 @@ def psis(log_weights: np.ndarray) -> tuple[np.ndarray, float, float]:
     return w, float(khat), float(1.0 / np.sum(w ** 2))
 
 
-def inputs_key(settings: DesignSettings, draws: ParameterDraws, sigma: np.ndarray,
+def inputs_key(settings: DesignSettings, draws: ParameterDraws, noise: NoiseDraws,
                params: ParameterSet, census: CensusData | None,
                calibration: CalibrationSettings | None) -> str:
     """Hash of everything a unit reads: the settings, the draws in the study's order (with
@@ -184,7 +186,7 @@ def inputs_key(settings: DesignSettings, draws: ParameterDraws, sigma: np.ndarra
         params.theta().tobytes().hex(), "" if census is None else census.to_csv_text(),
         json.dumps(None if calibration is None else to_dict(calibration), sort_keys=True)
     ).encode())
-    for part in (draws.values, sigma, draws.cage_sd):
+    for part in (draws.values, *noise.arrays(), draws.cage_sd):
         if part is not None:
             digest.update(np.ascontiguousarray(part).tobytes())
     return digest.hexdigest()[:16]
@@ -199,18 +201,18 @@ class Context:
     settings: DesignSettings
     params: ParameterSet
     weighted: ParameterDraws
-    sigma: np.ndarray  # egg noise of the weighted draws
+    noise: NoiseDraws  # observation noise of the weighted draws
     plan_rows: np.ndarray  # rows of `weighted` that plans are optimised over
     value_rows: np.ndarray  # rows of `weighted` that plans are valued on
     outcome_draws: ParameterDraws
-    outcome_sigma: np.ndarray
+    outcome_noise: NoiseDraws
     current: Schedule  # u0
     census: CensusData | None  # the posterior's census (for refits), or None
     calibration: CalibrationSettings | None
     key: str  # what the units' results depend on: the settings and the draws
 
     @classmethod
-    def of(cls, settings: DesignSettings, draws: ParameterDraws, sigma: np.ndarray,
+    def of(cls, settings: DesignSettings, draws: ParameterDraws, noise: NoiseDraws,
            params: ParameterSet, census: CensusData | None,
            calibration: CalibrationSettings | None, progress=None) -> Context:
         """Split the valid draws (seeded), and plan u0 on the unweighted planning half."""
@@ -224,10 +226,10 @@ class Context:
         used = min(settings.draws, (2 * order.size) // 3)
         weighted, rest = order[:used], order[used:]
         half = used // 2
-        ctx = cls(settings, params, draws.subset(weighted), sigma[weighted],
-                  np.arange(half), np.arange(half, used), draws.subset(rest), sigma[rest],
+        ctx = cls(settings, params, draws.subset(weighted), noise.subset(weighted),
+                  np.arange(half), np.arange(half, used), draws.subset(rest), noise.subset(rest),
                   Schedule.benchmark(settings.ocp.n_days), census, calibration,
-                  inputs_key(settings, draws.subset(order), sigma[order], params, census,
+                  inputs_key(settings, draws.subset(order), noise.subset(order), params, census,
                              calibration))
         uniform = np.full(half, 1.0 / half)
         current = ctx.plan(uniform, None, progress)  # the OCP's default starts
@@ -309,9 +311,10 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
     """One unit: outcome j of candidate c, its posterior, the re-optimised plan and the
     paired difference of the two plans' values under that posterior."""
     s = ctx.settings
-    observed, laid = draw_outcome(design, ctx.outcome_draws, ctx.outcome_sigma, ctx.params,
+    observed, laid = draw_outcome(design, ctx.outcome_draws, ctx.outcome_noise, ctx.params,
                                   np.random.default_rng([s.seed, 24, c, j]))
-    log_w = _integral(ctx, design).log_likelihood(observed, ctx.sigma)
+    log_w = _integral(ctx, design).log_likelihood(observed, ctx.noise.egg_sigma_log,
+                                                  ctx.noise.death_dispersion)
     w, khat, ess = psis(log_w)
     # Without the census (a posterior file with no observed_data, or toy draws) there is
     # nothing to refit: the smoothed weights stand, and the outcome counts as untrusted.
@@ -505,7 +508,7 @@ def recommend(rows: list[dict]) -> tuple[str | None, str]:
 
 
 def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
-          draws: ParameterDraws, sigma: np.ndarray, params: ParameterSet,
+          draws: ParameterDraws, noise: NoiseDraws, params: ParameterSet,
           census: CensusData | None, calibration: CalibrationSettings | None,
           store=None, progress=None) -> dict:
     """EVSI of every candidate (``design.json``'s content): ``candidates``,
@@ -521,7 +524,7 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     names = [d.name for d in candidates]
     if len(set(names)) != len(names):
         raise InputError("candidate experiments need distinct names")
-    ctx = Context.of(settings, draws, sigma, params, census, calibration, progress)
+    ctx = Context.of(settings, draws, noise, params, census, calibration, progress)
     # The key comes from the settings as given; the units run on their own threads.
     unit_ctx = replace(ctx, settings=replace(settings,
                                              ocp=settings.ocp.for_units(settings.execution)))

@@ -24,7 +24,7 @@ from ..core.errors import InputError, NumericalError
 from ..inference.posterior import ParameterDraws
 from ..inference.priors import DEATH_DISPERSION_NAME, EGG_SIGMA_NAME
 from ..model.census import CensusData, Experiment
-from ..model.observation import OBSERVED_COLUMNS, ObservationPairs, measure
+from ..model.observation import OBSERVED_COLUMNS, NoiseDraws, ObservationPairs, measure
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import DEFAULT_THREADS, BatchSimulator
@@ -66,33 +66,33 @@ def running_cage(census: CensusData, name: str | None, n_days: int) -> Experimen
 
 
 def cage_log_likelihood(exp: Experiment, draws: ParameterDraws, params: ParameterSet,
-                        egg_sigma_log: np.ndarray, threads: int = DEFAULT_THREADS) -> np.ndarray:
-    """log L of the running cage's census under each draw (its cage effect applied), the
-    draws simulated over ``threads``."""
+                        noise: NoiseDraws, threads: int = DEFAULT_THREADS) -> np.ndarray:
+    """log L of the running cage's census under each draw (its cage effect applied) with
+    that draw's ``noise``, the draws simulated over ``threads``."""
     pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
     states = BatchSimulator(exp.n_days, threads=threads).run(draws.theta(params, exp.cage),
                                                              exp.schedule)
     levels = measure(states).reshape(len(draws), -1)  # day-major, as ObservationPairs
-    return pairs.log_likelihood(levels, egg_sigma_log)
+    return pairs.log_likelihood(levels, noise.egg_sigma_log, noise.death_dispersion)
 
 
-def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.ndarray,
+def importance_update(exp: Experiment, draws: ParameterDraws, noise: NoiseDraws,
                       params: ParameterSet, samples: int, seed: int,
                       threads: int = DEFAULT_THREADS) -> Update:
-    """The fast path: posterior draws reweighted by this cage's likelihood, its own cage
-    effect integrated over ``samples`` standard-normal effects per draw (simulated over
-    ``threads``)."""
+    """The fast path: posterior draws reweighted by this cage's likelihood under each
+    draw's ``noise``, its own cage effect integrated over ``samples`` standard-normal
+    effects per draw (simulated over ``threads``)."""
     n = len(draws)
     rng = np.random.default_rng([seed, 9])
     each = np.repeat(np.arange(n), samples)
 
-    def loglik(rows: ParameterDraws, sigma: np.ndarray, z: np.ndarray) -> np.ndarray:
+    def loglik(rows: ParameterDraws, rows_noise: NoiseDraws, z: np.ndarray) -> np.ndarray:
         """log L of draw i of ``rows`` as the cage with effect z[i, m]: (n, samples)."""
         cages = rows.subset(each).with_cage_effects(z.ravel(), draws.source)
-        return cage_log_likelihood(exp, cages, params, sigma[each], threads).reshape(
-            n, samples)
+        return cage_log_likelihood(exp, cages, params, rows_noise.subset(each),
+                                   threads).reshape(n, samples)
 
-    log_w = logsumexp(_finite(loglik(draws, egg_sigma_log, rng.standard_normal((n, samples)))),
+    log_w = logsumexp(_finite(loglik(draws, noise, rng.standard_normal((n, samples)))),
                       axis=1) - np.log(samples)
     if not np.isfinite(log_w).any():
         raise NumericalError(f"no posterior draw can produce the census of '{exp.name}' "
@@ -105,7 +105,7 @@ def importance_update(exp: Experiment, draws: ParameterDraws, egg_sigma_log: np.
     chosen = rng.choice(n, size=n, p=weights)
     z = rng.standard_normal((n, samples))
     fresh = draws.subset(chosen)
-    ll = _finite(loglik(fresh, egg_sigma_log[chosen], z))
+    ll = _finite(loglik(fresh, noise.subset(chosen), z))
     ll = np.where(np.isfinite(ll).any(axis=1, keepdims=True), ll, 0.0)
     p = np.exp(ll - ll.max(axis=1, keepdims=True))
     pick = np.array([rng.choice(samples, p=row / row.sum()) for row in p])
@@ -138,20 +138,18 @@ def updated_centre(draws: ParameterDraws, params: ParameterSet) -> ParameterSet:
                              f"({err}): replan with --mode cvar or mean") from None
 
 
-def load_posterior(path: Path):
-    """Draws, their egg noise scale and the InferenceData of a ``posterior.nc``."""
+def load_posterior(path: Path) -> tuple[ParameterDraws, NoiseDraws, object]:
+    """Draws, their observation noise (egg noise scale; the deaths' dispersion of a
+    beta-binomial posterior) and the InferenceData of a ``posterior.nc``."""
     path = path / "posterior.nc" if path.is_dir() else path
     idata = ParameterDraws.read_idata(path)
     draws = ParameterDraws.from_idata(idata, str(path))
     if EGG_SIGMA_NAME not in idata.posterior:
         raise InputError(f"the posterior has no {EGG_SIGMA_NAME}: replanning needs a "
                          "calibrated posterior (bsf-robust calibrate)", str(path))
-    if DEATH_DISPERSION_NAME in idata.posterior:
-        # Their updates would weight a new census by the binomial, too narrow for it.
-        raise InputError("a beta-binomial posterior (--likelihood beta-binomial): replan, "
-                         "closed-loop and design update with binomial deaths only so far; "
-                         "optimize and evaluate take it", str(path))
-    return draws, idata.posterior[EGG_SIGMA_NAME].values.reshape(-1), idata
+    rho = (idata.posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
+           if DEATH_DISPERSION_NAME in idata.posterior else None)
+    return draws, NoiseDraws(idata.posterior[EGG_SIGMA_NAME].values.reshape(-1), rho), idata
 
 
 def final_egg_mass(draws: ParameterDraws, params: ParameterSet, cage: Cage,

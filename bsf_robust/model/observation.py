@@ -164,6 +164,28 @@ class ObservationNoise(Settings):
         return np.vstack(rows)
 
 
+@dataclass(frozen=True)
+class NoiseDraws:
+    """The observation model's noise per posterior draw, row by row beside its parameter
+    draws: the egg increments' log sd ``egg_sigma_log`` and, for beta-binomial deaths, their
+    intra-cage correlation ``death_dispersion`` (None: binomial deaths). What a posterior's
+    updates (replan, closed-loop, design) weigh a new census with and draw one from."""
+
+    egg_sigma_log: np.ndarray
+    death_dispersion: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.egg_sigma_log)
+
+    def subset(self, rows) -> NoiseDraws:
+        rho = self.death_dispersion
+        return NoiseDraws(self.egg_sigma_log[rows], None if rho is None else rho[rows])
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays it holds (for a hash of a study's inputs)."""
+        return tuple(a for a in (self.egg_sigma_log, self.death_dispersion) if a is not None)
+
+
 def survivors(alive, survival, rng: np.random.Generator, rho=None) -> np.ndarray:
     """Flies alive a day later: ``Binomial(alive, survival)``, or with an intra-cage
     correlation ``rho`` the binomial of a survival drawn from ``Beta(S kappa, (1 - S) kappa)``

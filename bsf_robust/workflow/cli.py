@@ -308,15 +308,15 @@ def _closed_loop(settings: ClosedLoopSettings, args, say) -> None:
 
     clock = time.perf_counter()
     params = _params(args)
-    draws, sigma, _ = load_posterior(Path(args.posterior))
+    draws, noise, _ = load_posterior(Path(args.posterior))
     cage = settings.cage.cage()
     truths = (Truths.of_world(World.load(args.world), settings.cages, settings.seed, cage)
               if args.world else
-              Truths.of_posterior(draws, params, settings.cages, settings.seed, cage))
+              Truths.of_posterior(draws, params, settings.cages, settings.seed, cage, noise))
     provenance = _provenance(args, "params", "posterior", *(["world"] if args.world else []))
     store = partial_store(Path(args.out)) / settings.unit_key(
         json.dumps(provenance, sort_keys=True))
-    artefact = closed_loop(settings, draws, sigma, params, truths, provenance, store, say)
+    artefact = closed_loop(settings, draws, noise, params, truths, provenance, store, say)
     artefact.save(args.out, time.perf_counter() - clock)
     discard_partial(Path(args.out))
     s, eggs = artefact.summary, artefact.summary["final_egg_mass_mg"]

@@ -6,12 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from ...core.progress import Progress
 from ...core.settings import to_dict
 from ...decisions.closedloop import POLICIES, ClosedLoopSettings, Truths, study
 from ...inference.posterior import ParameterDraws
+from ...model.observation import NoiseDraws
 from ...model.parameters import ParameterSet
 from ..artefacts import Artefact, Manifest
 from ..plots import plot_closed_loop, png
@@ -38,12 +37,12 @@ class ClosedLoopArtefact(Artefact):
 
 
 def closed_loop(settings: ClosedLoopSettings, draws: ParameterDraws,
-                egg_sigma_log: np.ndarray, params: ParameterSet, truths: Truths,
+                noise: NoiseDraws, params: ParameterSet, truths: Truths,
                 provenance: dict[str, str], store: Path | None = None,
                 progress: Progress = None) -> ClosedLoopArtefact:
     """Run the study (:func:`bsf_robust.decisions.closedloop.study`); ``store`` keeps
     finished cages."""
-    summary, results = study(settings, draws, egg_sigma_log, params, truths, store, progress)
+    summary, results = study(settings, draws, noise, params, truths, store, progress)
     figure = png(plot_closed_loop, results, POLICIES)
     return ClosedLoopArtefact(Manifest("closed-loop", to_dict(settings), provenance),
                               {"closed_loop.png": figure}, summary, results)

@@ -45,7 +45,7 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     """EVSI of the candidates (default: :func:`default_candidates` around the posterior's
     data) for the plan of ``settings.ocp``; refits use the posterior's calibration
     settings (from its manifest, else the defaults)."""
-    draws, sigma, idata = load_posterior(posterior)
+    draws, noise, idata = load_posterior(posterior)
     census = census_of(idata) if "observed_data" in idata.groups() else None
     folder = posterior if posterior.is_dir() else posterior.parent
     calibration = CalibrationSettings()
@@ -62,7 +62,7 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
             raise InputError(f"candidate '{design.name}' runs {design.schedule.n_days} day(s): "
                              "an experiment needs at least 2", candidates.source)
     say(progress, f"{len(designs)} candidates x {settings.outcomes} outcomes")
-    summary = study(settings, designs, draws, sigma, params, census, calibration, store,
+    summary = study(settings, designs, draws, noise, params, census, calibration, store,
                     progress)
     best = summary["recommended"]
     name = best or summary["largest_evsi"]

@@ -75,17 +75,20 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
         raise InputError(f"experiment '{exp.name}' starts with {exp.cage.n_female_0:g} "
                          f"females and {exp.cage.n_male_0:g} males: replanning needs equal "
                          "numbers (the plan's --n0)", census.source)
-    draws, sigma, idata = load_posterior(posterior)
-    if exp.name in [e.name for e in census_of(idata)]:
+    draws, noise, idata = load_posterior(posterior)
+    # A posterior file without its census (observed_data) still updates; it cannot be
+    # recalibrated.
+    history = census_of(idata) if "observed_data" in idata.groups() else None
+    if history is not None and exp.name in [e.name for e in history]:
         # Its census would count twice: once in the posterior, once in the update.
         raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
                          "name the running cage differently", census.source)
     valid = np.flatnonzero(draws.valid(params))
-    draws, sigma = draws.subset(valid), sigma[valid]
+    draws, noise = draws.subset(valid), noise.subset(valid)
     say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
                   f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
     try:
-        update = importance_update(exp, draws, sigma, params, settings.cage_effect_samples,
+        update = importance_update(exp, draws, noise, params, settings.cage_effect_samples,
                                    settings.seed)
         say(progress, f"importance reweighting: effective sample size "
                       f"{update.effective_sample_size:.0f} of {len(draws)}")
@@ -95,7 +98,7 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     if update.effective_sample_size < settings.min_ess:
         say(progress, f"below --min-ess {settings.min_ess:g}: recalibrating with this "
                       "cage (NUTS) ...")
-        update = _recalibrate(exp, census, idata, posterior, params, settings, update,
+        update = _recalibrate(exp, census, history, posterior, params, settings, update,
                               progress)
     plan_settings = replace(settings, cage=CageOptions(exp.cage.feed, exp.cage.n_female_0))
     # The updated centre stands in for the parameter set everywhere a plan uses one: the
@@ -124,17 +127,22 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     return PlanArtefact(manifest, artefact.figures, summary, schedule)
 
 
-def _recalibrate(exp: Experiment, census: CensusData, idata, posterior: Path,
-                 params: ParameterSet, settings: ReplanSettings, fast: Update,
-                 progress: Progress) -> Update:
+def _recalibrate(exp: Experiment, census: CensusData, history: CensusData | None,
+                 posterior: Path, params: ParameterSet, settings: ReplanSettings,
+                 fast: Update, progress: Progress) -> Update:
     """The full update: the earlier calibration rerun on its census plus this cage."""
     from .calibrate import run_calibrate
+
+    if history is None:
+        raise InputError(f"the update's effective sample size {fast.effective_sample_size:.0f}"
+                         f" is below --min-ess {settings.min_ess:g}, and the posterior holds no "
+                         "census (observed_data) to recalibrate with: calibrate's own "
+                         "posterior.nc does", str(posterior))
 
     folder = posterior if posterior.is_dir() else posterior.parent
     earlier = CalibrationSettings()
     if (folder / MANIFEST).exists():
         earlier = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
-    history = census_of(idata)
     combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
     result = run_calibrate(replace(earlier, seed=settings.seed), combined, params,
                            {}, progressbar=False, progress=progress)
