@@ -19,12 +19,15 @@ from bsf_robust.decisions.closedloop import (
     StudyOCPSettings,
     Truths,
     _paired,
+    importance_update,
+    run_cage,
 )
 from bsf_robust.decisions.control import optimize
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
 from bsf_robust.model.observation import NoiseDraws, ObservationNoise
 from bsf_robust.model.parameters import Cage
+from bsf_robust.model.schedule import Schedule
 from bsf_robust.workflow.cli import main
 from bsf_robust.workflow.stages import closed_loop
 
@@ -63,7 +66,8 @@ def test_posterior_truths_are_no_draws_the_planner_holds(paper, monkeypatch):
     how many draws the planner kept."""
     settings, _, _ = study(paper, 3, 0.0)
     draws, cage = distinct(paper, DRAWS), settings.cage.cage()
-    truths = Truths.of_posterior(draws, paper, settings.cages, settings.seed, cage)
+    truths = Truths.of_posterior(draws, paper, settings.cages, settings.seed, cage,
+                                 NoiseDraws(np.full(DRAWS, 0.1)))
     held, optimised = [], []
 
     def spy_units(fn, units, *args):
@@ -93,14 +97,46 @@ def test_posterior_truths_are_no_draws_the_planner_holds(paper, monkeypatch):
 
 
 def test_posterior_truths_of_a_beta_binomial_posterior_die_overdispersed(paper):
-    """A beta-binomial posterior's virtual cages draw their deaths beta-binomial at its
-    median dispersion; a binomial posterior's stay binomial (the default noise)."""
+    """A posterior's virtual cages draw their censuses with its median noise: the egg
+    noise, and the deaths beta-binomial at the median dispersion where it has one; their
+    day-1 deaths then are as often none as the beta-binomial says (within 3 binomial sd;
+    binomial deaths: 0.74 against 0.96), drawn day by day (:meth:`ObservationNoise.extend`)."""
+    from scipy import stats
+
     draws = distinct(paper, 40)
-    rho = np.linspace(0.01, 0.05, 40)
-    truths = Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(np.full(40, 0.1), rho))
-    assert truths.noise.dispersion() == pytest.approx(0.03)
-    assert Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(np.full(40, 0.1))
-                               ).noise == ObservationNoise()
+    sigma, rho = np.linspace(0.05, 0.15, 40), np.linspace(0.01, 0.09, 40)
+    truths = Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(sigma, rho))
+    noise = truths.noise
+    assert (noise.egg_sigma_log, noise.likelihood, noise.death_dispersion) == (
+        pytest.approx(0.1), "beta-binomial", pytest.approx(0.05))
+    assert "beta-binomial, dispersion 0.05" in truths.label
+    binomial = Truths.of_posterior(draws, paper, 3, 0, Cage(), NoiseDraws(sigma)).noise
+    assert (binomial.egg_sigma_log, binomial.dispersion()) == (pytest.approx(0.1), None)
+    levels = np.array([[500.0, 500.0, 0.0], [499.7, 499.7, 10.0]])  # survival 0.9994
+    rng, n = np.random.default_rng(2), 1000
+    kept = np.array([truths.noise.extend(np.zeros((0, 3)), levels, rng)[1, 0]
+                     for _ in range(n)])
+    kappa = (1 - 0.05) / 0.05
+    expected = stats.betabinom.pmf(500, 500, 0.9994 * kappa, 0.0006 * kappa)
+    share = np.mean(kept == 500)
+    assert abs(share - expected) < 3 * np.sqrt(expected * (1 - expected) / n), (share, expected)
+
+
+def test_a_replanning_cage_is_weighed_with_the_planners_noise(paper, monkeypatch):
+    """Each replan of a closed-loop cage weighs its census with the planner draws' noise
+    (their dispersion), not the truth's."""
+    settings, draws, truths = study(paper, 1, 0.0)
+    planner = NoiseDraws(np.full(DRAWS, 0.1), np.full(DRAWS, 0.02))
+    seen = []
+
+    def spy(exp, weighed, noise, *args):
+        seen.append(noise)
+        return importance_update(exp, weighed, noise, *args)
+
+    monkeypatch.setattr(closedloop, "importance_update", spy)
+    run_cage(0, truths.theta[0], truths.noise, settings, Schedule.benchmark(DAYS), draws,
+             planner, paper)
+    assert seen and all(noise is planner for noise in seen)
 
 
 def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
@@ -108,11 +144,12 @@ def test_a_short_posterior_shares_its_truths_or_is_refused(paper):
     the planner does not need (each its own cage effect); too few for even that, or truths
     that leave the planner fewer than 10, is an input error."""
     few = replace(distinct(paper, 15), cage_sd=np.full(15, 0.3))
-    truths = Truths.of_posterior(few, paper, 8, 0, Cage())
+    truths = Truths.of_posterior(few, paper, 8, 0, Cage(), NoiseDraws(np.full(15, 0.1)))
     assert len(truths.origins) == 8 and np.unique(truths.origins).size == 5
     assert len(rows(truths.theta)) == 8
     with pytest.raises(InputError, match="too few for virtual cages"):
-        Truths.of_posterior(distinct(paper, 10), paper, 1, 0, Cage())
+        Truths.of_posterior(distinct(paper, 10), paper, 1, 0, Cage(),
+                            NoiseDraws(np.full(10, 0.1)))
     settings, draws, world = study(paper, 2, 0.0)
     crowded = replace(world, origins=np.arange(DRAWS - 9))
     with pytest.raises(InputError, match="the planner needs 10"):
@@ -201,16 +238,17 @@ def test_study_keys_follow_the_settings_inputs_and_code_not_where_units_run(monk
     rng = np.random.default_rng(0)
     draws = ParameterDraws(("k_ovi",), rng.random((5, 1)), "test", rng.random(5),
                            rng.random((5, 2)), ("a", "b"))
-    sigma, census = NoiseDraws(rng.random(5)), synthesize(default_designs()[:1], paper, seed=1)
-    args = (DesignSettings(), draws, sigma, paper, census, CalibrationSettings())
+    noise, census = NoiseDraws(rng.random(5)), synthesize(default_designs()[:1], paper, seed=1)
+    args = (DesignSettings(), draws, noise, paper, census, CalibrationSettings())
     key = inputs_key(*args)
     assert inputs_key(*args) == key
-    changed = [replace(draws, cage_sd=draws.cage_sd + 1),
-               NoiseDraws(sigma.egg_sigma_log + 1),
-               replace(paper, T_ref_stage=26.0),
-               synthesize(default_designs()[:1], paper, seed=2),
-               CalibrationSettings(seed=1)]
-    for position, value in enumerate(changed, start=1):
+    changed = [(1, replace(draws, cage_sd=draws.cage_sd + 1)),
+               (2, NoiseDraws(noise.egg_sigma_log + 1)),
+               (2, NoiseDraws(noise.egg_sigma_log, rng.random(5))),  # a dispersion
+               (3, replace(paper, T_ref_stage=26.0)),
+               (4, synthesize(default_designs()[:1], paper, seed=2)),
+               (5, CalibrationSettings(seed=1))]
+    for position, value in changed:
         other = list(args)
         other[position] = value
         assert inputs_key(*other) != key, position

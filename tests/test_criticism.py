@@ -305,7 +305,8 @@ def test_leave_one_cage_out_refits_sample_chains_on_the_cores_a_worker_is_left(
 def test_replan_design_and_closed_loop_take_a_beta_binomial_posterior(worlds, tmp_path):
     """What compare may recommend, the downstream commands take: a beta-binomial posterior
     (pooled, fixed curves) is replanned from a running cage, designed for and studied in
-    closed loop (the updates' arithmetic is tested in test_replan and test_design)."""
+    closed loop, its virtual cages dying overdispersed (the updates' arithmetic is tested in
+    test_replan, test_design and test_closedloop)."""
     post = tmp_path / "bb"
     assert main(["calibrate", "--quiet", "--data", str(worlds["overdispersed"]), "--out",
                  str(post), "--likelihood", "beta-binomial", "--no-cage-effects",
@@ -325,9 +326,10 @@ def test_replan_design_and_closed_loop_take_a_beta_binomial_posterior(worlds, tm
                  str(tmp_path / "design"), "--outcomes", "2", "--draws", "60",
                  "--scenarios", "10", "--days", "6", "--n0", "300"]) == 0
     rows = json.loads((tmp_path / "design" / "design.json").read_text())["candidates"]
-    assert rows and all(np.isfinite(r["evsi_egg_mass_mg"]["mean"]) for r in rows)
+    assert rows and all(np.isfinite(r["evsi_egg_mass_mg"]["mean"]) and r["refits"] >= 0
+                        for r in rows)
     assert main(["closed-loop", "--quiet", "--posterior", str(post), "--out",
                  str(tmp_path / "loop"), "--cages", "1", "--scenarios", "10", "--draws",
                  "60", "--replan-every", "7", "--cage-effect-samples", "2"]) == 0
-    assert "new cages of" in json.loads((tmp_path / "loop" / "closed_loop.json")
-                                        .read_text())["truth"]
+    truth = json.loads((tmp_path / "loop" / "closed_loop.json").read_text())["truth"]
+    assert "new cages of" in truth and "deaths beta-binomial, dispersion" in truth

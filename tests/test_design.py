@@ -11,10 +11,12 @@ from scipy import stats
 from bsf_robust.core.errors import InputError
 from bsf_robust.decisions.control import risk_measure
 from bsf_robust.decisions.design import (
+    Context,
     DesignOCPSettings,
     DesignSettings,
     default_candidates,
     draw_outcome,
+    outcome_value,
     psis,
     recommend,
     study,
@@ -55,24 +57,60 @@ def outcome(design: ExperimentDesign, draws: ParameterDraws, row: int, z: float,
         measure(states), np.random.default_rng(seed), np.array([0.1]), blanks=False)[0]
 
 
-@pytest.mark.parametrize("rho", [None, 0.05])
-def test_an_outcomes_deaths_have_its_draws_dispersion(rho):
+def test_an_outcomes_deaths_have_its_draws_dispersion():
     """The predictive's census of a new cage (:func:`draw_outcome`) under a beta-binomial
-    posterior: the day-1 survivors' variance over 400 outcomes is
-    ``n S (1 - S) (1 + (n - 1) rho)`` (26 x the binomial's at rho 0.05 and n 500), S the
-    model's survival; binomial without a dispersion."""
+    posterior whose draws differ only in their dispersion (two at 0.05, three at 0.001):
+    the share of 1,000 outcomes with no female death on day 1 is the mixture of the draws'
+    beta-binomial probabilities of it, each outcome on a draw picked at random (0.86 here;
+    every draw at 0.05: 0.96, at 0.001: 0.78, binomial: 0.74), within 3 binomial sd."""
+    from scipy import stats
+
     design = ExperimentDesign("hot", Cage(), Schedule.constant(36.0, 12.0, 2))
     draws = ParameterDraws(("k_ovi",), np.full((5, 1), 0.79), "toy")
-    noise = NoiseDraws(np.full(5, 0.1), None if rho is None else np.full(5, rho))
+    rho = np.array([0.05, 0.05, 0.001, 0.001, 0.001])
+    noise = NoiseDraws(np.full(5, 0.1), rho)
     rng = np.random.default_rng(3)
-    survivors = np.array([draw_outcome(design, draws, noise, paper_parameters(), rng)[0][1, 0]
-                          for _ in range(400)])
+    outcomes = 1000
+    kept = np.array([draw_outcome(design, draws, noise, paper_parameters(), rng)[0][1, 0]
+                     for _ in range(outcomes)])
     states = BatchSimulator(2).run(draws.subset([0]).theta(paper_parameters(), design.cage),
                                    design.schedule)
     n, alive = measure(states)[0, :2, 0]
-    survival = alive / n
-    variance = n * survival * (1 - survival) * (1 + (n - 1) * (rho or 0.0))
-    assert 0.75 < survivors.var(ddof=1) / variance < 1.3, (survivors.var(ddof=1), variance)
+    survival, kappa = alive / n, (1 - rho) / rho
+    expected = stats.betabinom.pmf(n, n, survival * kappa, (1 - survival) * kappa).mean()
+    share = np.mean(kept == n)
+    assert abs(share - expected) < 3 * np.sqrt(expected * (1 - expected) / outcomes), (
+        share, expected)
+
+
+def test_an_outcomes_weights_use_each_weighted_draws_dispersion():
+    """A unit's importance weights (its k-hat and ESS) are the outcome's integrated
+    likelihood under each weighted draw's OWN dispersion: the toy posterior's dispersion is
+    a function of its k_ovi, so the expected weights are computed from the weighted draws'
+    values alone, whichever rows the study's split gave them; binomial deaths or the
+    dispersions of other rows give another ESS."""
+    settings = DesignSettings(DesignOCPSettings(mode="mean"), outcomes=2, scenarios=10,
+                              draws=60, days=6)
+    draws = toy_draws(150, 4)
+    k_ovi = draws.values[:, 0]
+
+    def rho_of(k):
+        return 0.001 + 0.2 * (k - k_ovi.min()) / np.ptp(k_ovi)
+
+    noise = NoiseDraws(np.full(len(draws), 0.1), rho_of(k_ovi))
+    ctx = Context.of(settings, draws, noise, paper_parameters(), None, None)
+    design = ExperimentDesign("hot", Cage(), Schedule.constant(36.0, 12.0, 6))
+    unit = outcome_value(ctx, 0, design, 0)
+    observed, _ = draw_outcome(design, ctx.outcome_draws, ctx.outcome_noise,
+                               paper_parameters(), np.random.default_rng([settings.seed, 24, 0, 0]))
+    integral = EffectIntegral.of(design, ctx.weighted, paper_parameters(), settings.effect_nodes)
+    sigma, rho = np.full(len(ctx.weighted), 0.1), rho_of(ctx.weighted.values[:, 0])
+    _, khat, ess = psis(integral.log_likelihood(observed, sigma, rho))
+    assert unit["khat"] == pytest.approx(khat, rel=1e-9)
+    assert unit["ess"] == pytest.approx(ess, rel=1e-9)
+    # Binomial deaths, or the dispersions on other rows, give other weights.
+    for other in (None, rho[::-1]):
+        assert abs(psis(integral.log_likelihood(observed, sigma, other))[2] - ess) > 1e-3 * ess
 
 
 @pytest.mark.parametrize("z", [0.3, -3.0])
@@ -194,14 +232,14 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     cage = Cage()
     hot = ExperimentDesign("hot_36C", cage, Schedule.constant(36.0, 12.0, 8))
     mild = ExperimentDesign("mild_25C", cage, Schedule.constant(25.0, 12.0, 8))
-    sigma = NoiseDraws(np.full(700, 0.1))
+    noise = NoiseDraws(np.full(700, 0.1))
     known = toy_draws(700, 2, t_let_sd=0.0, dt_sd=0.0)
-    result = study(settings, (hot,), known, sigma.subset(slice(len(known))),
+    result = study(settings, (hot,), known, noise.subset(slice(len(known))),
                    paper_parameters(), None, None)
     lo, hi = result["candidates"][0]["evsi_egg_mass_mg"]["ci"]
     assert lo <= 0.0 <= hi, (lo, hi)
     uncertain = toy_draws(700, 2)
-    result = study(settings, (hot, mild), uncertain, sigma.subset(slice(len(uncertain))),
+    result = study(settings, (hot, mild), uncertain, noise.subset(slice(len(uncertain))),
                    paper_parameters(), None, None)
     rows = {r["name"]: r for r in result["candidates"]}
     value = {k: r["evsi_egg_mass_mg"]["mean"] for k, r in rows.items()}

@@ -11,12 +11,12 @@ import pytest
 
 from benchmarks.replan_speed import WORLD
 from benchmarks.replan_speed import running_census as benchmark_census
-from bsf_robust.core.errors import NumericalError
+from bsf_robust.core.errors import InputError, NumericalError
 from bsf_robust.decisions import replan as replan_module
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
 from bsf_robust.model.equations import THETA_INDEX
-from bsf_robust.model.observation import ObservationNoise, ObservationPairs, measure
+from bsf_robust.model.observation import NoiseDraws, ObservationNoise, ObservationPairs, measure
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
@@ -106,15 +106,15 @@ def test_importance_weights_are_the_integrated_likelihood(quick_run, tmp_path):
     census = tmp_path / "running.csv"
     running_census(census, 3, effect=1.0)  # a typical cage: z near 0, where M draws land
     exp = CensusData.load(census).experiments[0]
-    draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
+    draws, noise, _ = replan_module.load_posterior(run / "calibrate")
     pick = np.array([0, 50, 100, 150])
-    draws, sigma = draws.subset(pick), sigma.subset(pick)
-    update = replan_module.importance_update(exp, draws, sigma, paper_parameters(), 4000, 1)
+    draws, noise = draws.subset(pick), noise.subset(pick)
+    update = replan_module.importance_update(exp, draws, noise, paper_parameters(), 4000, 1)
     nodes = np.linspace(-6.0, 6.0, 2401)
     weights = np.exp(-nodes ** 2 / 2)  # the standard normal density, up to a constant
     log_l = np.array([replan_module.cage_log_likelihood(
         exp, draws.subset(np.full(nodes.size, i)).with_cage_effects(nodes, "quadrature"),
-        paper_parameters(), sigma.subset(np.full(nodes.size, i))) for i in range(len(draws))])
+        paper_parameters(), noise.subset(np.full(nodes.size, i))) for i in range(len(draws))])
     log_w = np.log(np.exp(log_l - log_l.max()) @ weights)
     expected = np.exp(log_w - log_w.max())
     expected /= expected.sum()
@@ -129,17 +129,17 @@ def test_a_draw_that_cannot_be_simulated_gets_weight_zero(quick_run, tmp_path):
     census = tmp_path / "running.csv"
     running_census(census, 3)
     exp = CensusData.load(census).experiments[0]
-    draws, sigma, _ = replan_module.load_posterior(run / "calibrate")
-    draws, sigma = draws.subset(np.arange(40)), sigma.subset(np.arange(40))
+    draws, noise, _ = replan_module.load_posterior(run / "calibrate")
+    draws, noise = draws.subset(np.arange(40)), noise.subset(np.arange(40))
     values = draws.values.copy()
     values[7, draws.names.index("k1")] = np.nan
     broken = replace(draws, values=values)
-    update = replan_module.importance_update(exp, broken, sigma, paper_parameters(), 8, 1)
+    update = replan_module.importance_update(exp, broken, noise, paper_parameters(), 8, 1)
     assert update.weights[7] == 0.0 and np.isfinite(update.weights).all()
     assert update.weights.sum() == pytest.approx(1.0) and 7 not in update.draws.origin
     values[:, draws.names.index("k1")] = np.nan
     with pytest.raises(NumericalError, match="every weight is zero"):
-        replan_module.importance_update(exp, replace(draws, values=values), sigma,
+        replan_module.importance_update(exp, replace(draws, values=values), noise,
                                         paper_parameters(), 8, 1)
 
 
@@ -264,3 +264,54 @@ def test_a_beta_binomial_posterior_weighs_a_census_by_each_draws_dispersion(tmp_
     expected = np.exp(log_l - log_l.max()) / np.exp(log_l - log_l.max()).sum()
     np.testing.assert_allclose(update.weights, expected, rtol=1e-6)
     assert update.weights[1] > 0.99  # the census's own; binomial deaths: 1/3 each
+
+
+def test_refits_and_recalibrations_keep_the_posteriors_likelihood(tmp_path):
+    """The calibration settings a posterior's refits rerun (:func:`calibration_of`): with no
+    manifest beside it, the likelihood its draws were fitted with (a dispersion:
+    beta-binomial); a manifest that agrees gives its own settings; one that says otherwise
+    belongs to another posterior and is refused, naming the file."""
+    from bsf_robust.core.settings import to_dict
+    from bsf_robust.inference.priors import CalibrationSettings
+    from bsf_robust.workflow.artefacts import MANIFEST, Manifest
+    from bsf_robust.workflow.stages.calibrate import calibration_of
+
+    beta, binomial = (NoiseDraws(np.full(3, 0.1), np.full(3, 0.01)),
+                      NoiseDraws(np.full(3, 0.1)))
+    path = tmp_path / "posterior.nc"
+    assert calibration_of(path, beta).likelihood == "beta-binomial"
+    assert calibration_of(path, binomial).likelihood == "binomial"
+    manifest = Manifest("calibrate", to_dict(CalibrationSettings(draws=7)), {})
+    (tmp_path / MANIFEST).write_text(manifest.to_json())
+    assert calibration_of(path, binomial).draws == 7
+    with pytest.raises(InputError, match="binomial deaths, the posterior's draws are "
+                                         "beta-binomial") as err:
+        calibration_of(path, beta)
+    assert err.value.file == str(tmp_path / MANIFEST)
+
+
+@pytest.mark.parametrize("min_ess", ["1", "1e9"])
+def test_a_posterior_file_without_its_census_updates_but_cannot_recalibrate(
+        tmp_path, capsys, min_ess):
+    """A bare posterior.nc (no observed_data; beta-binomial here) replans on the importance
+    update; where that is below --min-ess it says in one line that it has no census to
+    recalibrate with."""
+    import arviz as az
+
+    rng = np.random.default_rng(0)
+    post = {"k_ovi": rng.normal(0.79, 0.01, (1, 80)), "egg_sigma_log": np.full((1, 80), 0.1),
+            "death_dispersion": np.full((1, 80), 0.01)}
+    path = tmp_path / "posterior.nc"
+    az.from_dict(posterior=post).to_netcdf(str(path), engine="h5netcdf")
+    code = main(["replan", "--quiet", "--census", str(DATA), "--experiment",
+                 "base_25C_16h_water", "--days", "20", "--posterior", str(path), "--mode",
+                 "mean", "--scenarios", "10", "--min-ess", min_ess, "--out",
+                 str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    if min_ess == "1":
+        assert code == 0
+        update = json.loads((tmp_path / "out" / "summary.json").read_text())["update"]
+        assert update["method"] == "importance"
+    else:
+        assert code == 2 and len(err) == 1 and "no census (observed_data)" in err[0]
+        assert str(path) in err[0] and not (tmp_path / "out").exists()

@@ -109,12 +109,13 @@ class Truths:
 
     @classmethod
     def of_posterior(cls, draws: ParameterDraws, params: ParameterSet, n: int, seed: int,
-                     cage: Cage, noise: NoiseDraws | None = None) -> Truths:
+                     cage: Cage, noise: NoiseDraws) -> Truths:
         """n new cages of the posterior, each on a draw of its own while that leaves the
         planner :data:`MIN_PLANNER_DRAWS` others; a short posterior's cages share the draws
         the planner does not need (each of them used, each cage with its own effect). Their
-        censuses are drawn with the default observation noise, with the deaths of a
-        beta-binomial posterior (``noise`` with a dispersion) at its median dispersion."""
+        censuses are drawn with the posterior's observation ``noise`` at its median over the
+        usable draws: the egg noise, and the deaths beta-binomial at the median dispersion
+        where the posterior has one (one noise for all cages, as a world's)."""
         valid = np.flatnonzero(draws.valid(params))
         distinct = min(n, valid.size - MIN_PLANNER_DRAWS)
         if distinct < 1:
@@ -125,27 +126,33 @@ class Truths:
         pool = rng.choice(valid, distinct, replace=False)
         pick = np.concatenate([pool, rng.choice(pool, n - distinct)])
         cages = draws.subset(pick).new_cages(seed, stream=7).theta(params, cage)
-        observation = ObservationNoise()
-        if noise is not None and noise.death_dispersion is not None:
-            observation = ObservationNoise(likelihood="beta-binomial", death_dispersion=float(
-                np.median(noise.death_dispersion)))
-        return cls(cages, observation, f"new cages of {draws.source}", pick)
+        usable = noise.subset(valid)
+        sigma = float(np.median(usable.egg_sigma_log))
+        if usable.death_dispersion is None:
+            observation, deaths = ObservationNoise(egg_sigma_log=sigma), "binomial"
+        else:
+            rho = float(np.median(usable.death_dispersion))
+            observation = ObservationNoise(egg_sigma_log=sigma, likelihood="beta-binomial",
+                                           death_dispersion=rho)
+            deaths = f"beta-binomial, dispersion {rho:.3g}"
+        return cls(cages, observation, f"new cages of {draws.source} (egg noise {sigma:.3g}, "
+                                       f"deaths {deaths})", pick)
 
 
-def run_cage(k: int, truth: np.ndarray, noise: ObservationNoise, settings: ClosedLoopSettings,
-             open_loop: Schedule, draws: ParameterDraws, draws_noise: NoiseDraws,
-             params: ParameterSet) -> dict:
+def run_cage(k: int, truth: np.ndarray, truth_noise: ObservationNoise,
+             settings: ClosedLoopSettings, open_loop: Schedule, draws: ParameterDraws,
+             planner_noise: NoiseDraws, params: ParameterSet) -> dict:
     """One virtual cage under the three policies; the replanned one day by day (its census
-    drawn with the truth's ``noise``, weighed with the planner's ``draws_noise``)."""
+    drawn with ``truth_noise``, weighed with the planner draws' ``planner_noise``)."""
     ocp, n, cage = settings.ocp, settings.ocp.n_days, settings.cage.cage()
     sim = Simulator()
     rng = np.random.default_rng([settings.seed, 11, k])
     schedule, observed, ess = open_loop, np.zeros((0, 3)), []
     for day in range(settings.replan_every, n, settings.replan_every):
         applied = Schedule(schedule.temperature_c[:day], schedule.light_h[:day])
-        observed = noise.extend(observed, measure(sim.run(applied, truth).states), rng)
+        observed = truth_noise.extend(observed, measure(sim.run(applied, truth).states), rng)
         exp = Experiment(f"cage_{k}", cage, applied, *observed.T)
-        update = importance_update(exp, draws, draws_noise, params,
+        update = importance_update(exp, draws, planner_noise, params,
                                    settings.cage_effect_samples, settings.seed * 1009 + k,
                                    ocp.threads)
         ess.append(update.effective_sample_size)
@@ -183,11 +190,7 @@ def open_loop_scenarios(n: int, size: int, seed: int) -> np.ndarray:
     return np.random.default_rng([seed, 15]).choice(n, min(size, n), replace=False)
 
 
-
-
-
-
-def study(settings: ClosedLoopSettings, draws: ParameterDraws, noise: NoiseDraws,
+def study(settings: ClosedLoopSettings, draws: ParameterDraws, planner_noise: NoiseDraws,
           params: ParameterSet, truths: Truths, store: Path | None = None,
           progress=None) -> tuple[dict, list[dict]]:
     """Run the study (see the module docstring): its summary (``closed_loop.json``) and one
@@ -198,7 +201,7 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, noise: NoiseDraws
     notes = _notes(truths, keep.size, valid.size, settings)
     for note in notes:
         say(progress, f"note: {note}")
-    draws, noise = draws.subset(keep), noise.subset(keep)
+    draws, planner_noise = draws.subset(keep), planner_noise.subset(keep)
     scenarios = draws.new_cages(settings.seed, stream=1).theta(params, cage)
     scenarios = scenarios[open_loop_scenarios(len(scenarios), settings.scenarios,
                                               settings.seed)]
@@ -206,7 +209,7 @@ def study(settings: ClosedLoopSettings, draws: ParameterDraws, noise: NoiseDraws
     open_loop = optimize(scenarios, settings.ocp).schedule
     per_cage = replace(settings, ocp=settings.ocp.for_units(settings.execution))
     units = [(f"cage_{k:04d}", (k, truths.theta[k], truths.noise, per_cage, open_loop, draws,
-                                noise, params)) for k in range(settings.cages)]
+                                planner_noise, params)) for k in range(settings.cages)]
     results = list(run_units(run_cage, units, settings.execution, store,
                              progress).values())
     value = np.array([c["open_loop"]["objective"] - c["replanned"]["objective"]

@@ -21,8 +21,8 @@ import numpy as np
 from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
-from ..inference.posterior import ParameterDraws
-from ..inference.priors import DEATH_DISPERSION_NAME, EGG_SIGMA_NAME
+from ..inference.posterior import ParameterDraws, noise_draws
+from ..inference.priors import EGG_SIGMA_NAME
 from ..model.census import CensusData, Experiment
 from ..model.observation import OBSERVED_COLUMNS, NoiseDraws, ObservationPairs, measure
 from ..model.parameters import Cage, ParameterSet
@@ -147,9 +147,7 @@ def load_posterior(path: Path) -> tuple[ParameterDraws, NoiseDraws, object]:
     if EGG_SIGMA_NAME not in idata.posterior:
         raise InputError(f"the posterior has no {EGG_SIGMA_NAME}: replanning needs a "
                          "calibrated posterior (bsf-robust calibrate)", str(path))
-    rho = (idata.posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
-           if DEATH_DISPERSION_NAME in idata.posterior else None)
-    return draws, NoiseDraws(idata.posterior[EGG_SIGMA_NAME].values.reshape(-1), rho), idata
+    return draws, noise_draws(idata.posterior), idata
 
 
 def final_egg_mass(draws: ParameterDraws, params: ParameterSet, cage: Cage,
@@ -163,8 +161,11 @@ def band(values: np.ndarray) -> dict:
             "p95": float(np.quantile(values, 0.95))}
 
 
-def census_of(idata) -> CensusData:
-    """The census a posterior was calibrated on, from its observed and constant data."""
+def census_of(idata) -> CensusData | None:
+    """The census a posterior was calibrated on, from its observed and constant data; None
+    for a posterior file without them."""
+    if not {"observed_data", "constant_data"} <= set(idata.groups()):
+        return None
     obs, const = idata.observed_data, idata.constant_data
     experiments = []
     for e, name in enumerate(const["experiment"].values):

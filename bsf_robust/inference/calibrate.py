@@ -54,7 +54,7 @@ from ..model.observation import (
 )
 from ..model.parameters import ParameterSet, paper_parameters
 from ..model.simulate import BatchSimulator, day_step, horizon_function
-from .posterior import ParameterDraws
+from .posterior import ParameterDraws, noise_draws
 from .priors import (
     CAGE_COORDINATE_NAMES,
     CAGE_EFFECT_NAME,
@@ -832,8 +832,9 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
         observed[e, : exp.n_days + 1] = exp.observations().T
         climate[e, : exp.n_days] = exp.schedule.controls().T
     draws = ParameterDraws.from_idata(idata, "posterior", tuple(names))
-    sigma, rho = noise_draws(idata.posterior)
-    predicted = census_predictive(census, draws, base, sigma, seed, rho)
+    noise = noise_draws(idata.posterior)
+    predicted = census_predictive(census, draws, base, noise.egg_sigma_log, seed,
+                                  noise.death_dispersion)
     chains, n_draws = idata.posterior.sizes["chain"], idata.posterior.sizes["draw"]
     dims = ("experiment", "day")
     pp = xr.Dataset({c: (("chain", "draw", *dims), predicted[..., q].reshape(
@@ -854,15 +855,6 @@ def census_inference_data(idata: az.InferenceData, census: CensusData, base: Par
     return az.InferenceData(posterior=idata.posterior, sample_stats=idata.sample_stats,
                             observed_data=obs, constant_data=const, posterior_predictive=pp,
                             **groups)
-
-
-def noise_draws(posterior) -> tuple[np.ndarray, np.ndarray | None]:
-    """The observation noise per draw of a posterior group: egg_sigma_log and the
-    beta-binomial deaths' dispersion (None for a binomial calibration)."""
-    sigma = posterior[EGG_SIGMA_NAME].values.reshape(-1)
-    if DEATH_DISPERSION_NAME not in posterior:
-        return sigma, None
-    return sigma, posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
 
 
 def pointwise_log_likelihood(idata: az.InferenceData, census: CensusData):

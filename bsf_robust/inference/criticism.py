@@ -32,7 +32,7 @@ from ..model.census import CensusData, Experiment, ExperimentDesign
 from ..model.observation import LIKELIHOODS, ObservationNoise, measure
 from ..model.parameters import ParameterSet
 from ..model.simulate import BatchSimulator
-from .posterior import ParameterDraws
+from .posterior import ParameterDraws, noise_draws
 from .predictive import EffectIntegral
 from .priors import CalibrationSettings
 
@@ -90,10 +90,11 @@ def held_out_score(exp: Experiment, idata, params: ParameterSet, nodes: int,
     draw, the observation noise)."""
     import arviz as az
 
-    from .calibrate import band_coverage, noise_draws
+    from .calibrate import band_coverage
 
     draws = ParameterDraws.from_idata(idata, "posterior")
-    sigma, rho = noise_draws(idata.posterior)
+    noise = noise_draws(idata.posterior)
+    sigma, rho = noise.egg_sigma_log, noise.death_dispersion
     design = ExperimentDesign(exp.name, exp.cage, exp.schedule)
     observed = exp.observations().T
     log_l = EffectIntegral.of(design, draws, params, nodes).log_likelihood(observed, sigma, rho)

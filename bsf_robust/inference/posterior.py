@@ -14,8 +14,25 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..model.equations import DYNAMIC_PARAMETER_NAMES, THETA_INDEX
+from ..model.observation import NoiseDraws
 from ..model.parameters import Cage, ParameterSet, positive_logan_mask
-from .priors import CAGE_EFFECT_NAME, CAGE_EFFECT_ON, CAGE_SD_NAME, CalibrationSettings
+from .priors import (
+    CAGE_EFFECT_NAME,
+    CAGE_EFFECT_ON,
+    CAGE_SD_NAME,
+    DEATH_DISPERSION_NAME,
+    EGG_SIGMA_NAME,
+    CalibrationSettings,
+)
+
+
+def noise_draws(posterior) -> NoiseDraws:
+    """The observation noise per draw of a posterior group (chains flattened, as
+    :meth:`ParameterDraws.from_idata`): egg_sigma_log and, for a beta-binomial calibration,
+    the deaths' dispersion."""
+    rho = (posterior[DEATH_DISPERSION_NAME].values.reshape(-1)
+           if DEATH_DISPERSION_NAME in posterior else None)
+    return NoiseDraws(posterior[EGG_SIGMA_NAME].values.reshape(-1), rho)
 
 
 @dataclass(frozen=True, eq=False)

@@ -143,15 +143,15 @@ class ObservationNoise(Settings):
         return out
 
 
-    def extend(self, observed: np.ndarray, levels: np.ndarray, rng: np.random.Generator,
-               egg_sigma_log: float | None = None) -> np.ndarray:
+    def extend(self, observed: np.ndarray, levels: np.ndarray,
+               rng: np.random.Generator) -> np.ndarray:
         """The census of one cage grown day by day (no blanks): ``observed`` (d + 1, 3) for
         days 0..d (d = -1: empty) and model ``levels`` (d' + 1, 3) for days 0..d' give the
         observations of days 0..d'. The same distribution as :meth:`sample`, drawn one day at
         a time, so the days already observed never change when later ones are added (a
         running cage in a closed-loop study)."""
         levels = np.asarray(levels, dtype=float)
-        sigma = self.egg_sigma_log if egg_sigma_log is None else egg_sigma_log
+        sigma = self.egg_sigma_log
         rows = [np.asarray(r, dtype=float) for r in np.atleast_2d(observed)] if len(
             observed) else [np.r_[np.round(levels[0, :2]), 0.0]]
         for day in range(len(rows), levels.shape[0]):
@@ -169,15 +169,19 @@ class NoiseDraws:
     """The observation model's noise per posterior draw, row by row beside its parameter
     draws: the egg increments' log sd ``egg_sigma_log`` and, for beta-binomial deaths, their
     intra-cage correlation ``death_dispersion`` (None: binomial deaths). What a posterior's
-    updates (replan, closed-loop, design) weigh a new census with and draw one from."""
+    updates (replan, closed-loop, design) weigh a new census with, and the design's
+    predictive draws its outcomes from."""
 
     egg_sigma_log: np.ndarray
     death_dispersion: np.ndarray | None = None
 
-    def __len__(self) -> int:
-        return len(self.egg_sigma_log)
+    def __post_init__(self):
+        rho = self.death_dispersion
+        if rho is not None and len(rho) != len(self.egg_sigma_log):
+            raise ValueError(f"{len(rho)} dispersions for {len(self.egg_sigma_log)} draws")
 
     def subset(self, rows) -> NoiseDraws:
+        """The noise of the draws ``rows`` (indices, a mask or a slice)."""
         rho = self.death_dispersion
         return NoiseDraws(self.egg_sigma_log[rows], None if rho is None else rho[rows])
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...core.errors import InputError
 from ...core.progress import Progress, say
 from ...core.settings import to_dict
 from ...inference.plausibility import plausibility
@@ -17,14 +18,15 @@ from ...inference.priors import (
     CAGE_SD_NAME,
     DEATH_DISPERSION_NAME,
     LIMB_NAMES,
+    CalibrationSettings,
 )
 from ...model.census import CensusData
 from ...model.equations import (
     CURVE_GRID_C,
 )
-from ...model.observation import OBSERVED_COLUMNS
+from ...model.observation import OBSERVED_COLUMNS, NoiseDraws
 from ...model.parameters import ParameterSet
-from ..artefacts import Artefact, Manifest
+from ..artefacts import MANIFEST, Artefact, Manifest
 from ..plots import (
     most_correlated,
     plot_curve_bands,
@@ -174,6 +176,30 @@ def run_calibrate(settings, census: CensusData, params: ParameterSet,
                                            CURVE_GRID_C, span)
     return PosteriorArtefact(Manifest("calibrate", to_dict(settings), provenance),
                              drawn, diagnostics, idata, summary)
+
+
+def calibration_of(posterior: Path, noise: NoiseDraws,
+                   progress: Progress = None) -> CalibrationSettings:
+    """The settings a posterior was calibrated with, for its refits and recalibrations: its
+    folder's manifest's, else the defaults, the deaths' likelihood always the one the
+    posterior's draws were fitted with (a dispersion or none). A manifest that says
+    otherwise is refused: it belongs to another posterior."""
+    folder = posterior if posterior.is_dir() else posterior.parent
+    likelihood = "binomial" if noise.death_dispersion is None else "beta-binomial"
+    if not (folder / MANIFEST).exists():
+        return CalibrationSettings(likelihood=likelihood)
+    try:
+        settings = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
+    except InputError as err:
+        say(progress, f"warning: refits use the default calibration settings ({likelihood} "
+                      f"deaths, as the posterior's draws): its manifest does not give this "
+                      f"version's ({err.problem})")
+        return CalibrationSettings(likelihood=likelihood)
+    if settings.likelihood != likelihood:
+        raise InputError(f"the manifest says {settings.likelihood} deaths, the posterior's "
+                         f"draws are {likelihood}: not this posterior's manifest",
+                         str(folder / MANIFEST))
+    return settings
 
 
 def calibrated_folder(folder: Path, census: Path, params: ParameterSet,

@@ -20,12 +20,12 @@ from ...decisions.design import (
 )
 from ...decisions.replan import census_of, load_posterior
 from ...inference.predictive import experiment_of
-from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData
 from ...model.equations import CURVE_GRID_C, logan10_draws
 from ...model.parameters import ParameterSet
-from ..artefacts import MANIFEST, Artefact, Manifest
+from ..artefacts import Artefact, Manifest
 from ..plots import plot_design, png
+from .calibrate import calibration_of
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,17 +44,10 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
                store: Path | None = None, progress: Progress = None) -> DesignArtefact:
     """EVSI of the candidates (default: :func:`default_candidates` around the posterior's
     data) for the plan of ``settings.ocp``; refits use the posterior's calibration
-    settings (from its manifest, else the defaults)."""
+    settings (:func:`~bsf_robust.workflow.stages.calibrate.calibration_of`)."""
     draws, noise, idata = load_posterior(posterior)
-    census = census_of(idata) if "observed_data" in idata.groups() else None
-    folder = posterior if posterior.is_dir() else posterior.parent
-    calibration = CalibrationSettings()
-    if (folder / MANIFEST).exists():
-        try:
-            calibration = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
-        except InputError as err:
-            say(progress, f"warning: refits use the default calibration settings: the "
-                f"posterior's manifest does not give this version's ({err.problem})")
+    census = census_of(idata)
+    calibration = calibration_of(posterior, noise, progress)
     designs = (candidates_of(candidates) if candidates is not None
                else default_candidates(settings, draws.data_temperature_range_c))
     for design in designs:

@@ -27,10 +27,11 @@ from ...decisions.replan import (
     running_cage,
     updated_centre,
 )
-from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData, Experiment
+from ...model.observation import NoiseDraws
 from ...model.parameters import CageOptions, ParameterSet
-from ..artefacts import MANIFEST, Manifest
+from ..artefacts import Manifest
+from .calibrate import calibration_of, run_calibrate
 from .optimize import OptimizeSettings, PlanArtefact, run_optimize
 
 
@@ -77,9 +78,10 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
                          "numbers (the plan's --n0)", census.source)
     draws, noise, idata = load_posterior(posterior)
     # A posterior file without its census (observed_data) still updates; it cannot be
-    # recalibrated.
-    history = census_of(idata) if "observed_data" in idata.groups() else None
-    if history is not None and exp.name in [e.name for e in history]:
+    # recalibrated. Its cage effects still name the cages it was calibrated on.
+    history = census_of(idata)
+    calibrated = [e.name for e in history] if history is not None else list(draws.experiments)
+    if exp.name in calibrated:
         # Its census would count twice: once in the posterior, once in the update.
         raise InputError(f"experiment '{exp.name}' is already in the posterior's census: "
                          "name the running cage differently", census.source)
@@ -94,12 +96,21 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
                       f"{update.effective_sample_size:.0f} of {len(draws)}")
     except NumericalError as err:  # no draw can produce the census: recalibrate (ESS 0)
         say(progress, f"importance reweighting failed ({err})")
-        update = Update(draws, "importance", 0.0, len(draws))
+        update, failure = Update(draws, "importance", 0.0, len(draws)), str(err)
+    else:
+        failure = None
     if update.effective_sample_size < settings.min_ess:
         say(progress, f"below --min-ess {settings.min_ess:g}: recalibrating with this "
                       "cage (NUTS) ...")
-        update = _recalibrate(exp, census, history, posterior, params, settings, update,
-                              progress)
+        if history is None:
+            thin = failure or (f"the update's effective sample size "
+                               f"{update.effective_sample_size:.0f} is below --min-ess "
+                               f"{settings.min_ess:g}")
+            raise InputError(f"{thin}, and the posterior holds no census (observed_data) to "
+                             "recalibrate with: give calibrate's own posterior.nc, or a lower "
+                             "--min-ess to plan on the importance update", str(posterior))
+        update = _recalibrate(exp, census, history, posterior, noise, params, settings,
+                              update, progress)
     plan_settings = replace(settings, cage=CageOptions(exp.cage.feed, exp.cage.n_female_0))
     # The updated centre stands in for the parameter set everywhere a plan uses one: the
     # nominal plan and the nominal warm start of a scenario plan (the draws override the
@@ -127,22 +138,13 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     return PlanArtefact(manifest, artefact.figures, summary, schedule)
 
 
-def _recalibrate(exp: Experiment, census: CensusData, history: CensusData | None,
-                 posterior: Path, params: ParameterSet, settings: ReplanSettings,
-                 fast: Update, progress: Progress) -> Update:
-    """The full update: the earlier calibration rerun on its census plus this cage."""
-    from .calibrate import run_calibrate
-
-    if history is None:
-        raise InputError(f"the update's effective sample size {fast.effective_sample_size:.0f}"
-                         f" is below --min-ess {settings.min_ess:g}, and the posterior holds no "
-                         "census (observed_data) to recalibrate with: calibrate's own "
-                         "posterior.nc does", str(posterior))
-
+def _recalibrate(exp: Experiment, census: CensusData, history: CensusData,
+                 posterior: Path, noise: NoiseDraws, params: ParameterSet,
+                 settings: ReplanSettings, fast: Update, progress: Progress) -> Update:
+    """The full update: the earlier calibration (:func:`calibration_of`) rerun on its census
+    plus this cage."""
     folder = posterior if posterior.is_dir() else posterior.parent
-    earlier = CalibrationSettings()
-    if (folder / MANIFEST).exists():
-        earlier = CalibrationSettings.of_manifest(Manifest.read(folder).settings)
+    earlier = calibration_of(posterior, noise, progress)
     combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
     result = run_calibrate(replace(earlier, seed=settings.seed), combined, params,
                            {}, progressbar=False, progress=progress)
