@@ -94,15 +94,28 @@ def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray, best: float) 
             "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c]}
 
 
+def this_tree() -> None:
+    """Refuse to measure code other than this tree's: a benchmark run from another worktree
+    with this one's virtual environment imports the editable install's package."""
+    import bsf_robust
+
+    here = Path(bsf_robust.__file__).resolve().parents[1]
+    if here != ROOT:
+        raise SystemExit(f"bsf_robust is imported from {here}, not {ROOT}: use that tree's "
+                         "own .venv (make .venv/.installed-test there)")
+
+
 def after_experiment(world: World, census: CensusData, cage: ExperimentDesign, k: int,
                      calibration: CalibrationSettings, judge_theta: np.ndarray,
-                     best: float) -> dict:
+                     best: float, census_seed: int | None = None) -> dict:
     """The loop's second half for one experiment: the cage synthesised in the TRUTH (its own
-    cage effect and noise, seeded by ``k``), appended to the census, recalibrated, and the
-    CVaR plan judged (:func:`plan_and_judge`) against the world's ``best``."""
-    effect = np.exp(world.cage_sd * np.random.default_rng([7, k]).standard_normal(1))
-    new = synthesize((cage,), world.params, seed=100 + k, observation=world.noise,
-                     cage_effects=effect)
+    cage effect and noise, seeded by ``k`` and, for a study over censuses, the census's
+    seed), appended to the census, recalibrated, and the CVaR plan judged
+    (:func:`plan_and_judge`) against the world's ``best``."""
+    stream = [7, k] if census_seed is None else [census_seed, 7, k]
+    effect = np.exp(world.cage_sd * np.random.default_rng(stream).standard_normal(1))
+    new = synthesize((cage,), world.params, seed=100 + k if census_seed is None else
+                     [census_seed, 100, k], observation=world.noise, cage_effects=effect)
     grown = CensusData((*census.experiments, *new.experiments), census.provenance,
                        f"census + {cage.name}")
     clock = time.perf_counter()
@@ -123,6 +136,7 @@ def main() -> None:
                         "--posterior with default settings (step 1 is then read, not run)")
     parser.add_argument("--out", default="benchmarks/design_loop.json")
     args = parser.parse_args()
+    this_tree()
     world, params = World.load(WORLD), paper_parameters()
     settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
     if args.design:

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, after_experiment, plan_and_judge, references
+from design_loop import WORLD, after_experiment, plan_and_judge, references, this_tree
 
 from bsf_robust.core.io import current_source
 from bsf_robust.core.parallel import Execution
@@ -47,8 +47,8 @@ SHIPPED_SEED = 20261213
 def one_census(world: World, seed: int, k: int, args, judge_theta: np.ndarray,
                best: float) -> dict:
     """The loop on the census of ``seed``: the plan without experiment and the plan after the
-    recommended one, whose cage is drawn in the truth with the ``k``-th effect and noise (the
-    shipped census's k = 0 is design_loop.py's)."""
+    recommended one, whose cage is drawn in the truth with an effect and noise of its own
+    census (the shipped census's, k = 0, is design_loop.py's cage)."""
     params, clock = paper_parameters(), time.perf_counter()
     census = world.synthesize(seed)
     calibration = CalibrationSettings(draws=args.draws, tune=args.draws, chains=args.chains)
@@ -57,19 +57,30 @@ def one_census(world: World, seed: int, k: int, args, judge_theta: np.ndarray,
                               figures=False)
     posterior.save(folder)
     draws = ParameterDraws.from_idata(posterior.idata)
-    row = {"seed": seed, "calibration_max_r_hat": posterior.diagnostics["max_r_hat"],
+    row = {"seed": seed, "source": current_source(),
+           "calibration_max_r_hat": posterior.diagnostics["max_r_hat"],
+           "calibration_divergences": posterior.diagnostics["divergences"],
            "before": plan_and_judge(draws, judge_theta, best)}
     settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
+    design_clock = time.perf_counter()
     design = run_design(settings, folder, params, None, {}).summary
     name = design["recommended"]
-    row |= {"recommended": name, "evsi_egg_mass_mg": {
-        r["name"]: r["evsi_egg_mass_mg"]["mean"] for r in design["candidates"]}}
+    # What the recommendation ranks by (the net value in the expected objective, its CI
+    # above 0), beside the EVSI in egg mass.
+    row |= {"recommended": name, "largest_evsi": design["largest_evsi"],
+            "design_seconds": round(time.perf_counter() - design_clock, 1),
+            "candidates": {r["name"]: {
+                "evsi_egg_mass_mg": r["evsi_egg_mass_mg"]["mean"],
+                "net_value_objective": r["net_value_objective"],
+                "refits": r["refits"], "untrusted": r["untrusted"]}
+                for r in design["candidates"]}}
     if name is None:
         row["after"] = row["before"]
     else:
         cage = next(d for d in default_candidates(settings, draws.data_temperature_range_c)
                     if d.name == name)
-        row["after"] = after_experiment(world, census, cage, k, calibration, judge_theta, best)
+        row["after"] = after_experiment(world, census, cage, k, calibration, judge_theta, best,
+                                        None if seed == SHIPPED_SEED else seed)
     row["seconds"] = round(time.perf_counter() - clock, 1)
     return row
 
@@ -101,20 +112,27 @@ def main() -> None:
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--out", default="benchmarks/loop_coverage.json")
     args = parser.parse_args()
+    this_tree()
     world, out_path = World.load(WORLD), Path(args.out)
     judge_theta, best, bench = references(world)
-    rows = (json.loads(out_path.read_text())["censuses"]
-            if args.resume and out_path.exists() else [])
+    settings = {"draws": args.draws, "chains": args.chains, "outcomes": args.outcomes}
+    seeds = (SHIPPED_SEED, *range(1, args.censuses))
+    rows = []
+    if args.resume and out_path.exists():
+        earlier = json.loads(out_path.read_text())
+        if (earlier["settings"], earlier["world"], earlier["source"]) != (
+                settings, WORLD.name, current_source()):
+            raise SystemExit(f"{out_path} holds another study (settings, world or code): "
+                             "run without --resume")
+        rows = [r for r in earlier["censuses"] if r["seed"] in seeds]
     done = {r["seed"] for r in rows}
-    for k, seed in enumerate((SHIPPED_SEED, *range(1, args.censuses))):
+    for k, seed in enumerate(seeds):
         if seed in done:
             continue
         rows.append(one_census(world, seed, k, args, judge_theta, best))
-        print({k: v for k, v in rows[-1].items() if k != "evsi_egg_mass_mg"}, flush=True)
+        print({k: v for k, v in rows[-1].items() if k != "candidates"}, flush=True)
         out = {"source": current_source(), "world": WORLD.name, "world_best_mg": best,
-               "benchmark_mg": bench,
-               "settings": {"draws": args.draws, "chains": args.chains,
-                            "outcomes": args.outcomes, "workers": args.workers},
+               "benchmark_mg": bench, "settings": settings, "workers": args.workers,
                "after": tally(rows, "after"), "before": tally(rows, "before"),
                "censuses": rows}
         out_path.write_text(json.dumps(out, indent=1) + "\n")

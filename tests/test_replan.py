@@ -178,8 +178,10 @@ def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp
     monkeypatch.setattr(calibrate_stage, "run_calibrate", fake_calibrate)
     running = CensusData.load(census)
     fast = replan_module.Update(earlier, "importance", 1.0, len(earlier))
-    update = replan_stage._recalibrate(running.experiments[0], running, idata,
-                                       run / "calibrate", paper_parameters(),
+    noise = replan_module.load_posterior(run / "calibrate")[1]
+    update = replan_stage._recalibrate(running.experiments[0], running,
+                                       replan_module.census_of(idata), run / "calibrate",
+                                       noise, paper_parameters(),
                                        replan_stage.ReplanSettings(), fast, None)
     k_ovi = earlier.names.index("k_ovi")
     np.testing.assert_allclose(update.draws.values[:, k_ovi], 0.5 * earlier.values[:, k_ovi])

@@ -31,7 +31,7 @@ from ...model.census import CensusData, Experiment
 from ...model.observation import NoiseDraws
 from ...model.parameters import CageOptions, ParameterSet
 from ..artefacts import Manifest
-from .calibrate import calibration_of, run_calibrate
+from .calibrate import calibration_of
 from .optimize import OptimizeSettings, PlanArtefact, run_optimize
 
 
@@ -143,6 +143,8 @@ def _recalibrate(exp: Experiment, census: CensusData, history: CensusData,
                  settings: ReplanSettings, fast: Update, progress: Progress) -> Update:
     """The full update: the earlier calibration (:func:`calibration_of`) rerun on its census
     plus this cage."""
+    from .calibrate import run_calibrate
+
     folder = posterior if posterior.is_dir() else posterior.parent
     earlier = calibration_of(posterior, noise, progress)
     combined = CensusData((*history, exp), source=f"{folder} + {census.source}")
