@@ -156,10 +156,10 @@ def draw_outcome(design: ExperimentDesign, draws: ParameterDraws, noise: NoiseDr
     truth = draws.subset([k]).with_cage_effects(rng.standard_normal(1), "outcome")
     states = BatchSimulator(design.schedule.n_days).run(truth.theta(params, design.cage),
                                                         design.schedule)
+    drawn = noise.subset([k])
     observed = ObservationNoise(missing_fraction=0.0).sample(
-        measure(states), rng, noise.egg_sigma_log[[k]], blanks=False,
-        death_dispersion=None if noise.death_dispersion is None else noise.death_dispersion[[k]]
-    )[0]
+        measure(states), rng, drawn.egg_sigma_log, blanks=False,
+        death_dispersion=drawn.death_dispersion)[0]
     return observed, states[0, :, EGG]
 
 
