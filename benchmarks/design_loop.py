@@ -33,6 +33,7 @@ from bsf_robust.core.settings import from_dict
 from bsf_robust.decisions.closedloop import Truths
 from bsf_robust.decisions.control import EGG, OCPSettings, optimize
 from bsf_robust.decisions.design import DesignSettings, default_candidates
+from bsf_robust.decisions.planning import level_draws
 from bsf_robust.decisions.replan import census_of, load_posterior
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
@@ -55,17 +56,14 @@ def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
 
 def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
                      nodes: int = 10) -> np.ndarray:
-    """The mean egg mass of a new cage under the plan, per posterior draw: ``n`` draws
-    spread over the posterior, each one's cage effect integrated out by Gauss-Hermite
-    quadrature on ``nodes`` points (a Monte Carlo mean over a few fresh effects would add
-    its own noise to the spread). Their spread is what the posterior leaves open about the
-    population mean the truth is (a few of the 400 may be among the plan's 100 scenario
-    draws; the prediction beside it is on held-out ones)."""
-    z, weights = np.polynomial.hermite_e.hermegauss(nodes)
+    """The mean egg mass of a new cage under the plan for ``n`` draws spread over the
+    posterior (the tool's :func:`level_draws`, on more draws and nodes than its summaries'
+    interval): what the posterior leaves open about the population mean the truth is (a few
+    of the 400 may be among the plan's 100 scenario draws; the prediction beside it is on
+    held-out ones)."""
     rows = np.linspace(0, len(draws) - 1, n).round().astype(int)
-    cages = draws.subset(np.repeat(rows, nodes)).with_cage_effects(np.tile(z, n), "quadrature")
-    laid = BatchSimulator(schedule.n_days).run(cages.theta(paper_parameters()), schedule)
-    return laid[:, -1, EGG].reshape(n, nodes) @ (weights / weights.sum())
+    return level_draws(draws, paper_parameters(), Cage(), schedule,
+                       OCPSettings(n_days=schedule.n_days), rows, nodes)
 
 
 def references(world: World) -> tuple[np.ndarray, float, float]:

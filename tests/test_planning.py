@@ -23,6 +23,7 @@ from bsf_robust.decisions.planning import (
     AUTO_SIZES,
     ScenarioPool,
     estimate,
+    level_draws,
     optimality_gap,
     plan,
     validate,
@@ -102,6 +103,39 @@ def test_no_uncertainty_means_no_optimism_and_auto_stops_at_once(paper):
     assert check.held_out_objective.ci[1] - check.held_out_objective.ci[0] < 1e-9
     auto = plan(pool, settings, None, 100, ())
     assert [g["scenarios"] for g in auto.growth] == [AUTO_SIZES[0]] and not auto.warnings
+
+
+def test_the_level_interval_is_what_the_posterior_leaves_open(paper):
+    """A new cage's mean egg mass per draw (the cage effect by Gauss-Hermite quadrature)
+    against Monte Carlo over 20,000 fresh effects of each of three draws, within 4 se. Where
+    every draw is the same cage population the posterior leaves no level open: the interval
+    is that one mean; draws without cage effects give their own cage's eggs; and k_ovi
+    uncertain by 10 % opens it about as wide as 10 % of the eggs' (about linear in k_ovi)."""
+    settings, schedule = OCPSettings(n_days=SHORT), Schedule.constant(30.0, 12.0, SHORT)
+    run = BatchSimulator(SHORT).run
+    k_ovi = paper.dynamic()["k_ovi"]
+    spread = ParameterDraws(("k_ovi",), k_ovi * np.array([[0.8], [1.0], [1.3]]), "three",
+                            cage_sd=np.array([0.1, 0.3, 0.5]))
+    quadrature = level_draws(spread, paper, Cage(), schedule, settings, np.arange(3))
+    fresh = spread.subset(np.repeat(np.arange(3), 20000)).new_cages(seed=4)
+    eggs = run(fresh.theta(paper), schedule)[:, -1, EGG].reshape(3, 20000)
+    se = eggs.std(axis=1) / np.sqrt(20000)
+    assert np.all(np.abs(quadrature - eggs.mean(axis=1)) < 4 * se), (quadrature, eggs.mean(1))
+    pooled = ParameterDraws(("k_ovi",), spread.values, "pooled")
+    assert level_draws(pooled, paper, Cage(), schedule, settings, np.arange(3)) == \
+        pytest.approx(run(pooled.theta(paper), schedule)[:, -1, EGG], rel=1e-12)
+
+    same = ParameterDraws(("k_ovi",), np.full((300, 1), k_ovi), "point",
+                          cage_sd=np.full(300, 0.3))
+    low, high = ScenarioPool(same, paper, Cage(), 0, 250).level_interval(schedule, settings)
+    assert high - low < 1e-9 * high and low == pytest.approx(quadrature[1], rel=1e-12)
+    uncertain = ParameterDraws(("k_ovi",), k_ovi * np.exp(0.1 * np.random.default_rng(5)
+                                                          .standard_normal((300, 1))),
+                               "k_ovi +- 10 %", cage_sd=np.full(300, 0.3))
+    low, high = ScenarioPool(uncertain, paper, Cage(), 0, 250).level_interval(schedule,
+                                                                              settings)
+    width = np.log(high / low) / (2 * 1.645)  # the level's sd on the log scale
+    assert 0.07 < width < 0.12, (low, high)
 
 
 def test_the_gap_of_a_poor_plan_is_what_it_loses_held_out(paper, draws):
@@ -310,7 +344,8 @@ def test_optimize_cli_writes_the_validation_and_rejects_bad_scenarios(tmp_path, 
     s = json.loads((out / "summary.json").read_text())
     assert set(s["in_sample"]) == {"objective", "egg_mass_mg"}
     assert set(s["held_out"]) == {"objective", "objective_ci", "egg_mass_mg",
-                                  "egg_mass_mg_ci", "egg_mass_mg_band", "draws"}
+                                  "egg_mass_mg_ci", "egg_mass_mg_band",
+                                  "egg_mass_mg_posterior_90", "draws"}
     assert s["held_out"]["draws"] == 40 and s["optimality_gap"]["replications"] == 2
     assert s["optimality_gap"]["available"]
     assert set(s["extrapolation"]) == {"data_temperature_range_c", "days_outside",

@@ -16,6 +16,9 @@ S = 100 set), replication batches and a held-out set.
   of the candidate is the mean of ``f_k(candidate) - z_k*`` with a one-sided 95 % upper
   bound, for the expected-value objective without chance constraints only (where it is a
   valid bound).
+- :func:`level_draws` and :meth:`ScenarioPool.level_interval`: beside the held-out mean (a
+  Monte Carlo estimate, its CI shrinking with the cages), what the posterior leaves open about
+  it: the mean egg mass of a new cage per posterior draw, and its 90 % interval.
 """
 
 from __future__ import annotations
@@ -44,6 +47,28 @@ from .control import (
 
 #: Scenario counts tried by ``--scenarios auto``, up to the cap.
 AUTO_SIZES = (50, 100, 200, 400, 800, 1600, 3200)
+#: Held-out draws and Gauss-Hermite nodes of :meth:`ScenarioPool.level_interval`: 8,000
+#: simulations, about half a second. On the shipped census's posterior its 5 and 95 %
+#: quantiles move by about 5 % of the interval's width between seeds (200 draws: 20 %);
+#: 8 nodes agree with 10 to 1e-11.
+LEVEL_DRAWS, LEVEL_NODES = 1000, 8
+
+
+def level_draws(draws: ParameterDraws, params: ParameterSet, cage: Cage, schedule: Schedule,
+                settings: OCPSettings, rows: np.ndarray, nodes: int = LEVEL_NODES
+                ) -> np.ndarray:
+    """The mean final egg mass of a new cage under ``schedule`` (Eq. 21 at the last day, as
+    the OCP judges it) for each posterior draw in ``rows``, the draw's cage effect
+    integrated out by Gauss-Hermite quadrature on ``nodes`` points: the population mean the
+    posterior holds possible. A Monte Carlo mean over a few fresh effects would add its own
+    noise to their spread; draws without cage effects give their one cage."""
+    z, weights = np.polynomial.hermite_e.hermegauss(nodes)
+    rows = np.asarray(rows)
+    cages = draws.subset(np.repeat(rows, nodes)).with_cage_effects(np.tile(z, rows.size),
+                                                                    "quadrature")
+    eggs = settings.judge(schedule, cages.theta(params, cage),
+                          BatchSimulator(settings.n_days).run)[1]
+    return eggs.reshape(rows.size, nodes) @ (weights / weights.sum())
 
 
 @dataclass(frozen=True)
@@ -142,11 +167,26 @@ class ScenarioPool:
     def scenarios(self, index: np.ndarray) -> np.ndarray:
         return self.draws.new_cages(self.seed, stream=1).theta(self.params, self.cage, index)
 
+    @property
+    def held_out_index(self) -> np.ndarray:
+        return np.sort(self.order[self.order.size - self.held_out_size:])
+
     @cached_property
     def held_out_theta(self) -> np.ndarray:
         """theta of the held-out new cages (computed once: every plan is judged on them)."""
-        index = np.sort(self.order[self.order.size - self.held_out_size:])
-        return self.draws.new_cages(self.seed, stream=3).theta(self.params, self.cage, index)
+        return self.draws.new_cages(self.seed, stream=3).theta(self.params, self.cage,
+                                                               self.held_out_index)
+
+    def level_interval(self, schedule: Schedule, settings: OCPSettings) -> list[float]:
+        """The posterior's 90 % interval of a new cage's mean egg mass under ``schedule``
+        (:func:`level_draws`) on up to :data:`LEVEL_DRAWS` of the held-out draws, evenly
+        spread: how far the held-out mean may lie from the truth because the census
+        leaves the level open, which its CI (Monte Carlo error only) does not say."""
+        held = self.held_out_index
+        rows = held[np.linspace(0, held.size - 1, min(LEVEL_DRAWS, held.size)).round()
+                    .astype(int)]
+        means = level_draws(self.draws, self.params, self.cage, schedule, settings, rows)
+        return [float(q) for q in np.quantile(means, [0.05, 0.95])]
 
 
 def _split_by_origin(rows: np.ndarray, origin: np.ndarray, size: int, seed: int

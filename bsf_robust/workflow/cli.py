@@ -273,7 +273,9 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
         print(f"held out ({out['draws']} new cages): objective {out['objective']:.6g} (95 % CI "
               f"{out['objective_ci'][0]:.6g} .. {out['objective_ci'][1]:.6g}), egg mass "
               f"{out['egg_mass_mg']:.1f} mg (95 % CI {out['egg_mass_mg_ci'][0]:.1f} .. "
-              f"{out['egg_mass_mg_ci'][1]:.1f})")
+              f"{out['egg_mass_mg_ci'][1]:.1f}; the posterior's 90 % interval of a new "
+              f"cage's mean {out['egg_mass_mg_posterior_90'][0]:.1f} .. "
+              f"{out['egg_mass_mg_posterior_90'][1]:.1f})")
     ext = s["extrapolation"]
     if ext["days_outside"]:
         print(f"extrapolation: {ext['days_outside']} day(s) outside the data's "

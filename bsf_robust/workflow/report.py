@@ -592,6 +592,8 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
                      _f(s["in_sample"]["egg_mass_mg"]),
                      f"{out['egg_mass_mg']:.1f} ({out['egg_mass_mg_ci'][0]:.1f} .. "
                      f"{out['egg_mass_mg_ci'][1]:.1f})",
+                     "-" if "egg_mass_mg_posterior_90" not in out else
+                     "{:.1f} .. {:.1f}".format(*out["egg_mass_mg_posterior_90"]),
                      "-" if not gap else "n/a" if not gap["available"] else
                      f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
                      "-" if ext["days_outside"] is None else ext["days_outside"],
@@ -614,10 +616,14 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
                   "for the predictive (with its one-sided 95 % bound), valid for the "
                   "expected-value objective without a chance constraint only (n/a: the "
                   "sample CVaR and maximum are biased low, and a chance-constrained plan "
-                  "may be infeasible in a batch).")
+                  "may be infeasible in a batch). Those CIs are Monte Carlo error: they "
+                  "shrink with more held-out cages. What the data leave open about a new "
+                  "cage's mean egg mass (the level of the population the census's cages come "
+                  "from) is the posterior's 90 % interval beside them.")
     doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
                "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
-               "optimality gap", "days beyond data", "max excess (C)"], rows)
+               "a new cage's mean: posterior 90 %", "optimality gap", "days beyond data",
+               "max excess (C)"], rows)
     if len(growth) > len(rows):
         doc.table(["plan", "S", "in sample", "held out (95 % CI)", "inside", "solve s"],
                   growth)

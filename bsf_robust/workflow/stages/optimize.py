@@ -289,6 +289,9 @@ def _plan(settings: OptimizeSettings, params: ParameterSet, draws: ParameterDraw
                 nominal_starts(ocp.n_days, nominal.schedule), box)
         for warning in chosen.warnings:
             say(progress, f"warning: {warning}")
+    if pool is not None:
+        extra["held_out"]["egg_mass_mg_posterior_90"] = pool.level_interval(result.schedule,
+                                                                             ocp)
     if len(ocp.cage_starts) > 1:
         extra["room"] = _room(ocp, result.schedule, theta_in, pool)
     cage_days = float(sum(ocp.n_days - day for day in ocp.cage_starts))
@@ -404,6 +407,8 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
     if pool is not None:
         extra |= validate(result.schedule, theta_in, pool.held_out_theta,
                           cycle_settings(ocp, n_best), settings.seed).summary(ocp)
+        extra["held_out"]["egg_mass_mg_posterior_90"] = pool.level_interval(
+            result.schedule, cycle_settings(ocp, n_best))
         extra["held_out_egg_mass_per_cage_day"] = rows[best]["held_out"][
             "egg_mass_per_cage_day"]
         held_bench = max(rows, key=lambda row: row["held_out"][bench_key])
