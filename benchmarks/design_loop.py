@@ -37,8 +37,9 @@ from bsf_robust.decisions.planning import level_draws
 from bsf_robust.decisions.replan import census_of, load_posterior
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
-from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.inference.priors import CAGE_EFFECT_ON, CalibrationSettings
 from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
+from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
@@ -66,6 +67,17 @@ def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
                        OCPSettings(n_days=schedule.n_days), rows, nodes)
 
 
+def population_truth(world: World, schedule: Schedule, nodes: int = 24) -> float:
+    """The truth's mean egg mass over all its new cages (its cage effect integrated out on
+    ``nodes`` Gauss-Hermite points): what a prediction is judged against. The judge's 2,000
+    cages estimate it with their own sampling error (for seed 1's set, 0.5 % low)."""
+    k_ovi = world.params.theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]]
+    truth = ParameterDraws((CAGE_EFFECT_ON,), np.array([[k_ovi]]), "truth",
+                           cage_sd=np.array([world.cage_sd]))
+    return float(level_draws(truth, world.params, Cage(), schedule,
+                             OCPSettings(n_days=schedule.n_days), np.array([0]), nodes)[0])
+
+
 def references(world: World) -> tuple[np.ndarray, float, float]:
     """The judge's 2,000 new cages of the truth, and on them the mean egg mass of the world's
     best plan (mean mode over 100 other new cages of it) and of the benchmark."""
@@ -76,20 +88,26 @@ def references(world: World) -> tuple[np.ndarray, float, float]:
     return judge_theta, best, bench
 
 
-def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray, best: float) -> dict:
-    """CVaR(0.1) plan over 100 new cages of ``draws``: its truth (and its ratio to the
-    world's ``best``) and its own prediction, with the posterior's 90 % interval of the
-    population mean (:func:`population_means`) and where the truth falls in it."""
+def plan_and_judge(draws: ParameterDraws, judge_theta: np.ndarray, best: float,
+                   world: World) -> dict:
+    """CVaR(0.1) plan over 100 new cages of ``draws``: its mean on the judge's cages of the
+    truth (and its ratio to the world's ``best`` on the same cages, paired) and its own
+    prediction against the truth's population mean (:func:`population_truth`; against the
+    judge's cages beside it), with the posterior's 90 % interval of the population mean
+    (:func:`population_means`) and where the truth falls in it."""
     plan = run_optimize(OptimizeSettings(OCPSettings(mode="cvar", alpha=0.1), "100",
                                          held_out=1000), paper_parameters(), draws, {})
-    truth = float(BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG].mean())
+    judged = float(BatchSimulator(14).run(judge_theta, plan.schedule)[:, -1, EGG].mean())
+    truth = population_truth(world, plan.schedule)
     means = population_means(draws, plan.schedule)
     predicted = plan.summary["held_out"]["egg_mass_mg"]
-    return {"truth_mg": truth, "ratio_to_best": truth / best, "predicted_mg": predicted,
-            "prediction_error": predicted / truth - 1,
+    return {"truth_mg": judged, "ratio_to_best": judged / best, "predicted_mg": predicted,
+            "truth_population_mg": truth, "prediction_error": predicted / truth - 1,
+            "prediction_error_judge": predicted / judged - 1,
             "predicted_90_interval_mg": np.quantile(means, [0.05, 0.95]).tolist(),
             "truth_quantile": float(np.mean(means < truth)),
-            "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c]}
+            "temperature_c": [round(float(t), 2) for t in plan.schedule.temperature_c],
+            "light_h": [round(float(h), 2) for h in plan.schedule.light_h]}
 
 
 def this_tree() -> None:
@@ -118,7 +136,7 @@ def after_experiment(world: World, census: CensusData, cage: ExperimentDesign, k
                        f"census + {cage.name}")
     clock = time.perf_counter()
     idata, diag, _, _ = calibrate(grown, calibration, progressbar=False)
-    result = plan_and_judge(ParameterDraws.from_idata(idata), judge_theta, best)
+    result = plan_and_judge(ParameterDraws.from_idata(idata), judge_theta, best, world)
     return result | {"calibration_seconds": round(time.perf_counter() - clock, 1),
                      "divergences": diag.divergences, "max_r_hat": diag.max_r_hat}
 
@@ -159,8 +177,10 @@ def main() -> None:
                                 "max_khat": r["max_khat"], "min_ess": r["min_ess"],
                                 "information_gain": r["information_gain"]}
                     for r in summary["candidates"]},
-           "world_best_mg": best, "benchmark_mg": bench, "plans": {}}
-    before = plan_and_judge(draws, judge_theta, best)
+           "world_best_mg": best, "benchmark_mg": bench,
+           "benchmark_population_mg": population_truth(world, Schedule.benchmark()),
+           "plans": {}}
+    before = plan_and_judge(draws, judge_theta, best, world)
     out["plans"]["no experiment"] = before
     print(f"before: {before}, best {best:.1f}, benchmark {bench:.1f}", flush=True)
     hottest = draws.data_temperature_range_c[1]

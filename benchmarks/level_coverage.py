@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, population_means, truth_cages
+from design_loop import WORLD, population_means, population_truth, this_tree, truth_cages
 
 from bsf_robust.core.io import current_source
 from bsf_robust.decisions.control import EGG
@@ -37,9 +37,11 @@ def main() -> None:
     parser.add_argument("--chains", type=int, default=2)
     parser.add_argument("--out", default="benchmarks/level_coverage.json")
     args = parser.parse_args()
+    this_tree()
     world, schedule = World.load(WORLD), Schedule.benchmark()
-    truth = float(BatchSimulator(14).run(truth_cages(world, 2000, 1), schedule)[:, -1, EGG]
-                  .mean())
+    judged = float(BatchSimulator(14).run(truth_cages(world, 2000, 1), schedule)[:, -1, EGG]
+                   .mean())
+    truth = population_truth(world, schedule)
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=args.chains)
     rows = []
     for seed in (20261213, *range(1, args.censuses)):
@@ -56,6 +58,7 @@ def main() -> None:
         print(rows[-1], flush=True)
     errors = np.array([r["error"] for r in rows])
     out = {"source": current_source(), "world": str(WORLD.name), "truth_mg": truth,
+           "judge_mg": judged,
            "settings": {"draws": args.draws, "chains": args.chains},
            "mean_error": float(errors.mean()), "sd_error": float(errors.std(ddof=1)),
            "within_5_percent": int(np.sum(np.abs(errors) <= 0.05)),

@@ -7,8 +7,13 @@ with k5), infers that distribution as the tool's model has it: log(cage k_ovi) ~
 Normal(log k_ovi, cage_sd), with the tool's priors (k_ovi LogNormal(paper's 0.79, 0.3),
 cage_sd HalfNormal(0.3); :class:`CalibrationSettings`), on a grid. Its prediction of a plan's
 mean egg mass over new cages is that posterior's mean of the Gauss-Hermite integral over a new
-cage's effect, against the truth's own integral (cage sd 0.15). No estimator that sees the
-census's noisy counts can know more of the level than this one does.
+cage's effect, against the truth's own integral (cage sd 0.15). The census's counts say
+nothing of (k_ovi, cage_sd) beyond the cages' effects and the other parameters, so under the
+model's prior no estimator from the counts has a smaller expected squared error; at this one
+truth it is no bound (a prior centred nearer it does better), but the Cramer-Rao bound is:
+unbiased estimators from the cages' exact effects have an error sd of at least
+``cramer_rao_sd`` (written beside; with the level's elasticities to log k_ovi and cage_sd).
+The grid is checked against importance sampling from the prior on the shipped census.
 
 1. The loop's eight censuses (benchmarks/loop_coverage.py: the shipped census, seed
    20261213, and seeds 1-7, their cage effects from the generator's streams, the experiment's
@@ -16,7 +21,7 @@ census's noisy counts can know more of the level than this one does.
    experiment's 9th, beside the tool's errors (loop_coverage.json after the experiment;
    level_coverage.json, the benchmark schedule without it).
 2. ``--draws`` censuses of that design (their effects drawn afresh): the oracle's error mean,
-   sd and share within 5 %, with the tool's prior and with a flat one on k_ovi (what the
+   sd and share within 5 %, with the tool's prior and with one flat on log k_ovi (what the
    prior's centre, the paper's k_ovi 13 % above the truth's, adds).
 
 For the benchmark schedule and the world's best plan (design_loop.py's :func:`references`):
@@ -75,8 +80,36 @@ class Oracle:
             at = log_k[..., None] + sd[..., None] * z
             return np.interp(at, np.log(grid), laid) @ self.w
 
+        self.level = level
         self.level_grid = level(self.log_k[:, None], self.sd[None, :])
         self.truth = float(level(np.array(np.log(self.truth_k)), np.array(world.cage_sd)))
+
+    def cramer_rao_sd(self, cage_sd: float, n: int, step: float = 1e-3) -> float:
+        """The smallest sd of an unbiased estimator of the log level from ``n`` exact log
+        effects of Normal(log k_ovi, cage_sd): Fisher information n / sd^2 for the mean and
+        2 n / sd^2 for the sd, through the level's derivatives (central differences)."""
+        mu = np.log(self.truth_k)
+
+        def log_level(m, s):
+            return np.log(float(self.level(np.array(m), np.array(s))))
+
+        d_mu = (log_level(mu + step, cage_sd) - log_level(mu - step, cage_sd)) / (2 * step)
+        d_sd = (log_level(mu, cage_sd + step) - log_level(mu, cage_sd - step)) / (2 * step)
+        return float(np.sqrt(d_mu ** 2 * cage_sd ** 2 / n + d_sd ** 2 * cage_sd ** 2 / (2 * n)))
+
+    def by_importance_sampling(self, log_effects: np.ndarray, n: int = 2_000_000,
+                               seed: int = 0) -> float:
+        """The check of :meth:`errors`'s grid: the same posterior by importance sampling from
+        the tool's prior (no grid), the level by the same integral."""
+        settings, rng = CalibrationSettings(), np.random.default_rng(seed)
+        paper_k = float(paper_parameters().theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]])
+        log_k = np.log(paper_k) + settings.prior_sigma_log * rng.standard_normal(n)
+        sd = np.abs(settings.cage_sd_prior * rng.standard_normal(n))
+        x = np.log(self.truth_k) + log_effects
+        log_w = (-x.size * np.log(sd)
+                 - 0.5 * ((x[None, :] - log_k[:, None]) ** 2).sum(axis=1) / sd ** 2)
+        w = np.exp(log_w - log_w.max())
+        return float((w * self.level(log_k, sd)).sum() / w.sum()) / self.truth - 1
 
     def errors(self, log_effects: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per census (rows of log effects on the truth's k_ovi): the oracle's relative error
@@ -133,11 +166,13 @@ def main() -> None:
            "schedules": {}}
     for label, schedule in {"benchmark": Schedule.benchmark(), "world_best": best_plan}.items():
         row = {}
-        for prior in ("tool", "flat"):
-            oracle = Oracle(world, schedule, flat_prior=prior == "flat")
+        for prior in ("tool", "flat_log_k_ovi"):
+            oracle = Oracle(world, schedule, flat_prior=prior != "tool")
             census8 = oracle.errors(effects[:, :8])[0]
             census9, q9 = oracle.errors(effects)
             row[prior] = {"truth_mg": oracle.truth,
+                          "cramer_rao_sd_8_cages": oracle.cramer_rao_sd(world.cage_sd, 8),
+                          "cramer_rao_sd_9_cages": oracle.cramer_rao_sd(world.cage_sd, 9),
                           "loop_censuses_8_cages": census8.tolist(),
                           "loop_censuses_9_cages": census9.tolist(),
                           "truth_quantile_9_cages": q9.tolist(),
@@ -147,6 +182,11 @@ def main() -> None:
                                  if k.startswith("design") or k == "loop_censuses_9_cages"},
                   flush=True)
         out["schedules"][label] = row
+    oracle = Oracle(world, Schedule.benchmark(), flat_prior=False)
+    out["check_shipped_9_cages"] = {
+        "grid": float(oracle.errors(effects[:1])[0][0]),
+        "importance_sampling": oracle.by_importance_sampling(effects[0])}
+    print(out["check_shipped_9_cages"])
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
 
 

@@ -13,9 +13,10 @@ the whole loop as a user runs it:
 4. beside it the plan without any experiment (the before).
 
 Each plan is judged on 2,000 new cages of the truth against the world's best plan, with its
-own prediction against the truth and the truth's quantile in the posterior's 90 % interval of
-the population mean. Writes benchmarks/loop_coverage.json after every census (a stopped run
-keeps what it finished; ``--resume`` skips the censuses already there).
+own prediction against the truth's mean over all its new cages (and against the judge's
+cages) and the truth's quantile in the posterior's 90 % interval of the population mean.
+Writes benchmarks/loop_coverage.json after every census (a stopped run keeps what it
+finished; ``--resume`` skips the censuses already there).
 
 Run: `.venv/bin/python benchmarks/loop_coverage.py [--censuses 8 --outcomes 32 --workers 2
 --draws 1000 --chains 2]`.
@@ -60,7 +61,7 @@ def one_census(world: World, seed: int, k: int, args, judge_theta: np.ndarray,
     row = {"seed": seed, "source": current_source(),
            "calibration_max_r_hat": posterior.diagnostics["max_r_hat"],
            "calibration_divergences": posterior.diagnostics["divergences"],
-           "before": plan_and_judge(draws, judge_theta, best)}
+           "before": plan_and_judge(draws, judge_theta, best, world)}
     settings = DesignSettings(outcomes=args.outcomes, execution=Execution(workers=args.workers))
     design_clock = time.perf_counter()
     design = run_design(settings, folder, params, None, {}).summary
@@ -89,11 +90,13 @@ def tally(rows: list[dict], key: str) -> dict:
     """The issue's criteria over the censuses for the plans under ``key``."""
     ratio = np.array([r[key]["ratio_to_best"] for r in rows])
     error = np.array([r[key]["prediction_error"] for r in rows])
-    inside = [lo <= r[key]["truth_mg"] <= hi
+    inside = [lo <= r[key]["truth_population_mg"] <= hi
               for r in rows for lo, hi in [r[key]["predicted_90_interval_mg"]]]
     return {"censuses": len(rows), "at_least_0.98_of_best": int(np.sum(ratio >= 0.98)),
             "ratio_to_best_mean": float(ratio.mean()), "ratio_to_best_min": float(ratio.min()),
             "within_5_percent": int(np.sum(np.abs(error) <= 0.05)),
+            "within_5_percent_of_the_judges_cages": int(np.sum(np.abs(
+                [r[key]["prediction_error_judge"] for r in rows]) <= 0.05)),
             "prediction_error_mean": float(error.mean()),
             "prediction_error_sd": float(error.std(ddof=1)) if len(rows) > 1 else None,
             "truth_inside_90_interval": int(sum(inside)),

@@ -304,20 +304,21 @@ def test_the_loop_closes_in_the_reference_world(quick_run, tmp_path):
     """Issue 22's validation, as a user of ``all --quick`` runs the loop: the quick run's
     design sheet (its recommendation, else its largest EVSI) filled in by the shipped
     census's own world (data/worlds/reference.toml: a cage with an effect of its own, the
-    world's noise), appended to the census, then ``calibrate`` and ``optimize --mode cvar``
-    as in the quick run. Judged on 2,000 new cages of the truth: the plan reaches 0.98 x the
-    world's best (its mean plan over 100 other new cages of it: 0.998 x); the quick run's own
-    CVaR plan does not (0.89 x; 0.97 x with the default 100 scenarios). Its prediction moves
-    from 25 % high to 5 %, inside its posterior's 90 % interval of a new cage's mean (320 ..
-    409 mg around the truth's 345); 2-3 % high with the default 100 scenarios and four cage
-    seeds, 4-5 % with posteriors of 2,000 to 4,000 draws. What is left is the level nine
-    cages leave open: an oracle that knows every parameter and each cage's effect is 4.5 %
-    high on this census (benchmarks/level_oracle.py), so the issue's "within 5 %" is not
-    asserted on one census."""
+    world's noise), appended to the census, ``calibrate`` as in the quick run and
+    ``optimize --mode cvar`` with its defaults. On 2,000 new cages of the truth the plan
+    lays more than the quick run's CVaR plan (0.89 x the world's best, its mean plan over
+    100 other new cages of the truth) and at least 0.98 x the world's best (1.007 x). Its
+    prediction, 25 % above the truth's mean over all its new cages before, is 1.8 % above it
+    (356.6 against 350.2 mg), inside the plan's posterior 90 % interval of that mean (330 ..
+    408 mg). The rest is the level nine cages leave open: an oracle that knows every
+    parameter and each cage's effect is 4.5 % high on this census
+    (benchmarks/level_oracle.py), so the issue's "within 5 %" is not asserted on one census
+    (with posteriors of 2,000-4,000 draws this loop's prediction was 4-5 % high)."""
     import json
 
     from bsf_robust.decisions.closedloop import Truths
     from bsf_robust.decisions.control import EGG, OCPSettings, optimize
+    from bsf_robust.decisions.planning import level_draws
     from bsf_robust.model.census import World, synthesize
     from bsf_robust.workflow.cli import main
 
@@ -336,24 +337,28 @@ def test_the_loop_closes_in_the_reference_world(quick_run, tmp_path):
                  str(tmp_path / "calibrate"), "--draws", "150", "--tune", "150", "--chains",
                  "2", "--quiet"]) == 0
     assert main(["optimize", "--posterior", str(tmp_path / "calibrate"), "--out",
-                 str(tmp_path / "cvar"), "--mode", "cvar", "--alpha", "0.1", "--scenarios",
-                 "30", "--held-out", "200", "--seed", "1", "--quiet"]) == 0
+                 str(tmp_path / "cvar"), "--mode", "cvar", "--alpha", "0.1", "--quiet"]) == 0
 
     judge = Truths.of_world(world, 2000, 1, Cage()).theta
     best = optimize(Truths.of_world(world, 100, 2, Cage()).theta, OCPSettings(mode="mean"))
     simulator = BatchSimulator(14)
+    k_ovi = world.params.theta(Cage())[THETA_INDEX["k_ovi"]]
+    truth = ParameterDraws(("k_ovi",), np.array([[k_ovi]]), "truth",
+                           cage_sd=np.array([world.cage_sd]))
 
     def judged(folder):
-        truth = float(simulator.run(judge, Schedule.load(folder / "schedule.csv"))[:, -1, EGG]
-                      .mean())
-        return truth, json.loads((folder / "summary.json").read_text())["held_out"]
+        plan = Schedule.load(folder / "schedule.csv")
+        population = level_draws(truth, world.params, Cage(), plan, OCPSettings(),
+                                 np.array([0]), 24)[0]
+        return (float(simulator.run(judge, plan)[:, -1, EGG].mean()), population,
+                json.loads((folder / "summary.json").read_text())["held_out"])
 
     top = float(simulator.run(judge, best.schedule)[:, -1, EGG].mean())
-    before, before_out = judged(run / "cvar")
-    after, after_out = judged(tmp_path / "cvar")
-    assert before < 0.98 * top <= after, (before / top, after / top)
+    before, before_truth, before_out = judged(run / "cvar")
+    after, after_truth, after_out = judged(tmp_path / "cvar")
+    assert before < after and after >= 0.98 * top, (before / top, after / top)
     low, high = after_out["egg_mass_mg_posterior_90"]
-    assert low <= after <= high, (low, after, high)
-    error = {k: out["egg_mass_mg"] / truth - 1
-             for k, truth, out in (("before", before, before_out), ("after", after, after_out))}
+    assert low <= after_truth <= high, (low, after_truth, high)
+    error = {"before": before_out["egg_mass_mg"] / before_truth - 1,
+             "after": after_out["egg_mass_mg"] / after_truth - 1}
     assert abs(error["after"]) < abs(error["before"]) / 2, error

@@ -286,6 +286,16 @@ def test_every_cycle_row_is_its_schedule_simulated_afresh(paper):
         assert row["objective"] <= value + 1e-6 * abs(value)
     assert s["cycle_days"] == min(per_day, key=per_day.get)
     assert [row["best"] for row in s["cycle_search"]] == [n == s["cycle_days"] for n in per_day]
+    # Every draw the same cage population: the level's interval is that one mean, the best
+    # N's plan over a new cage's effect (24-node quadrature here, the summary's 8 nodes).
+    best = next(row for row in s["cycle_search"] if row["best"])
+    plan = Schedule(np.array(best["schedule"]["temperature_c"]),
+                    np.array(best["schedule"]["light_h"]))
+    z, w = np.polynomial.hermite_e.hermegauss(24)
+    cages = np.tile(paper.theta(), (24, 1))
+    cages[:, THETA_INDEX["k_ovi"]] *= np.exp(0.3 * z)
+    level = BatchSimulator(plan.n_days).run(cages, plan)[:, -1, EGG] @ (w / w.sum())
+    assert s["held_out"]["egg_mass_mg_posterior_90"] == pytest.approx([level, level], rel=1e-6)
 
 
 def failing_at(n_days: int, calls: list | None = None):

@@ -72,6 +72,7 @@ def test_replan_of_a_low_fecundity_cage_predicts_it_and_keeps_the_observed_days(
     assert s["replanned_from_day"] == 6 and s["update"]["method"] == "importance"
     assert abs(now["mean"] - truth) < 0.5 * abs(before["mean"] - truth)
     assert now["p05"] < now["mean"] < now["p95"]
+    assert "egg_mass_mg_posterior_90" not in s["held_out"]  # this cage's, not a new one's
     np.testing.assert_array_equal(schedule.temperature_c[:6], 25.0)
     np.testing.assert_array_equal(schedule.light_h[:6], 16.0)
     assert abs(s["egg_mass_mg"] - now["mean"]) < 0.25 * abs(before["mean"] - now["mean"])

@@ -61,13 +61,16 @@ def level_draws(draws: ParameterDraws, params: ParameterSet, cage: Cage, schedul
     the OCP judges it) for each posterior draw in ``rows``, the draw's cage effect
     integrated out by Gauss-Hermite quadrature on ``nodes`` points: the population mean the
     posterior holds possible. A Monte Carlo mean over a few fresh effects would add its own
-    noise to their spread; draws without cage effects give their one cage."""
-    z, weights = np.polynomial.hermite_e.hermegauss(nodes)
+    noise to their spread; draws without cage effects give their one cage. With several
+    cage starts it is the room's (``settings.judge``: its cages share the effect)."""
     rows = np.asarray(rows)
+    run = BatchSimulator(settings.n_days).run
+    if draws.cage_sd is None:
+        return settings.judge(schedule, draws.theta(params, cage, rows), run)[1]
+    z, weights = np.polynomial.hermite_e.hermegauss(nodes)
     cages = draws.subset(np.repeat(rows, nodes)).with_cage_effects(np.tile(z, rows.size),
                                                                     "quadrature")
-    eggs = settings.judge(schedule, cages.theta(params, cage),
-                          BatchSimulator(settings.n_days).run)[1]
+    eggs = settings.judge(schedule, cages.theta(params, cage), run)[1]
     return eggs.reshape(rows.size, nodes) @ (weights / weights.sum())
 
 

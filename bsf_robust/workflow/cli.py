@@ -273,9 +273,10 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
         print(f"held out ({out['draws']} new cages): objective {out['objective']:.6g} (95 % CI "
               f"{out['objective_ci'][0]:.6g} .. {out['objective_ci'][1]:.6g}), egg mass "
               f"{out['egg_mass_mg']:.1f} mg (95 % CI {out['egg_mass_mg_ci'][0]:.1f} .. "
-              f"{out['egg_mass_mg_ci'][1]:.1f}; the posterior's 90 % interval of a new "
-              f"cage's mean {out['egg_mass_mg_posterior_90'][0]:.1f} .. "
-              f"{out['egg_mass_mg_posterior_90'][1]:.1f})")
+              f"{out['egg_mass_mg_ci'][1]:.1f})")
+        if "egg_mass_mg_posterior_90" in out:
+            print("the posterior's 90 % interval of its mean over new cages: {:.1f} .. {:.1f} "
+                  "mg (what the data leave open)".format(*out["egg_mass_mg_posterior_90"]))
     ext = s["extrapolation"]
     if ext["days_outside"]:
         print(f"extrapolation: {ext['days_outside']} day(s) outside the data's "

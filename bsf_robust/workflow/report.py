@@ -617,12 +617,13 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
                   "expected-value objective without a chance constraint only (n/a: the "
                   "sample CVaR and maximum are biased low, and a chance-constrained plan "
                   "may be infeasible in a batch). Those CIs are Monte Carlo error: they "
-                  "shrink with more held-out cages. What the data leave open about a new "
-                  "cage's mean egg mass (the level of the population the census's cages come "
-                  "from) is the posterior's 90 % interval beside them.")
+                  "shrink with more held-out cages. What the data leave open about the plan's "
+                  "mean egg mass over new cages (the level of the population the census's "
+                  "cages come from; a room's total with several cages) is the posterior's "
+                  "90 % interval beside them.")
     doc.table(["plan", "scenarios", "objective in sample", "held out (95 % CI)",
                "in sample inside CI", "egg mass in sample (mg)", "held out (95 % CI)",
-               "a new cage's mean: posterior 90 %", "optimality gap", "days beyond data",
+               "mean over new cages: posterior 90 %", "optimality gap", "days beyond data",
                "max excess (C)"], rows)
     if len(growth) > len(rows):
         doc.table(["plan", "S", "in sample", "held out (95 % CI)", "inside", "solve s"],

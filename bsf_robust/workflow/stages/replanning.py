@@ -127,6 +127,10 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     updated = final_egg_mass(update.draws, params, exp.cage, schedule)
     before = final_egg_mass(draws.new_cages(settings.seed, stream=4), params, exp.cage,
                              schedule)
+    # The draws are this cage's (its effect applied, none to integrate out): the interval of
+    # a new cage's mean would be this cage's own, which predicted_egg_mass_mg gives on all of
+    # them.
+    artefact.summary["held_out"].pop("egg_mass_mg_posterior_90", None)
     summary = artefact.summary | {
         "replanned_from_day": exp.n_days, "experiment": exp.name,
         "predicted_egg_mass_mg": band(updated),
