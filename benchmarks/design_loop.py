@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bsf_robust.core.io import current_source
 from bsf_robust.core.parallel import Execution
 from bsf_robust.core.settings import from_dict
 from bsf_robust.decisions.closedloop import Truths
@@ -57,11 +58,11 @@ def truth_cages(world: World, n: int, seed: int) -> np.ndarray:
 
 def population_means(draws: ParameterDraws, schedule: Schedule, n: int = 400,
                      nodes: int = 10) -> np.ndarray:
-    """The mean egg mass of a new cage under the plan for ``n`` draws spread over the
-    posterior (the tool's :func:`level_draws`, on more draws and nodes than its summaries'
-    interval): what the posterior leaves open about the population mean the truth is (a few
-    of the 400 may be among the plan's 100 scenario draws; the prediction beside it is on
-    held-out ones)."""
+    """The mean egg mass of a new cage under the plan for ``n`` draws spread over the whole
+    posterior (the tool's :func:`level_draws` on 10 nodes; its summaries' interval takes the
+    held-out draws): what the posterior leaves open about the population mean the truth is
+    (a few of the 400 may be among the plan's 100 scenario draws; the prediction beside it
+    is on held-out ones)."""
     rows = np.linspace(0, len(draws) - 1, n).round().astype(int)
     return level_draws(draws, paper_parameters(), Cage(), schedule,
                        OCPSettings(n_days=schedule.n_days), rows, nodes)
@@ -168,7 +169,9 @@ def main() -> None:
     draws, _, idata = load_posterior(Path(args.posterior))
     census = census_of(idata)
     judge_theta, best, bench = references(world)
-    out = {"design_seconds": round(seconds, 1), "recommended": summary["recommended"],
+    out = {"source": current_source(), "posterior": args.posterior,
+           "recalibration": {"draws": args.draws, "tune": args.draws, "chains": args.chains},
+           "design_seconds": round(seconds, 1), "recommended": summary["recommended"],
            "evsi": {r["name"]: {"egg_mass_mg": r["evsi_egg_mass_mg"],
                                 "objective": r["evsi_objective"],
                                 "net_value_objective": r["net_value_objective"],
