@@ -313,7 +313,9 @@ def test_the_loop_closes_in_the_reference_world(quick_run, tmp_path):
     408 mg). The rest is the level nine cages leave open: an oracle that knows every
     parameter and each cage's effect is 4.5 % high on this census
     (benchmarks/level_oracle.py), so the issue's "within 5 %" is not asserted on one census
-    (with posteriors of 2,000-4,000 draws this loop's prediction was 4-5 % high)."""
+    (with posteriors of 2,000-4,000 draws this loop's prediction was 3.5-4.8 % above the
+    population mean, 4.0-5.3 % above the judge's cages: benchmarks/design_loop.json,
+    loop_coverage.json)."""
     import json
 
     from bsf_robust.decisions.closedloop import Truths
