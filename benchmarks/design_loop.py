@@ -122,6 +122,12 @@ def this_tree() -> None:
                          "own .venv (make .venv/.installed-test there)")
 
 
+def experiment_log_effect(world: World, k: int, census_seed: int | None) -> np.ndarray:
+    """The log fecundity effect of :func:`after_experiment`'s cage (one element)."""
+    stream = [7, k] if census_seed is None else [census_seed, 7, k]
+    return world.cage_sd * np.random.default_rng(stream).standard_normal(1)
+
+
 def after_experiment(world: World, census: CensusData, cage: ExperimentDesign, k: int,
                      calibration: CalibrationSettings, judge_theta: np.ndarray,
                      best: float, census_seed: int | None = None) -> dict:
@@ -129,8 +135,7 @@ def after_experiment(world: World, census: CensusData, cage: ExperimentDesign, k
     cage effect and noise, seeded by ``k`` and, for a study over censuses, the census's
     seed), appended to the census, recalibrated, and the CVaR plan judged
     (:func:`plan_and_judge`) against the world's ``best``."""
-    stream = [7, k] if census_seed is None else [census_seed, 7, k]
-    effect = np.exp(world.cage_sd * np.random.default_rng(stream).standard_normal(1))
+    effect = np.exp(experiment_log_effect(world, k, census_seed))
     new = synthesize((cage,), world.params, seed=100 + k if census_seed is None else
                      [census_seed, 100, k], observation=world.noise, cage_effects=effect)
     grown = CensusData((*census.experiments, *new.experiments), census.provenance,

@@ -38,7 +38,7 @@ import json
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, this_tree, truth_cages
+from design_loop import WORLD, experiment_log_effect, this_tree, truth_cages
 from loop_coverage import SHIPPED_SEED
 from scipy.special import logsumexp
 
@@ -60,12 +60,12 @@ class Oracle:
 
     def __init__(self, world: World, schedule: Schedule, flat_prior: bool):
         self.truth_k = float(world.params.theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]])
-        settings, paper = CalibrationSettings(), paper_parameters()
-        paper_k = float(paper.theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]])
+        settings = CalibrationSettings()
+        self.paper_k = float(paper_parameters().theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]])
         self.log_k = np.log(self.truth_k) + np.linspace(-0.8, 0.8, 321)
         self.sd = np.linspace(0.004, 1.0, 250)
         log_prior_k = (np.zeros_like(self.log_k) if flat_prior else
-                       -0.5 * ((self.log_k - np.log(paper_k)) / settings.prior_sigma_log) ** 2)
+                       -0.5 * ((self.log_k - np.log(self.paper_k)) / settings.prior_sigma_log) ** 2)
         self.log_prior = (log_prior_k[:, None]
                           - 0.5 * (self.sd[None, :] / settings.cage_sd_prior) ** 2)
         # The plan's mean final egg mass as a function of a cage's k_ovi, the rest the truth's.
@@ -102,8 +102,7 @@ class Oracle:
         """The check of :meth:`errors`'s grid: the same posterior by importance sampling from
         the tool's prior (no grid), the level by the same integral."""
         settings, rng = CalibrationSettings(), np.random.default_rng(seed)
-        paper_k = float(paper_parameters().theta(Cage())[THETA_INDEX[CAGE_EFFECT_ON]])
-        log_k = np.log(paper_k) + settings.prior_sigma_log * rng.standard_normal(n)
+        log_k = np.log(self.paper_k) + settings.prior_sigma_log * rng.standard_normal(n)
         sd = np.abs(settings.cage_sd_prior * rng.standard_normal(n))
         x = np.log(self.truth_k) + log_effects
         log_w = (-x.size * np.log(sd)
@@ -131,13 +130,8 @@ class Oracle:
 def loop_effects(world: World, seeds: tuple[int, ...]) -> np.ndarray:
     """The log cage effects of the loop's censuses (World.synthesize's stream) and of their
     experiment cage (design_loop.after_experiment's), one row per census."""
-    rows = []
-    for k, seed in enumerate(seeds):
-        census = world.cage_sd * np.random.default_rng([seed, 4]).standard_normal(8)
-        stream = [7, k] if seed == SHIPPED_SEED else [seed, 7, k]
-        cage = world.cage_sd * np.random.default_rng(stream).standard_normal(1)
-        rows.append(np.concatenate([census, cage]))
-    return np.array(rows)
+    return np.array([np.concatenate([world.cage_log_effects(seed), experiment_log_effect(
+        world, k, None if seed == SHIPPED_SEED else seed)]) for k, seed in enumerate(seeds)])
 
 
 def summary(errors: np.ndarray) -> dict:

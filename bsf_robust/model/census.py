@@ -336,11 +336,15 @@ class World:
         designs = tuple(_design(e, file) for e in doc.get("experiment", []))
         return cls(params, cage_sd, noise, designs, file)
 
+    def cage_log_effects(self, seed: int) -> np.ndarray:
+        """The log fecundity effects (on k_ovi) of the census :meth:`synthesize` draws for
+        ``seed``, one per experiment."""
+        rng = np.random.default_rng([seed, 4])
+        return self.cage_sd * rng.standard_normal(len(self.designs or default_designs()))
+
     def synthesize(self, seed: int) -> CensusData:
         """A census of this world: each experiment a cage with its own fecundity effect."""
-        rng = np.random.default_rng([seed, 4])
-        effects = np.exp(self.cage_sd * rng.standard_normal(len(self.designs or
-                                                                default_designs())))
+        effects = np.exp(self.cage_log_effects(seed))
         census = synthesize(self.designs, self.params, seed, self.noise, self.label, effects)
         note = (f"world: {self.label}; cage effects (multipliers on k_ovi, sd {self.cage_sd:g}): "
                 + ", ".join(f"{e.name} {f:.3f}" for e, f in zip(census, effects, strict=True)))
