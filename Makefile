@@ -1,10 +1,11 @@
-# Quick start: `make run` (the whole pipeline -> reports/report.html) and `make test`;
+# Quick start: `make run` (the whole pipeline -> reports/report.html; `make quick` -> runs/quick/report)
+# and `make test`;
 # `make check` is the inner loop (ruff and the unit tests, under 90 s warm).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run quick test check bench clean
+.PHONY: run quick test check bench figures clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +36,12 @@ test: $(VENV)/.installed-test
 check: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks notebooks
 	$(BIN)/python -m pytest -q -m "not e2e and not slow"
+
+# The README's figure (the paper's benchmark simulated); the rest of docs/ cites the report
+# of `make run` (reports/) and the benchmarks' JSON files.
+figures: $(VENV)/.installed
+	$(BIN)/bsf-robust simulate --temperature 25 --light 16 --days 14 \
+		--plot docs/figures/benchmark.png > /dev/null
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/batch_simulation.py

@@ -19,11 +19,9 @@ import numpy as np
 
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
-from bsf_robust.model.census import CensusData
-
-#: The reference world of the shipped census (data/worlds/reference.toml).
-TRUTH = {"T_let_egg": 38.5, "dT_egg": 2.0, "T_let_energy": 38.0, "dT_energy": 9.0,
-         "cage_sd": 0.15}
+from bsf_robust.model.census import CensusData, World
+from bsf_robust.model.equations import THETA_INDEX
+from bsf_robust.workflow.worlds import REFERENCE_WORLD
 
 
 def run(census: CensusData, settings: CalibrationSettings) -> tuple:
@@ -51,10 +49,13 @@ def main() -> None:
               f"({diag.divergences / n:.2%}; < 0.5 %), leapfrog steps per draw "
               f"{float(idata.sample_stats['n_steps'].mean()):.1f}")
         print(f"  {'parameter':<14}{'truth':>8}{'mean':>9}{'sd':>8}{'5 %':>9}{'95 %':>9}")
+        world = World.load(REFERENCE_WORLD)  # the shipped census's truth
+        truth = {n: world.params.theta()[THETA_INDEX[n]] for n in LIMB_NAMES} | {
+            CAGE_SD_NAME: world.cage_sd}
         for name in (*LIMB_NAMES, CAGE_SD_NAME):
             values = idata.posterior[name].values.ravel()
             lo, hi = np.quantile(values, [0.05, 0.95])
-            print(f"  {name:<14}{TRUTH[name]:>8g}{values.mean():>9.3f}{values.std():>8.3f}"
+            print(f"  {name:<14}{truth[name]:>8g}{values.mean():>9.3f}{values.std():>8.3f}"
                   f"{lo:>9.3f}{hi:>9.3f}")
     k = args.compare_draws
     print(f"initialisations side by side (1 chain, {k} + {k}):")

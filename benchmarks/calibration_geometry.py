@@ -22,39 +22,17 @@ afresh with this run's records alone.
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import numpy as np
+from _common import write_json
 from pymc.blocking import DictToArrayBijection
 
-from bsf_robust.core.io import current_source
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
-from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
-from bsf_robust.model.parameters import Cage
-from bsf_robust.model.schedule import Schedule
-
-ROOT = Path(__file__).resolve().parents[1]
-WORLD = ROOT / "data" / "worlds" / "reference.toml"
-DATA = ROOT / "data" / "synthetic" / "census.csv"
-HOT = "hot_cage"
-
-
-def with_hot_cage(census: CensusData, temperature_c: float, seed: int = 7) -> CensusData:
-    """The census plus one cage of the reference world at ``temperature_c``, 12 h, 14 days:
-    its own fecundity effect drawn from the world's cage sd, observed with its noise."""
-    world = World.load(WORLD)
-    design = ExperimentDesign(HOT, Cage("water", 500, 500),
-                              Schedule.constant(temperature_c, 12.0, 14))
-    effect = np.exp(world.cage_sd * np.random.default_rng([seed, 1]).standard_normal(1))
-    hot = synthesize((design,), world.params, seed=seed, observation=world.noise,
-                     cage_effects=effect)
-    return CensusData((*census.experiments, *hot.experiments), census.provenance,
-                      f"{census.source} + {HOT} at {temperature_c:g} C")
-
+from bsf_robust.model.census import CensusData
+from bsf_robust.workflow.worlds import HOT_CAGE, SHIPPED_CENSUS, with_hot_cage
 
 #: The sampler's transforms of positive variables, on numbers.
 FORWARD = {"log": np.log, "softplus": lambda v: np.log(np.expm1(v))}
@@ -89,7 +67,7 @@ def geometry(x: np.ndarray, labels: list[str]) -> dict:
     """Correlations of the egg limb, k_ovi, cage_sd and the hot cage's coordinate in the
     sampler's coordinates (whichever transforms the variant uses), and how much of each one a
     quadratic in the others explains beyond a straight line (a curved ridge)."""
-    wanted = ("dT_egg_", "T_let_egg_margin_", "k_ovi_", "cage_sd_", f"[{HOT}]")
+    wanted = ("dT_egg_", "T_let_egg_margin_", "k_ovi_", "cage_sd_", f"[{HOT_CAGE}]")
     names = [next(label for label in labels if w in label) for w in wanted
              if any(w in label for label in labels)]
     x = x[:, [labels.index(n) for n in names]]
@@ -168,7 +146,7 @@ def run(census: CensusData, settings: CalibrationSettings) -> dict:
     seconds = time.perf_counter() - start
     stats = idata.sample_stats
     ess = summary["ess_bulk"]
-    hot = f"cage_effect[{HOT}]"
+    hot = f"cage_effect[{HOT_CAGE}]"
     x, labels = sampler_draws(cal, idata)
     return {"seconds": round(seconds, 1),
             "steps_per_draw": round(float(stats["n_steps"].mean()), 1),
@@ -205,10 +183,9 @@ def main() -> None:
                              "Carlo runs of the same posterior, e.g. for a divergence rate)")
     parser.add_argument("--out", default="benchmarks/calibration_geometry.json")
     args = parser.parse_args()
-    census = CensusData.load(DATA)
+    census = CensusData.load(SHIPPED_CENSUS)
     data = {"plain": census, "hot": with_hot_cage(census, args.hot_c)}
-    out = Path(args.out)
-    results = {"settings": vars(args), "source": current_source()}
+    results = {}
     runs = [(which, *variant.split(":"), int(seed)) for which in args.cases.split(",")
             for variant in args.variants.split(",") for seed in args.seeds.split(",")]
     for which, coords, cages, seed in runs:
@@ -224,7 +201,7 @@ def main() -> None:
               f"{r['min_ess_bulk']:.0f} {r['ess_bulk']}; T_let_egg {r['T_let_egg']}, dT_egg "
               f"{r['dT_egg']}; step size {r['step_size']}; whitened curvature {r['curvature']}",
               flush=True)
-        out.write_text(json.dumps(results, indent=1) + "\n")
+        write_json(args.out, results, vars(args))
 
 
 if __name__ == "__main__":

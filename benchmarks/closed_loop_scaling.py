@@ -31,7 +31,7 @@ def main() -> None:
     params = paper_parameters()
     draws, noise, _ = load_posterior(Path(args.posterior))
     settings = ClosedLoopSettings(cages=args.cages, replan_every=1, draws=args.draws,
-                                  scenarios=args.scenarios, cage_effect_samples=8)
+                                  scenarios=args.scenarios)
     truths = Truths.of_world(World.load(args.world), settings.cages, settings.seed,
                              settings.cage.cage())
     results, seconds = {}, {}

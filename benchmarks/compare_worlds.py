@@ -19,24 +19,26 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from _common import ROOT, write_json
+
+from bsf_robust.core.io import current_source
 from bsf_robust.core.parallel import Execution, partial_store
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData, World
 from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.workflow.stages import CompareSettings, run_compare
+from bsf_robust.workflow.worlds import REFERENCE_WORLD, SHIPPED_CENSUS, SHIPPED_SEED
 
-REPO = Path(__file__).resolve().parents[1]
-SHIPPED_SEED = 20261213
 #: The overdispersed census's intra-cage correlation of one day's deaths (about 6 x the
 #: binomial variance at 500 flies).
 DISPERSION = 0.01
 
 
 def censuses() -> dict[str, CensusData]:
-    world = World.load(REPO / "data/worlds/reference.toml")
+    world = World.load(REFERENCE_WORLD)
     over = replace(world, noise=replace(world.noise, likelihood="beta-binomial",
                                         death_dispersion=DISPERSION))
-    return {"shipped (binomial)": CensusData.load(REPO / "data/synthetic/census.csv"),
+    return {"shipped (binomial)": CensusData.load(SHIPPED_CENSUS),
             "overdispersed (beta-binomial 0.01)": over.synthesize(SHIPPED_SEED)}
 
 
@@ -50,7 +52,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--censuses", default="shipped,overdispersed",
                         help="which of the two (comma-separated)")
-    parser.add_argument("--out", default=str(REPO / "benchmarks/compare_worlds.json"))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks/compare_worlds.json"))
     args = parser.parse_args()
     calibration = CalibrationSettings(draws=args.draws, tune=args.tune, chains=args.chains)
     settings = CompareSettings(models=tuple(args.models.split(",")), method=args.method,
@@ -61,7 +63,7 @@ def main() -> None:
     for label, census in censuses().items():
         if label.split()[0] not in chosen:
             continue
-        folder = REPO / "runs/compare_worlds" / label.split()[0]
+        folder = ROOT / "runs/compare_worlds" / label.split()[0]
         clock = time.perf_counter()
         artefact = run_compare(settings, census, paper_parameters(), {}, partial_store(folder),
                                print)
@@ -79,15 +81,14 @@ def main() -> None:
                           if "leave_one_cage_out" in m else {})
                        for m in s["models"]}}
         print(json.dumps(results[label], indent=1))
-    out = Path(args.out)
-    # Other censuses' results of an earlier run with the same settings are kept.
-    earlier = json.loads(out.read_text()) if out.exists() else {}
-    if earlier.get("settings", {}) | {"censuses": None} == vars(args) | {"out": None,
-                                                                        "censuses": None}:
+    out, settings = Path(args.out), vars(args) | {"death_dispersion": DISPERSION}
+    # Other censuses' results of an earlier run with the same settings and code are kept.
+    earlier = json.loads(out.read_text()) if out.exists() else {"header": {}}
+    anywhere = {"out": None, "censuses": None}
+    if ((earlier["header"].get("settings") or {}) | anywhere, earlier["header"].get("source")) \
+            == (settings | anywhere, current_source()):
         results = earlier["results"] | results
-    doc = {"settings": vars(args) | {"out": None}, "death_dispersion": DISPERSION,
-           "results": results}
-    out.write_text(json.dumps(doc, indent=1) + "\n")
+    write_json(out, {"results": results}, settings)
 
 
 if __name__ == "__main__":

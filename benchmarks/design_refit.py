@@ -20,14 +20,13 @@ curve limbs.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import write_json
 
-from bsf_robust.core.io import current_source
-from bsf_robust.decisions.control import EGG, OCPSettings, optimize
+from bsf_robust.decisions.control import OCPSettings, optimize
 from bsf_robust.decisions.design import (
     DesignSettings,
     default_candidates,
@@ -41,7 +40,7 @@ from bsf_robust.inference.predictive import experiment_of
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import CensusData
 from bsf_robust.model.parameters import Cage, paper_parameters
-from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.worlds import mean_egg_mass
 
 WATCHED = ("T_let_egg", "dT_egg", "k_ovi")
 
@@ -104,9 +103,7 @@ def laplace_only(args) -> None:
                          "ess": round(ess, 1),
                          "seconds": round(time.perf_counter() - clock, 1)})
             print(rows[-1], flush=True)
-    Path(args.out).write_text(json.dumps({"candidate": args.candidate, "source": current_source(),
-                                         "refits": rows},
-                                         indent=1) + "\n")
+    write_json(args.out, {"refits": rows}, vars(args))
 
 
 def main() -> None:
@@ -148,7 +145,7 @@ def main() -> None:
         value = {}
         for label, (d, weights) in (("refit", (laplace, w)), ("nuts", (nuts, None))):
             plan = cvar_plan(d, weights, 3)
-            value[label] = float(BatchSimulator(14).run(judge, plan)[:, -1, EGG].mean())
+            value[label] = mean_egg_mass(judge, plan)
         row = {"outcome": j, "refit_seconds": round(refit_seconds, 1),
                "nuts_seconds": round(nuts_seconds, 1), "khat": round(khat, 3),
                "ess": round(ess, 1), "nuts_divergences": diag.divergences,
@@ -156,9 +153,7 @@ def main() -> None:
                "plan_value_under_nuts_mg": value}
         rows.append(row)
         print(row, flush=True)
-        Path(args.out).write_text(json.dumps({"candidate": args.candidate,
-                                              "source": current_source(), "outcomes": rows},
-                                             indent=1) + "\n")
+        write_json(args.out, {"outcomes": rows}, vars(args))
 
 
 if __name__ == "__main__":

@@ -9,12 +9,12 @@ Run: `.venv/bin/python benchmarks/design_scaling.py --posterior runs/ship/calibr
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _common import write_json
 
 from bsf_robust.core.parallel import Execution
 from bsf_robust.decisions.design import DesignSettings
@@ -47,12 +47,12 @@ def main() -> None:
     worst = max(float(np.max(np.abs(np.subtract(results[k], results["serial"]))))
                 for k in results)
     units = len(results["serial"]) * args.outcomes
-    out = {"outcomes": args.outcomes, "units": units, "seconds": times,
+    out = {"units": units, "seconds": times,
            "largest_difference_mg": worst,
            "refits_untrusted_per_candidate": refits["serial"],
            "refit_share": sum(r for r, _ in refits["serial"].values()) / units}
     print(out)
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.out, out, vars(args))
 
 
 if __name__ == "__main__":

@@ -11,22 +11,24 @@ benchmarks/level_bias.json.
 from __future__ import annotations
 
 import argparse
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, population_means, truth_cages  # this folder's loop
+from _common import write_json
 
-from bsf_robust.core.io import current_source
-from bsf_robust.decisions.control import EGG
 from bsf_robust.decisions.replan import load_posterior
 from bsf_robust.inference.priors import CAGE_EFFECT_ON
 from bsf_robust.model.census import World
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage
 from bsf_robust.model.schedule import Schedule
-from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.worlds import (
+    REFERENCE_WORLD,
+    judge_cages,
+    mean_egg_mass,
+    population_means,
+)
 
 
 def main() -> None:
@@ -34,19 +36,18 @@ def main() -> None:
     parser.add_argument("--posterior", default="runs/ship/calibrate")
     parser.add_argument("--out", default="benchmarks/level_bias.json")
     args = parser.parse_args()
-    world = World.load(WORLD)
+    world = World.load(REFERENCE_WORLD)
     posterior = load_posterior(Path(args.posterior))[0]
     draws = posterior.new_cages(seed=3)
-    simulator, schedule = BatchSimulator(14), Schedule.benchmark()
+    schedule = Schedule.benchmark()
     truth = world.params.theta(Cage())
     theta = draws.theta(world.params, Cage())
 
-    def mean_egg_mass(th: np.ndarray) -> float:
-        return round(float(simulator.run(th, schedule)[:, -1, EGG].mean()), 1)
+    def level(th: np.ndarray) -> float:
+        return round(mean_egg_mass(th, schedule), 1)
 
-    out = {"source": current_source(), "posterior": args.posterior,
-           "truth_mg": mean_egg_mass(truth_cages(world, 2000, 1)),
-           "posterior_mg": mean_egg_mass(theta), "with_truth_of": {}}
+    out = {"truth_mg": level(judge_cages(world)), "posterior_mg": level(theta),
+           "with_truth_of": {}}
     groups = [[n] for n in draws.names if not n.startswith(("T_let_", "dT_"))]
     # The census's eggs pin k_ovi / (k5 + mortality) (Eqs. 18, 21: a fertile female lays at
     # k_ovi for about 1 / (k5 + mu_f) days), so the two move together: one at a time, either
@@ -62,14 +63,14 @@ def main() -> None:
             th[:, j] = truth[j] * scale
         means = {n: [round(float(draws.values[:, draws.names.index(n)].mean()), 4),
                      round(float(truth[THETA_INDEX[n]]), 4)] for n in names}
-        out["with_truth_of"]["+".join(names)] = {"mg": mean_egg_mass(th),
+        out["with_truth_of"]["+".join(names)] = {"mg": level(th),
                                                  "posterior_mean_and_truth": means}
         print(names, out["with_truth_of"]["+".join(names)], flush=True)
     # The new cages' spread: each draw's fresh effects with the truth's cage sd (the same
     # standard normals), against the posterior's (its sd, the census's eight cages').
     spread = replace(posterior, cage_sd=np.full(len(posterior), world.cage_sd)).new_cages(seed=3)
     out["with_truth_cage_sd"] = {
-        "mg": mean_egg_mass(spread.theta(world.params, Cage())),
+        "mg": level(spread.theta(world.params, Cage())),
         "posterior_mean_and_truth": [round(float(posterior.cage_sd.mean()), 4), world.cage_sd]}
     # The census's own cages: the mean of their log effects in the posterior, against the
     # truth's draws (the census file's header), and the sd of the latter.
@@ -82,7 +83,7 @@ def main() -> None:
     out["truth_quantile"] = float(np.mean(means < out["truth_mg"]))
     print(out["with_truth_cage_sd"], out["census_cages_mean_log_effect"])
     print(f"posterior {out['posterior_mg']} mg, truth {out['truth_mg']} mg")
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.out, out, vars(args))
 
 
 if __name__ == "__main__":

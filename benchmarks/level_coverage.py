@@ -2,7 +2,7 @@
 22's loop: is a 5 % prediction error luck or bias?): K censuses of the world (its generator:
 the shipped one, seed 20261213, and seeds 1..K-1), each calibrated, and per census the posterior's
 prediction of the benchmark schedule's mean egg mass over new cages, its 90 % interval
-(benchmarks/design_loop.py's :func:`population_means`) and where the truth falls in it.
+(:func:`bsf_robust.workflow.worlds.population_means`) and where the truth falls in it.
 A posterior that is right about its own uncertainty puts the truth's quantiles uniform and
 inside its 90 % intervals 9 times in 10.
 
@@ -13,21 +13,24 @@ Writes benchmarks/level_coverage.json.
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, population_means, population_truth, this_tree, truth_cages
+from _common import this_tree, write_json
 
-from bsf_robust.core.io import current_source
-from bsf_robust.decisions.control import EGG
 from bsf_robust.inference.calibrate import calibrate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.inference.priors import CalibrationSettings
 from bsf_robust.model.census import World
 from bsf_robust.model.schedule import Schedule
-from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.worlds import (
+    REFERENCE_WORLD,
+    SHIPPED_SEED,
+    judge_cages,
+    mean_egg_mass,
+    population_means,
+    population_truth,
+)
 
 
 def main() -> None:
@@ -38,13 +41,12 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/level_coverage.json")
     args = parser.parse_args()
     this_tree()
-    world, schedule = World.load(WORLD), Schedule.benchmark()
-    judged = float(BatchSimulator(14).run(truth_cages(world, 2000, 1), schedule)[:, -1, EGG]
-                   .mean())
+    world, schedule = World.load(REFERENCE_WORLD), Schedule.benchmark()
+    judged = mean_egg_mass(judge_cages(world), schedule)
     truth = population_truth(world, schedule)
     settings = CalibrationSettings(draws=args.draws, tune=args.draws, chains=args.chains)
     rows = []
-    for seed in (20261213, *range(1, args.censuses)):
+    for seed in (SHIPPED_SEED, *range(1, args.censuses)):
         clock = time.perf_counter()
         idata, diag, _, _ = calibrate(world.synthesize(seed), settings, progressbar=False)
         means = population_means(ParameterDraws.from_idata(idata), schedule)
@@ -57,16 +59,14 @@ def main() -> None:
                      "seconds": round(time.perf_counter() - clock, 1)})
         print(rows[-1], flush=True)
     errors = np.array([r["error"] for r in rows])
-    out = {"source": current_source(), "world": str(WORLD.name), "truth_mg": truth,
-           "judge_mg": judged,
-           "settings": {"draws": args.draws, "chains": args.chains},
-           "mean_error": float(errors.mean()), "sd_error": float(errors.std(ddof=1)),
+    out = {"truth_mg": truth, "judge_mg": judged, "mean_error": float(errors.mean()),
+           "sd_error": float(errors.std(ddof=1)),
            "within_5_percent": int(np.sum(np.abs(errors) <= 0.05)),
            "inside_90_interval": int(sum(r["interval_90_mg"][0] <= truth
                                          <= r["interval_90_mg"][1] for r in rows)),
            "censuses": rows}
     print({k: v for k, v in out.items() if k != "censuses"})
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.out, out, vars(args) | {"world": REFERENCE_WORLD.name})
 
 
 if __name__ == "__main__":

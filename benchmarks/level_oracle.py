@@ -17,15 +17,17 @@ The grid is checked against importance sampling from the prior on the shipped ce
 
 1. The loop's eight censuses (benchmarks/loop_coverage.py: the shipped census, seed
    20261213, and seeds 1-7, their cage effects from the generator's streams, the experiment's
-   cage from design_loop.py's): the oracle's error with the census's 8 cages and with the
-   experiment's 9th, beside the tool's errors (loop_coverage.json after the experiment;
-   level_coverage.json, the benchmark schedule without it).
+   cage from bsf_robust.workflow.worlds' :func:`after_experiment`): the oracle's error with
+   the census's 8 cages and with the experiment's 9th, beside the tool's errors
+   (loop_coverage.json after the experiment; level_coverage.json, the benchmark schedule
+   without it).
 2. ``--draws`` censuses of that design (their effects drawn afresh): the oracle's error mean,
    sd and share within 5 %, with the tool's prior and with one flat on log k_ovi (what the
    prior's centre, the paper's k_ovi 13 % above the truth's, adds).
 
-For the benchmark schedule and the world's best plan (design_loop.py's :func:`references`):
-the level moves every plan about equally when the error is the same for both.
+For the benchmark schedule and the world's best plan (bsf_robust.workflow.worlds'
+:func:`world_best_plan`): the level moves every plan about equally when the error is the
+same for both.
 
 Run: `.venv/bin/python benchmarks/level_oracle.py [--draws 4000]` (a minute). Writes
 benchmarks/level_oracle.json.
@@ -38,18 +40,22 @@ import json
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, experiment_log_effect, this_tree, truth_cages
-from loop_coverage import SHIPPED_SEED
+from _common import this_tree, write_json
 from scipy.special import logsumexp
 
-from bsf_robust.core.io import current_source
-from bsf_robust.decisions.control import EGG, OCPSettings, optimize
+from bsf_robust.decisions.control import EGG
 from bsf_robust.inference.priors import CAGE_EFFECT_ON, CalibrationSettings
 from bsf_robust.model.census import World
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import BatchSimulator
+from bsf_robust.workflow.worlds import (
+    REFERENCE_WORLD,
+    SHIPPED_SEED,
+    experiment_log_effect,
+    world_best_plan,
+)
 
 NODES = 24  # Gauss-Hermite nodes over a new cage's effect: the integrand is smooth
 
@@ -129,7 +135,7 @@ class Oracle:
 
 def loop_effects(world: World, seeds: tuple[int, ...]) -> np.ndarray:
     """The log cage effects of the loop's censuses (World.synthesize's stream) and of their
-    experiment cage (design_loop.after_experiment's), one row per census."""
+    experiment cage (bsf_robust.workflow.worlds.after_experiment's), one row per census."""
     return np.array([np.concatenate([world.cage_log_effects(seed), experiment_log_effect(
         world, k, None if seed == SHIPPED_SEED else seed)]) for k, seed in enumerate(seeds)])
 
@@ -145,15 +151,15 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/level_oracle.json")
     args = parser.parse_args()
     this_tree()
-    world = World.load(WORLD)
+    world = World.load(REFERENCE_WORLD)
     here = Path(__file__).parent
     loop = json.loads((here / "loop_coverage.json").read_text())
     level = json.loads((here / "level_coverage.json").read_text())
     seeds = tuple(r["seed"] for r in loop["censuses"])
     effects = loop_effects(world, seeds)
     fresh = world.cage_sd * np.random.default_rng(2026).standard_normal((args.draws, 9))
-    best_plan = optimize(truth_cages(world, 100, 2), OCPSettings(mode="mean")).schedule
-    out = {"source": current_source(), "world": WORLD.name, "censuses": list(seeds),
+    best_plan = world_best_plan(world)
+    out = {"censuses": list(seeds),
            "cage_log_effects": effects.round(4).tolist(),
            "tool": {"loop_after": [r["after"]["prediction_error"] for r in loop["censuses"]],
                     "benchmark_without": [r["error"] for r in level["censuses"]]},
@@ -181,7 +187,7 @@ def main() -> None:
         "grid": float(oracle.errors(effects[:1])[0][0]),
         "importance_sampling": oracle.by_importance_sampling(effects[0])}
     print(out["check_shipped_9_cages"])
-    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    write_json(args.out, out, vars(args) | {"world": REFERENCE_WORLD.name})
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ the whole loop as a user runs it:
 1. ``calibrate`` (``--chains`` x (``--draws`` + ``--draws``)), saved to ``--runs``/seed;
 2. ``design`` on that posterior with the default candidates and settings (J = ``--outcomes``);
 3. the recommended experiment synthesised in the TRUTH, appended, recalibrated, and the CVaR
-   plan made and judged (benchmarks/design_loop.py's :func:`after_experiment`); where no
+   plan made and judged (:func:`bsf_robust.workflow.worlds.after_experiment`); where no
    candidate is recommended the loop stops at step 2 and the plan is the one without;
 4. beside it the plan without any experiment (the before).
 
@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from design_loop import WORLD, after_experiment, plan_and_judge, references, this_tree
+from _common import this_tree, write_json
 
 from bsf_robust.core.io import current_source
 from bsf_robust.core.parallel import Execution
@@ -41,8 +41,16 @@ from bsf_robust.model.census import World
 from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.workflow.stages import run_design
 from bsf_robust.workflow.stages.calibrate import run_calibrate
+from bsf_robust.workflow.worlds import (
+    REFERENCE_WORLD,
+    SHIPPED_SEED,
+    after_experiment,
+    plan_and_judge,
+    references,
+)
 
-SHIPPED_SEED = 20261213
+#: The settings a resumed study shares with the file's (and the package's source).
+STUDY = ("draws", "chains", "outcomes", "world")
 
 
 def one_census(world: World, seed: int, k: int, args, judge_theta: np.ndarray,
@@ -116,15 +124,15 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/loop_coverage.json")
     args = parser.parse_args()
     this_tree()
-    world, out_path = World.load(WORLD), Path(args.out)
+    world, out_path = World.load(REFERENCE_WORLD), Path(args.out)
     judge_theta, best, bench = references(world)
-    settings = {"draws": args.draws, "chains": args.chains, "outcomes": args.outcomes}
+    settings = vars(args) | {"world": REFERENCE_WORLD.name}
     seeds = (SHIPPED_SEED, *range(1, args.censuses))
     rows = []
     if args.resume and out_path.exists():
         earlier = json.loads(out_path.read_text())
-        if (earlier["settings"], earlier["world"], earlier["source"]) != (
-                settings, WORLD.name, current_source()):
+        if ({k: earlier["header"]["settings"][k] for k in STUDY}, earlier["header"]["source"]) \
+                != ({k: settings[k] for k in STUDY}, current_source()):
             raise SystemExit(f"{out_path} holds another study (settings, world or code): "
                              "run without --resume")
         rows = [r for r in earlier["censuses"] if r["seed"] in seeds]
@@ -134,11 +142,9 @@ def main() -> None:
             continue
         rows.append(one_census(world, seed, k, args, judge_theta, best))
         print({k: v for k, v in rows[-1].items() if k != "candidates"}, flush=True)
-        out = {"source": current_source(), "world": WORLD.name, "world_best_mg": best,
-               "benchmark_mg": bench, "settings": settings, "workers": args.workers,
-               "after": tally(rows, "after"), "before": tally(rows, "before"),
-               "censuses": rows}
-        out_path.write_text(json.dumps(out, indent=1) + "\n")
+        out = {"world_best_mg": best, "benchmark_mg": bench, "after": tally(rows, "after"),
+               "before": tally(rows, "before"), "censuses": rows}
+        write_json(out_path, out, settings)
     print({k: v for k, v in json.loads(out_path.read_text()).items() if k != "censuses"})
 
 

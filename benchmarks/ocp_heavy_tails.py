@@ -47,17 +47,7 @@ from bsf_robust.model.census import default_designs, synthesize
 from bsf_robust.model.equations import STATE_INDEX, THETA_INDEX, build_rhs, initial_state
 from bsf_robust.model.parameters import ParameterSet, paper_parameters
 from bsf_robust.model.schedule import Schedule
-
-
-def egg_tail_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:
-    """Theta of about ``n`` new cages with a heavy-tailed egg curve (the valid ones)."""
-    rng = np.random.default_rng(seed)
-    rates = ParameterDraws.from_prior(paper, n, sigma_log=0.25, seed=seed)
-    limb = np.column_stack([rng.normal(40.0, 1.75, n), np.exp(rng.normal(np.log(2.0), 0.4, n))])
-    draws = ParameterDraws((*rates.names, "T_let_egg", "dT_egg"),
-                           np.column_stack([rates.values, limb]), "egg-tail world",
-                           cage_sd=np.full(n, 0.25)).new_cages(seed, stream=1)
-    return draws.theta(paper, index=np.flatnonzero(draws.valid(paper)))
+from bsf_robust.workflow.worlds import egg_tail_scenarios
 
 
 def prior_scenarios(paper: ParameterSet, n: int, seed: int) -> np.ndarray:

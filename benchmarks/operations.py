@@ -19,8 +19,9 @@ effect; 1,000 held-out new cages judge every plan):
 from __future__ import annotations
 
 import argparse
-import json
 import time
+
+from _common import write_json
 
 from bsf_robust.decisions.control import OCPSettings
 from bsf_robust.model.parameters import paper_parameters
@@ -46,7 +47,7 @@ def main() -> None:
     args = parser.parse_args()
     params = paper_parameters()
     draws = PosteriorArtefact.load(args.posterior).draws()
-    out: dict = {"posterior": args.posterior, "draws": len(draws)}
+    out: dict = {"draws": len(draws)}
 
     clock = time.perf_counter()
     run_optimize(OptimizeSettings(cycle="21:21"), params, None, {})
@@ -71,15 +72,18 @@ def main() -> None:
                 "egg_mass_per_cage_day"],
             "statuses": sorted({r["solver_status"] for r in s["cycle_search"]})}
     out["cycle"] = cycles
-    out["turnaround"] = {d: timed(OptimizeSettings(cycle="6:21", turnaround_days=d), params,
-                                  draws)[0]["cycle_days"] for d in (0, 1, 3)}
+    # The nominal plans by name (optimize's default given draws is the CVaR plan).
+    nominal = OCPSettings(mode="nominal")
+    out["turnaround"] = {d: timed(OptimizeSettings(nominal, cycle="6:21", turnaround_days=d),
+                                  params, draws)[0]["cycle_days"] for d in (0, 1, 3)}
     rooms = {}
     for name, ocp in (("nominal", OCPSettings(cage_starts=(0, 4, 8))),
                       ("mean", OCPSettings(mode="mean", cage_starts=(0, 4, 8)))):
         s, seconds = timed(OptimizeSettings(ocp, args.scenarios), params, draws)
         rooms[name] = s["room"] | {"egg_mass_mg": s["egg_mass_mg"], "seconds": seconds}
     out["room"] = rooms
-    s, seconds = timed(OptimizeSettings(cage=PlanCageOptions(feed="auto")), params, draws)
+    s, seconds = timed(OptimizeSettings(nominal, cage=PlanCageOptions(feed="auto")), params,
+                       draws)
     out["feeds"] = {"chosen": s["feed"], "seconds": seconds, "table": s["feeds"]}
 
     print(f"warm-up (compiles the 21-day scenario function once): "
@@ -108,8 +112,7 @@ def main() -> None:
         print(f"| {feed} | {row['egg_mass_mg']:.1f} | {row['held_out_egg_mass_mg']:.1f} | "
               f"{row['feed_cost_eur']:.3f} | {row['objective']:.6g} | "
               f"{row['objective_with_feed_cost']:.6g} |")
-    with open(args.out, "w") as fh:
-        json.dump(out, fh, indent=1)
+    write_json(args.out, out, vars(args))
 
 
 if __name__ == "__main__":

@@ -15,32 +15,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bsf_robust.decisions.control import OCPSettings
-from bsf_robust.model.census import CensusData, Experiment, ExperimentDesign, World, synthesize
+from bsf_robust.model.census import CensusData, World
 from bsf_robust.model.equations import THETA_INDEX
-from bsf_robust.model.parameters import Cage, paper_parameters
+from bsf_robust.model.parameters import paper_parameters
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
 from bsf_robust.workflow.stages import ReplanSettings, replan
-
-WORLD = Path(__file__).resolve().parents[1] / "data" / "worlds" / "reference.toml"
-
-
-def running_census(path, days: int, effect: float, name: str = "running_cage") -> World:
-    """Days 0..days of a cage of the shipped census's world at the benchmark climate, its
-    fecundity times ``effect``; returns the world."""
-    world = World.load(WORLD)
-    design = ExperimentDesign(name, Cage("water", 500, 500), Schedule.benchmark(14))
-    full = synthesize((design,), world.params, seed=7, observation=world.noise,
-                      cage_effects=np.array([effect])).experiments[0]
-    cut = Experiment(name, full.cage, Schedule(full.schedule.temperature_c[:days],
-                                                full.schedule.light_h[:days]),
-                     full.females_alive[:days + 1], full.males_alive[:days + 1],
-                     full.egg_mass_mg[:days + 1])
-    CensusData((cut,), source=str(path)).save(path)
-    return world
+from bsf_robust.workflow.worlds import running_census
 
 
 def truth(world: World, effect: float, schedule: Schedule) -> float:

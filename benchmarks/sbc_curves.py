@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pymc as pm
+from _common import write_json
 
 from bsf_robust.core.parallel import Execution, run_units
 from bsf_robust.inference.calibrate import Calibration, calibrate
@@ -106,6 +107,7 @@ def main() -> None:
     print(f"{'all':>14} {in50.mean():>10.0%} {in90.mean():>10.0%}")
     out = Path(args.out)
     results = json.loads(out.read_text()) if out.exists() else {}
+    results.pop("header", None)  # the file's header is its last run's; the keys name theirs
     # The first runs (non-centred cage effects) keep their keys.
     key = f"{args.limb_coordinates}:{args.replicates}x2x{args.draws}" + (
         "" if args.cage_coordinates == "noncentred" else f":{args.cage_coordinates}")
@@ -118,7 +120,7 @@ def main() -> None:
         "divergences": [row["divergences"] for row in rows],
         "max_r_hat_per_replicate": [round(row["max_r_hat"], 3) for row in rows],
         "truth_cage_sd": [round(t["cage_sd"], 4) for t in truths]}
-    out.write_text(json.dumps(results, indent=1) + "\n")
+    write_json(out, results, vars(args))
 
 
 if __name__ == "__main__":

@@ -120,7 +120,7 @@ show(plot_schedules, {"benchmark": Schedule.benchmark(), "optimum": result.sched
 # fall to the ambient 20 C, which costs nothing, for the last four days, when there is little
 # left to lay. It reaches 400 mg on day 6 instead of day 11. It lays about 30 % more than
 # the benchmark, where the paper reports 13 % (506.5 mg at Sum T 370 C*d): that optimum is
-# not reproduced here; from both warm starts IPOPT reaches schedules that lay more (README,
+# not reproduced here; from both warm starts IPOPT reaches schedules that lay more (docs/results.md,
 # "Reproduction"; multiple shooting stops at a third, 546 mg). And 34-36 C lies above every
 # temperature of the census data the parameters come from: the schedule rests on the printed
 # curve's extrapolated upper limb.

@@ -129,7 +129,7 @@ for n, p in plans.items():
 # cages a producer will stock; a plan over new cages gives up little in the best cages and
 # avoids the collapse of the worst, and the held-out cages show it without trusting the
 # plan's own scenarios. `bsf-robust all` runs these plans with S = 100, 1,000 held-out cages,
-# a chance-constrained plan and the value of the stochastic solution with its CI (README,
+# a chance-constrained plan and the value of the stochastic solution with its CI (docs/results.md,
 # "Results").
 #
 # **Try next.** `OCPSettings(mode="worst")`, a chance constraint (`min_egg_mass_mg=200,

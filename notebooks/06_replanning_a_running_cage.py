@@ -121,7 +121,8 @@ show(plot_schedules, {"as planned (benchmark)": Schedule.benchmark(14),
 # cage has had; only the remaining days are planned, for the cage it turned out to be. The
 # replanned part follows what this posterior believes; on a weak cage it is not worth as
 # much heat. `bsf-robust closed-loop` measures the value of replanning over many virtual
-# cages with a CI (README: about +12 mg per cage when replanning daily).
+# cages with a CI (docs/results.md: +41 mg per cage when replanning daily in the
+# reference world).
 #
 # **Try next.** Change `EFFECT` (a strong cage, 1.5) or `DAYS`; raise `min_ess` to force the
 # recalibration; from the command line: `bsf-robust replan --census running.csv --posterior

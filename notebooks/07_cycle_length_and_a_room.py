@@ -41,6 +41,7 @@ from bsf_robust.workflow.plots import show
 from bsf_robust.workflow.stages import (
     OptimizeSettings,
     PlanCageOptions,
+    PlanOCPSettings,
     PosteriorArtefact,
     run_optimize,
 )
@@ -61,8 +62,10 @@ print("posterior:", POSTERIOR if draws is not None else "none (run `make run` fo
 
 # %%
 CYCLE = "4:14" if QUICK else "4:21"
-cycle = run_optimize(OptimizeSettings(cycle=CYCLE, turnaround_days=1,
-                                      held_out=150 if QUICK else 1000), paper, draws, {},
+# The nominal search by name: given a posterior, optimize's default is the CVaR plan.
+cycle = run_optimize(OptimizeSettings(PlanOCPSettings(mode="nominal"), cycle=CYCLE,
+                                      turnaround_days=1, held_out=150 if QUICK else 1000),
+                     paper, draws, {},
                      progress=Reporter())  # a progress bar over the cycle lengths
 s = cycle.summary
 per_day = {r["cycle_days"]: r["egg_mass_per_cage_day"] for r in s["cycle_search"]}
@@ -112,7 +115,10 @@ if draws is not None:
 # function over cages (their age offsets) times scenarios and maximises the room's eggs.
 
 # %%
-room = run_optimize(OptimizeSettings(OCPSettings(cage_starts=(0, 4, 8)),
+# With a posterior a plan is over its new cages: CVaR by default (quick: the mean over 10).
+PLAN = {"mode": "mean"} if QUICK else {}
+room = run_optimize(OptimizeSettings(PlanOCPSettings(cage_starts=(0, 4, 8), **PLAN),
+                                     "10" if QUICK else "100",
                                      held_out=150 if QUICK else 1000), paper, draws, {})
 r = room.summary["room"]
 print(f"room: {room.summary['egg_mass_mg']:.0f} mg (cages "
@@ -128,7 +134,8 @@ if "held_out_egg_mass_mg" in r:
 # stocked cage-day (documented assumptions, `FeedCosts`; set your own prices).
 
 # %%
-feeds = run_optimize(OptimizeSettings(cage=PlanCageOptions(feed="auto"),
+feeds = run_optimize(OptimizeSettings(PlanOCPSettings(**PLAN), "10" if QUICK else "100",
+                                      cage=PlanCageOptions(feed="auto"),
                                       held_out=150 if QUICK else 1000), paper, draws, {})
 pd.DataFrame(feeds.summary["feeds"]).T[["egg_mass_mg", "feed_cost_eur", "objective",
                                         "objective_with_feed_cost"]]

@@ -172,7 +172,7 @@ show(fig)
 # are worth more, and the recommended one is where the egg curve's fall-off is both
 # uncertain and decisive. Run in the truth, the cage moves the CVaR plan towards the world's
 # best and its own prediction towards what the world lays (with quick settings the figures
-# are rough; `benchmarks/design_loop.py` measures it with the default ones and the README
+# are rough; `benchmarks/design_loop.py` measures it with the default ones and docs/results.md
 # quotes it). The posterior's sd of T_let_egg shrinks (one 38 C cage took it from 1.9 C
 # to 0.5-1.5 C in NUTS refits), but what the plan needs is the combination of T_let_egg and
 # dT_egg a hot cage pins.

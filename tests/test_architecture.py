@@ -4,7 +4,11 @@ census data), ``inference`` (priors, fits, calibration, posterior draws, sensiti
 ``decisions`` (control, planning, evaluation, operations, updates, closed loop) and
 ``workflow`` (stages, pipeline, CLI, report, plots). A module imports only from its own
 layer and those below, never through a cycle, not even by function-level imports; within the
-workflow the shells (CLI, pipeline) sit on the stages and the report, never the other way."""
+workflow the shells (CLI, pipeline) sit on the stages and the report, never the other way.
+
+Beside the package: the tests import no benchmark script (the worlds and judges both use are
+``workflow.worlds``), and a benchmark script imports no other script, only the package and
+the folder's one helper module, ``benchmarks/_common.py``."""
 
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "bsf_robust"
+TESTS, BENCHMARKS = PACKAGE.parent / "tests", PACKAGE.parent / "benchmarks"
 LAYERS = ("core", "model", "inference", "decisions", "workflow")
 
 
@@ -94,3 +99,27 @@ def test_layers_point_one_way():
     # The measurement equation knows the model's states only (do-mpc's y = h(x)).
     assert not graph["model.observation"] - {"core.errors", "model.equations",
                                              "core.settings"}
+
+
+def absolute_imports(path: Path) -> set[str]:
+    """The top-level names of the modules a file imports anywhere, by absolute imports."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_no_test_imports_the_benchmarks():
+    importing = sorted(str(p.relative_to(TESTS)) for p in TESTS.rglob("*.py")
+                       if BENCHMARKS.name in absolute_imports(p))
+    assert not importing, importing
+
+
+def test_no_benchmark_script_imports_another():
+    scripts = {p.stem for p in BENCHMARKS.glob("*.py")} - {"_common"}
+    assert len(scripts) > 10
+    for path in BENCHMARKS.glob("*.py"):
+        assert not absolute_imports(path) & (scripts | {BENCHMARKS.name}), path.name

@@ -390,10 +390,10 @@ def test_the_laplace_step_finds_the_mode_with_a_cage_above_the_data():
     is found (its gradient small) and it beats the start by hundreds of log units."""
     from pymc.blocking import DictToArrayBijection
 
-    from benchmarks.calibration_geometry import with_hot_cage
     from bsf_robust.inference.calibrate import LAPLACE_GRADIENT_TOLERANCE
     from bsf_robust.model.census import CensusData
     from bsf_robust.model.parameters import paper_parameters
+    from bsf_robust.workflow.worlds import with_hot_cage
     from tests.conftest import DATA
 
     cal = Calibration(with_hot_cage(CensusData.load(DATA), 35.0), CalibrationSettings(),

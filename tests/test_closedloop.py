@@ -46,7 +46,7 @@ def study(paper, cages: int, cage_sd: float, **options):
         cage_sd * np.random.default_rng(5).standard_normal(cages))
     settings = ClosedLoopSettings(ocp=StudyOCPSettings(n_days=DAYS), cages=cages,
                                   replan_every=2, scenarios=20, draws=DRAWS,
-                                  cage_effect_samples=8, **options)
+                                  effect_nodes=5, **options)
     return settings, draws, Truths(theta, ObservationNoise(), "test world")
 
 

@@ -9,7 +9,6 @@ import sys
 import numpy as np
 import pytest
 
-from benchmarks.ocp_heavy_tails import egg_tail_scenarios
 from bsf_robust.core.errors import NumericalError
 from bsf_robust.decisions.control import (
     CHANCE_VIOLATED,
@@ -29,6 +28,7 @@ from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.schedule import Schedule
 from bsf_robust.model.simulate import Simulator
 from bsf_robust.workflow.cli import main
+from bsf_robust.workflow.worlds import egg_tail_scenarios
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ calibrated posterior hedges: it stays within 10 % of the benchmark in mean and p
 benchmark is close to the best plan in that world), beats the nominal plan by at least 35 %,
 and the tool's own 5-95 % predictive band for it holds the world's mean. The paper's world
 (the robust plan >= 1.13 x the benchmark on >= 90 % of new cages) is measured by
-benchmarks/decision_quality.py, whose judge() this test uses.
+benchmarks/decision_quality.py with the same judge (bsf_robust.workflow.worlds).
 """
 
 from __future__ import annotations
@@ -15,16 +15,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.decision_quality import judge, low_limbs_world
 from bsf_robust.inference.priors import CalibrationSettings
+from bsf_robust.workflow.worlds import calibrate_plan_and_judge, low_limbs_world
 
 pytestmark = pytest.mark.e2e  # a calibration and four plans in a world of its own
 
 
 @pytest.fixture(scope="module")
 def low_limbs():
-    return judge(low_limbs_world(), 41, CalibrationSettings(draws=100, tune=100, chains=2,
-                                                            seed=3))
+    return calibrate_plan_and_judge(low_limbs_world(), 41, CalibrationSettings(
+        draws=100, tune=100, chains=2, seed=3))
 
 
 def test_cvar_plan_hedges_where_the_data_stop(low_limbs):

@@ -4,6 +4,9 @@ worlds where the answer is known (slow: real OCP solves)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+from typing import ClassVar
+
 import numpy as np
 import pytest
 from scipy import stats
@@ -12,10 +15,13 @@ from bsf_robust.core.errors import InputError
 from bsf_robust.decisions.control import risk_measure
 from bsf_robust.decisions.design import (
     Context,
+    DesignExecution,
     DesignOCPSettings,
     DesignSettings,
+    Production,
     default_candidates,
     draw_outcome,
+    local_execution,
     outcome_value,
     psis,
     recommend,
@@ -187,26 +193,55 @@ def test_the_blank_sheet_reads_back_as_the_design(tmp_path):
     assert back.cage == design.cage and np.isnan(back.egg_mass_mg).all()
 
 
-def test_the_net_value_and_the_ranking_are_in_the_expected_objective():
-    """summarise's net value against hand arithmetic (K x the expected objective's EVSI
-    less the cost: the experiment cage's objective less a production cage's over as many
-    days), and the ranking by it: a candidate whose mean egg mass or whose CVaR gains but
-    whose expected objective's net value is not above 0 with confidence is not
-    recommended over one whose is. A room of cages has no design step."""
+def unit_row(gain_mg, gain_objective, laid_mg, objective, weights, egg_gain_mg=None,
+             objective_gain=None) -> dict:
+    """A unit's result as :func:`summarise` reads it; per valuation cage the same gains
+    unless given (``egg_gain_mg``, ``objective_gain``: per cage) and their weighted means
+    the outcome's EVSI."""
+    egg = np.full(weights.size, gain_mg) if egg_gain_mg is None else egg_gain_mg
+    obj = np.full(weights.size, gain_objective) if objective_gain is None else objective_gain
+    return {"evsi_egg_mass_mg": float(weights @ egg), "evsi_objective": float(weights @ obj),
+            "evsi_mean_objective": float(weights @ obj), "experiment_egg_mass_mg": laid_mg,
+            "experiment_objective": objective, "information_gain": {}, "ess": 10.0,
+            "khat": 0.5, "trusted": True, "refit": False, "refit_failed": False,
+            "failed_plan": None,
+            "valuation": {"weight": weights.tolist(), "objective_new": (-obj).tolist(),
+                          "objective_old": np.zeros(weights.size).tolist(),
+                          "egg_gain_mg": egg.tolist()}}
+
+
+def test_the_net_value_is_per_outcome_and_the_ranking_in_the_expected_objective():
+    """summarise's net value against hand arithmetic, outcome by outcome: K x an outcome's
+    expected-objective gain less its own cost (the experiment cage's objective less a
+    production cage's over as many days), the mean and Student's t interval of those over
+    the outcomes. The valuation cages here carry no error of their own (every cage the
+    same values), so the interval is the t interval of the per-outcome net values, and
+    the experiment cage's spread over outcomes is in it (K x the gain's interval less the
+    mean cost, the old form, left it out: -15,667 (-18,151 .. -13,183) here, the
+    per-outcome form -15,667 (-21,404 .. -9,930)). Then the ranking by it: a candidate whose egg
+    mass or CVaR gains but whose expected objective's net value is not above 0 with
+    confidence is not recommended over one whose is. A room of cages has no design step."""
     settings = DesignSettings(future_cages=10)
     design = ExperimentDesign("x", Cage(), Schedule.constant(36.0, 12.0, 7))  # half a plan
-    rows = [{"evsi_egg_mass_mg": -1.0, "evsi_objective": 900.0, "evsi_mean_objective": m,
-             "experiment_egg_mass_mg": eggs, "experiment_objective": cost,
-             "information_gain": {}, "ess": 10.0, "khat": 0.5, "refit": False,
-             "refit_khat": None, "failed_plan": None}
-            for m, eggs, cost in ((100.0, 40.0, -2000.0), (300.0, 60.0, -4000.0))]
-    line = summarise(design, rows, settings, 300.0, -40000.0, {})
+    uniform = np.full(50, 1.0 / 50)
+    rows = [unit_row(-1.0, m, eggs, cost, uniform)
+            for m, eggs, cost in ((100.0, 40.0, -2000.0), (300.0, 60.0, -4000.0),
+                                  (200.0, 50.0, -1000.0))]
+    line = summarise(design, rows, settings, Production(np.full(80, -40000.0),
+                                                        np.full(80, 300.0)), {})
+    net = np.array([10 * 100.0 - (-2000.0 + 20000.0), 10 * 300.0 - (-4000.0 + 20000.0),
+                    10 * 200.0 - (-1000.0 + 20000.0)])
+    half = 4.302652729749464 * net.std(ddof=1) / np.sqrt(3)  # t(0.975, 2)
+    assert line["net_value_objective"]["mean"] == pytest.approx(net.mean())
+    np.testing.assert_allclose(line["net_value_objective"]["ci"],
+                               [net.mean() - half, net.mean() + half], rtol=1e-9)
+    assert line["cost_objective"] == pytest.approx(-7000.0 / 3 + 20000.0)
     assert line["cost_egg_mass_mg"] == pytest.approx(150.0 - 50.0)
-    assert line["cost_objective"] == pytest.approx(-3000.0 + 20000.0)
-    half = 12.706204736 * 141.4213562 / np.sqrt(2)  # t(0.975, 1) x sd / sqrt(n)
-    assert line["net_value_objective"]["mean"] == pytest.approx(2000.0 - 17000.0)
-    assert line["net_value_objective"]["ci"][1] == pytest.approx(10 * (200.0 + half) - 17000.0)
-    assert line["evsi_objective"]["mean"] == 900.0
+    net_egg = 10 * -1.0 - (150.0 - np.array([40.0, 60.0, 50.0]))
+    half = 4.302652729749464 * net_egg.std(ddof=1) / np.sqrt(3)
+    np.testing.assert_allclose(line["net_value_egg_mass_mg"]["ci"],
+                               [net_egg.mean() - half, net_egg.mean() + half], rtol=1e-9)
+    assert line["evsi_mean_objective"]["se_valuation_cages"] == pytest.approx(0.0, abs=1e-9)
 
     def fake(name, net_objective, evsi):
         return {"name": name, "net_value_objective": net_objective,
@@ -220,24 +255,305 @@ def test_the_net_value_and_the_ranking_are_in_the_expected_objective():
         DesignSettings(DesignOCPSettings(cage_starts=(0, 4)))
 
 
+def test_the_valuation_cages_error_is_the_delta_methods():
+    """EVSI's interval holds the error of the valuation cages every outcome shares
+    (issue 36 item 4): the bootstrap's part against the delta method's, an independent
+    formula. Three outcomes value on the same 400 cages with weights of their own; each
+    outcome's EVSI d_j is its weighted mean of the cages' paired differences x_i, which
+    moves with a Poisson(1) count c_i per cage by ``sum_i (c_i - 1) a_ji``, ``a_ji = w_ji
+    (x_i - d_j)``: two outcomes' covariance ``sum_i a_ji a_ki``, whose mean over pairs
+    j != k is the shared part (each outcome's own noise is in the outcomes' spread),
+    within 10 % (1,000 replicates: 4.5 % sd). The production cage's values on the same
+    cages move the cost (its delta method: ``var(p) / n``), and the outcomes-only part
+    is the t interval's."""
+    rng = np.random.default_rng(1)
+    gains = 5.0 + 3.0 * rng.standard_normal(400)
+    weights = [np.exp(s * rng.standard_normal(400)) for s in (0.0, 0.5, 1.0)]
+    weights = [w / w.sum() for w in weights]
+    rows = [unit_row(0.0, 0.0, 100.0, 0.0, w, egg_gain_mg=gains) for w in weights]
+    produced = 300.0 + 40.0 * rng.standard_normal(400)
+    line = summarise(ExperimentDesign("x", Cage(), Schedule.constant(36.0, 12.0, 14)), rows,
+                     DesignSettings(future_cages=1),
+                     Production(np.zeros(400), produced), {})
+    evsi = np.array([w @ gains for w in weights])
+    a = np.array([w * (gains - d) for w, d in zip(weights, evsi, strict=True)])
+    shared = (np.sum(a.sum(axis=0) ** 2) - np.sum(a ** 2)) / (3 * 2)
+    egg = line["evsi_egg_mass_mg"]
+    assert egg["mean"] == pytest.approx(evsi.mean())
+    assert egg["se_valuation_cages"] == pytest.approx(np.sqrt(shared), rel=0.1)
+    assert egg["se_outcomes"] == pytest.approx(evsi.std(ddof=1) / np.sqrt(3))
+    assert egg["se"] == pytest.approx(np.hypot(egg["se_outcomes"], egg["se_valuation_cages"]))
+    # The cost: the outcomes' cages lay alike (100 mg), so its error is the production
+    # cage's mean over the 400 cages.
+    cost = line["cost_egg_mass_mg"]
+    assert cost == pytest.approx(produced.mean() - 100.0)
+    low, high = line["cost_egg_mass_mg_ci"]
+    se = produced.std(ddof=1) / np.sqrt(400)
+    assert (high - low) / 2 == pytest.approx(4.302652729749464 * se, rel=0.1)
+
+
+# -- trust, refits and the Laplace baseline (issue 36 items 5-7) ----------------------------
+
+HOT = ExperimentDesign("hot_36C", Cage(), Schedule.constant(36.0, 12.0, 8))
+
+
+def trust_context(**settings) -> Context:
+    """The toy posterior (T_let sd 1.5 C) with a one-cage census to refit: on 200 weighted
+    draws its first hot outcome has k-hat -0.12 but an ESS of 66 (the issue's case: a
+    small sample, not a good one); on 400, k-hat 0.28 and ESS 149."""
+    draws = toy_draws(700, 2)
+    census = CensusData((experiment_of(ExperimentDesign("census_cage", Cage(),
+                                                        Schedule.constant(30.0, 12.0, 8)),
+                                       outcome(HOT, draws, 0, 0.0, 1)),))
+    return Context.of(DesignSettings(DesignOCPSettings(mode="mean"), outcomes=2,
+                                     scenarios=10, days=8, **{"draws": 200, **settings}),
+                      draws, NoiseDraws(np.full(len(draws), 0.1)), paper_parameters(), census,
+                      None)
+
+
+class FakeCalibration:
+    """A Calibration whose every Laplace approximation, of the census alone and of the
+    census plus an outcome, is the same ``draws`` with log-weights ``log_w``: an
+    approximation that learns nothing from the outcome."""
+
+    draws: ClassVar[ParameterDraws]
+    log_w: ClassVar[np.ndarray]
+    built: ClassVar[list[int]]  # the number of cages of each census calibrated
+
+    def __init__(self, census, settings, params, shared=False):
+        self.built.append(len(census))
+
+    def observe(self, census):
+        pass
+
+    def mode_point(self):
+        return None
+
+    def raveled_start(self, point):
+        return None
+
+    def laplace_draws(self, n, seed, start=None):
+        return self.draws, self.log_w, None
+
+
+def fake_calibration(monkeypatch, draws: ParameterDraws, log_w: np.ndarray) -> type:
+    import bsf_robust.decisions.design as design_module
+    import bsf_robust.inference.calibrate as calibrate_module
+
+    fake = type("Fake", (FakeCalibration,), {"draws": draws, "log_w": log_w, "built": []})
+    monkeypatch.setattr(calibrate_module, "Calibration", fake)
+    for cache in ("_REFITS", "_CENSUS_LAPLACE"):  # per process: none of another test's
+        if hasattr(design_module, cache):
+            monkeypatch.setattr(design_module, cache, {})
+    return fake
+
+
+def test_a_refitted_outcome_is_judged_on_the_refits_weights_against_a_like_baseline(
+        monkeypatch):
+    """Issue 36 item 7. The first hot outcome (k-hat -0.12, ESS 66 < 100) is refitted: its
+    importance weights are too few to trust whatever their k-hat. It reports the k-hat and
+    ESS of the refit's weights, the ones it is valued on (computed here from the fake
+    refit's log-weights), and is trusted by them. Its information gain compares the refit
+    with the same approximation of the census alone: a refit that learns nothing from the
+    outcome gains 0 nats on every curve parameter (against NUTS's spread, the refit's
+    narrower draws, T_let sd 0.5 C against 1.5, would have gained log 3 = 1.1)."""
+    narrow = toy_draws(400, 9, t_let_sd=0.5)
+    log_w = 0.3 * np.random.default_rng(5).standard_normal(len(narrow))
+    fake = fake_calibration(monkeypatch, narrow, log_w)
+    ctx = trust_context()
+    unit = outcome_value(ctx, 0, HOT, 0)
+    w, khat, _ = psis(log_w)
+    assert unit["refit"] and not unit["refit_failed"]
+    assert unit["khat"] == pytest.approx(khat, rel=1e-12)
+    assert unit["ess"] == pytest.approx(1.0 / np.sum(w ** 2), rel=1e-9)
+    assert unit["importance_ess"] < 100 <= unit["ess"] and unit["trusted"]
+    assert set(unit["information_gain"]) == {"T_let_egg", "dT_egg"}
+    for name, gain in unit["information_gain"].items():
+        assert gain == pytest.approx(0.0, abs=1e-12), (name, gain)
+    assert sorted(fake.built) == [1, 2]  # the census alone, and with the outcome
+
+
+@pytest.mark.parametrize("broken", ["invalid draws", "no weight"])
+def test_a_refit_without_usable_draws_keeps_the_smoothed_weights_untrusted(monkeypatch,
+                                                                           broken):
+    """Issue 36 item 6: a refit whose every Laplace draw is invalid (k_ovi < 0) or whose
+    every log-weight is -inf leaves nothing to plan and value on (it divided by zero and
+    aborted the study): the outcome (k-hat 0.28, over a --max-khat of 0.1) keeps its
+    smoothed importance weights, is valued on them like an outcome that was never
+    refitted, and counts as untrusted."""
+    narrow = toy_draws(400, 9)
+    log_w = np.zeros(len(narrow))
+    if broken == "invalid draws":
+        values = narrow.values.copy()
+        values[:, 0] *= -1.0
+        narrow = replace(narrow, values=values)
+    else:
+        log_w[:] = -np.inf
+    fake_calibration(monkeypatch, narrow, log_w)
+    unit = outcome_value(trust_context(draws=400, max_khat=0.1), 0, HOT, 0)
+    assert unit["refit_failed"] and not unit["refit"] and not unit["trusted"]
+    assert (unit["khat"], unit["ess"]) == (unit["importance_khat"], unit["importance_ess"])
+    kept = outcome_value(trust_context(draws=400, max_khat=0.1, refit=False), 0, HOT, 0)
+    for key in ("evsi_egg_mass_mg", "evsi_mean_objective", "information_gain"):
+        assert unit[key] == kept[key], key
+
+
+def test_the_quick_run_counts_untrusted_outcomes_by_the_full_runs_rule_without_refits(
+        monkeypatch):
+    """Issue 36 item 5: ``all --quick``'s design step keeps the full run's rule for trust
+    (k-hat and ESS limits) and only turns the refits off. Under --no-refit no
+    calibration is built, and the outcome of k-hat -0.12 and ESS 66 is counted untrusted
+    (by k-hat alone it passed), valued on its smoothed weights."""
+    from bsf_robust.workflow.pipeline import PipelineSettings, pipeline_steps
+
+    quick = next(s.settings for s in pipeline_steps(PipelineSettings(quick=True))
+                 if s.name == "design")
+    full = next(s.settings for s in pipeline_steps(PipelineSettings()) if s.name == "design")
+    for settings in (quick, full):
+        assert (settings.max_khat, settings.min_ess) == (DesignSettings().max_khat,
+                                                         DesignSettings().min_ess)
+    assert not quick.refit and full.refit
+    fake = fake_calibration(monkeypatch, toy_draws(50, 1), np.zeros(50))
+    unit = outcome_value(trust_context(refit=False), 0, HOT, 0)
+    assert fake.built == [] and not unit["refit"]
+    assert unit["khat"] < DesignSettings().max_khat and unit["ess"] < DesignSettings().min_ess
+    assert not unit["trusted"]
+
+
+def test_a_design_study_uses_every_core_by_default():
+    """Issue 36 item 10: ``design`` runs its outcomes on one process per core unless told
+    otherwise (``--workers 0``, the default, in its manifest: the same settings on any
+    machine); the other stages' studies keep theirs."""
+    import os
+
+    from bsf_robust.core.parallel import Execution
+    from bsf_robust.core.settings import from_dict, to_dict
+
+    settings = DesignSettings()
+    assert settings.execution.workers == 0
+    assert local_execution(settings.execution).workers == (os.cpu_count() or 1)
+    assert local_execution(Execution(workers=3)) == Execution(workers=3)
+    assert from_dict(DesignSettings, to_dict(settings)) == settings
+    assert Execution().workers == 1
+
+
+@pytest.mark.slow
+def test_a_design_study_on_every_core_is_the_serial_one():
+    """The default study (a process per core) gives the serial study's numbers: each unit
+    is seeded and starts from the same points whichever process runs it, and the bootstrap
+    of the valuation cages is seeded by the study."""
+    settings = DesignSettings(DesignOCPSettings(mode="mean"), outcomes=3, scenarios=5,
+                              draws=60, days=6)
+    draws = toy_draws(150, 4)
+    noise = NoiseDraws(np.full(len(draws), 0.1))
+    design = ExperimentDesign("hot", Cage(), Schedule.constant(36.0, 12.0, 6))
+    runs = [study(replace(settings, execution=execution), (design,), draws, noise,
+                  paper_parameters(), None, None)
+            for execution in (DesignExecution(workers=1), DesignExecution())]
+    assert runs[0]["candidates"] == runs[1]["candidates"]
+    assert runs[0]["outcomes"] == runs[1]["outcomes"]
+
+
+@dataclass(frozen=True)
+class Rerun(Context):
+    """A study's context whose valuation cages' fresh effects come from seed stream
+    ``stream``: with other valuation draws (``weighted``'s second half) and other outcomes,
+    an independent rerun of what EVSI's interval counts, its planning half and current
+    plan held (the interval is conditional on them)."""
+
+    stream: int = 23
+
+    def value_theta(self, draws: ParameterDraws | None = None) -> np.ndarray:
+        draws = self.weighted.subset(self.value_rows) if draws is None else draws
+        return draws.new_cages(self.settings.seed, stream=self.stream).theta(
+            self.params, self.settings.cage.cage())
+
+
+@pytest.mark.slow
+def test_evsi_interval_covers_independent_reruns_at_its_rate():
+    """Issue 36's validation: EVSI's 95 % interval covers the EVSI of independent reruns
+    at about its rate. Twelve reruns of a nil experiment (25 C, inside the toy's data) on
+    the toy posterior, each with its own 8 outcomes and its own 20 valuation cages (other
+    draws, other fresh effects), the planning half (20 draws, S = 10) and the current plan
+    held (the interval is conditional on them): each rerun's interval against the mean of
+    the other eleven (expected coverage 94 %, the others' mean being uncertain too). The
+    valuation cages' error is most of the error here: the intervals cover 11, 11 and 12 of
+    the 12 (EVSI in egg mass, in the objective, the net value for one future cage), the
+    old ones (the outcomes' t interval; the net value as EVSI's interval less the mean
+    cost) 9, 9 and 2; over 30 reruns 27, 28 and 29 against 23, 24 and 6."""
+    from scipy import stats
+
+    J, R, half = 8, 12, 20
+    pool = toy_draws(1000, 2)  # room for 30 reruns
+    noise = NoiseDraws(np.full(len(pool), 0.1))
+    settings = DesignSettings(DesignOCPSettings(mode="mean"), outcomes=J, scenarios=10,
+                              draws=2 * half, days=8, future_cages=1)
+    mild = ExperimentDesign("mild_25C", Cage(), Schedule.constant(25.0, 12.0, 8))
+    truths = np.arange(len(pool) - 300, len(pool))
+
+    def rerun(r: int, current: Schedule) -> Rerun:
+        rows = np.r_[np.arange(half), np.arange(half * (r + 1), half * (r + 2))]
+        return Rerun(settings, paper_parameters(), pool.subset(rows), noise.subset(rows),
+                     np.arange(half), np.arange(half, 2 * half), pool.subset(truths),
+                     noise.subset(truths), current, None, None, f"rerun {r}", 23 + r)
+
+    current = rerun(0, Schedule.benchmark(14)).plan(np.full(half, 1.0 / half), None)
+    lines = []
+    for r in range(R):
+        ctx = rerun(r, current)
+        units = [outcome_value(ctx, 0, mild, r * J + k) for k in range(J)]
+        lines.append(summarise(mild, units, settings,
+                               Production(*ctx.judge(current, ctx.value_theta())), {}))
+    t = stats.t.ppf(0.975, J - 1)
+    for key in ("evsi_egg_mass_mg", "evsi_mean_objective", "net_value_egg_mass_mg"):
+        means = np.array([line[key]["mean"] for line in lines])
+        others = np.array([np.delete(means, r).mean() for r in range(R)])
+        covered = np.array([line[key]["ci"][0] <= o <= line[key]["ci"][1]
+                            for line, o in zip(lines, others, strict=True)])
+        outcomes_only = np.abs(means - others) <= t * np.array(
+            [line[key]["se_outcomes"] for line in lines])
+        assert covered.sum() >= R - 2, (key, covered.sum(), outcomes_only.sum(), means)
+
+
 @pytest.mark.slow
 def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     """Two toy posteriors. With the egg limb known (T_let and dT fixed), no experiment can
     change the plan: EVSI's 95 % CI includes 0 for a hot cage (the scenarios are common
     random numbers: without them the noise of fitting another sample made it -0.05 mg, CI
-    -0.09 .. -0.02). With the limb uncertain (T_let sd 1.5 C), a cage at 36 C is worth more
-    than one at 25 C, inside the data, and teaches T_let_egg (the mild one does not)."""
+    -0.09 .. -0.02). Its net value for one future cage is then minus the experiment's
+    cost, known independently: a production cage's final eggs under the study's current
+    plan, prorated to the experiment's 8 of its 14 days, less the hot cage's, each the
+    mean over 4,000 new cages of the posterior simulated here, not the study's outcomes
+    or valuation cages (the hot cage lays more in its 8 days: minus the cost is +6.8 mg).
+    The net value's CI over 24 outcomes covers it, -26 .. 28
+    mg (the old one, EVSI's CI less the mean cost, had EVSI's width alone: 1.118 .. 1.132
+    mg, about a cost whose standard error is 13 mg). With the limb uncertain (T_let sd
+    1.5 C), a cage at 36 C is worth more than one at 25 C, inside the data, and teaches
+    T_let_egg (the mild one does not)."""
+    from bsf_robust.decisions.control import EGG
+
     settings = DesignSettings(DesignOCPSettings(mode="mean"), outcomes=10, scenarios=40,
-                              draws=400, days=8)
+                              draws=400, days=8, future_cages=1)
     cage = Cage()
     hot = ExperimentDesign("hot_36C", cage, Schedule.constant(36.0, 12.0, 8))
     mild = ExperimentDesign("mild_25C", cage, Schedule.constant(25.0, 12.0, 8))
     noise = NoiseDraws(np.full(700, 0.1))
     known = toy_draws(700, 2, t_let_sd=0.0, dt_sd=0.0)
-    result = study(settings, (hot,), known, noise.subset(slice(len(known))),
-                   paper_parameters(), None, None)
-    lo, hi = result["candidates"][0]["evsi_egg_mass_mg"]["ci"]
+    result = study(replace(settings, outcomes=24), (hot,), known,
+                   noise.subset(slice(len(known))), paper_parameters(), None, None)
+    row = result["candidates"][0]
+    lo, hi = row["evsi_egg_mass_mg"]["ci"]
     assert lo <= 0.0 <= hi, (lo, hi)
+    rng = np.random.default_rng(7)
+    cages = known.subset(rng.integers(len(known), size=4000)).with_cage_effects(
+        rng.standard_normal(4000), "brute force").theta(paper_parameters(), cage)
+    current = Schedule(np.array(result["current_plan_temperature_c"]),
+                       np.array(result["current_plan_light_h"]))
+    produced = BatchSimulator(14).run(cages, current)[:, -1, EGG].mean()
+    laid = BatchSimulator(8).run(cages, hot.schedule)[:, -1, EGG].mean()
+    cost = produced * 8 / 14 - laid
+    lo, hi = row["net_value_egg_mass_mg"]["ci"]
+    assert lo <= -cost <= hi, (lo, -cost, hi)
     uncertain = toy_draws(700, 2)
     result = study(settings, (hot, mild), uncertain, noise.subset(slice(len(uncertain))),
                    paper_parameters(), None, None)
@@ -246,11 +562,6 @@ def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     assert value["hot_36C"] > value["mild_25C"] + 1.0, value
     gain = {k: r["information_gain"]["T_let_egg"] for k, r in rows.items()}
     assert gain["hot_36C"] > 0.2 > 0.05 > gain["mild_25C"], gain
-    best = result["recommended"]
-    assert best is None or rows[best]["net_value_objective"]["ci"][0] > 0
-    for r in rows.values():  # in mean mode the plan's risk measure is the expectation
-        assert r["evsi_mean_objective"]["mean"] == pytest.approx(r["evsi_objective"]["mean"],
-                                                                 rel=1e-9, abs=1e-6)
 
 
 def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
@@ -274,10 +585,18 @@ def test_design_bad_input_is_one_line_exit_2(tmp_path, capsys):
 def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     """``all``'s design step: design.json in SPEC section 10's names, the sheet of the
     recommended (or largest-EVSI) experiment readable as a census of its climate, and the
-    report's section."""
+    report's section. The quick run refits nothing but counts untrusted outcomes by the
+    full run's rule, recounted here from each outcome's k-hat and ESS: on 200 weighted
+    draws the candidates above the data have some (with the old max_khat of 1e9, none)."""
     import json
 
+    from bsf_robust.core.settings import from_dict
+    from bsf_robust.workflow.artefacts import Manifest
+
     run, reports, _ = quick_run
+    settings = from_dict(DesignSettings, Manifest.read(run / "design").settings)
+    assert not settings.refit and (settings.max_khat, settings.min_ess) == (
+        DesignSettings().max_khat, DesignSettings().min_ess)
     doc = json.loads((run / "design" / "design.json").read_text())
     keys = {"name", "temperature_c", "light_h", "feed", "n0", "days", "evsi_egg_mass_mg",
             "evsi_objective", "information_gain", "expected_egg_mass_mg", "cost_egg_mass_mg",
@@ -295,7 +614,10 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
         assert np.isfinite([c["evsi_egg_mass_mg"]["mean"], c["evsi_objective"]["mean"],
                             c["net_value_egg_mass_mg"]["mean"],
                             c["net_value_objective"]["mean"]]).all()
-        assert 0 <= c["refits"] <= c["outcomes"] and 0 <= c["untrusted"] <= c["outcomes"]
+        units = [u for u in doc["outcomes"] if u["candidate"] == c["name"]]
+        assert c["refits"] == 0 and c["untrusted"] == sum(
+            u["khat"] > settings.max_khat or u["ess"] < settings.min_ess for u in units)
+    assert any(c["untrusted"] for c in doc["candidates"])
     md = (reports / "report.md").read_text()
     assert "## Which experiment next: the value of sample information" in md
 

@@ -203,6 +203,33 @@ def test_quick_and_full_steps_share_names_and_differ_in_size():
     assert full["calibrate"].settings.draws == 1000  # the CalibrationSettings default
 
 
+def test_a_quick_run_leaves_the_committed_report_alone():
+    """Issue 37: ``all --quick`` in a checkout wrote reports/ (the committed report of the
+    full run) and left the tree dirty; its run and report now go to runs/quick (ignored by
+    git), the full run's to runs/all and reports/, and given folders are kept."""
+    quick, full = PipelineSettings(quick=True), PipelineSettings()
+    assert (quick.out, quick.reports) == ("runs/quick", "runs/quick/report")
+    assert (full.out, full.reports) == ("runs/all", "reports")
+    assert PipelineSettings(quick=True, out="x", reports="y").reports == "y"
+    assert PipelineSettings(quick=True, out="x").reports == "x/report"
+    ignored = (REPO / ".gitignore").read_text().split()
+    assert "runs/" in ignored
+
+
+def test_every_plan_of_a_posterior_is_planned_over_new_cages():
+    """Issue 36: each optimize step of ``all`` that reads the posterior plans over its new
+    cages (CVaR by default; quick, the operations decisions in mean mode), never on the
+    parameter set; the one step without a posterior is the paper's nominal OCP."""
+    for quick in (True, False):
+        for step in pipeline_steps(PipelineSettings(quick=quick)):
+            if step.stage != "optimize":
+                continue
+            mode = step.settings.ocp.mode
+            assert (mode != "nominal") == ("calibrate" in step.after), (quick, step.name, mode)
+            if not quick and step.name in ("cycle", "room", "feeds"):
+                assert mode == "cvar", step.name
+
+
 # -- one end-to-end run ---------------------------------------------------------------------
 
 
@@ -307,6 +334,36 @@ def test_report_takes_its_numbers_and_settings_from_the_artefacts(quick_run, tmp
     assert "| calibrate | draws | 150 |" in text  # the settings table, readable
 
 
+def test_the_report_opens_with_the_plan_to_run(quick_run):
+    """Issue 36: a decision tool names one plan. The report's first section is the CVaR
+    plan (optimize's default given a posterior) with its held-out mean and p05 against the
+    benchmark's from evaluation.json, what the design step recommends, and the daily table
+    of exactly that schedule; ``--plan`` names another, and an unknown label is refused."""
+    from bsf_robust.model.schedule import Schedule
+    from bsf_robust.workflow.report import ReportSettings, RunArtefacts, render
+
+    run, _, _ = quick_run
+    artefacts = RunArtefacts.load(run)
+    text = render(artefacts).markdown
+    first = text.split("## ")[1]
+    assert first.startswith("The plan to run: cvar0.1")
+    evaluation = json.loads((run / "evaluate" / "evaluation.json").read_text())
+    cvar, bench = evaluation["cvar0.1"], evaluation["benchmark"]
+    for number in (cvar["mean"], bench["mean"], cvar["p05"], bench["p05"]):
+        assert f"{number:.1f}" in first
+    design = json.loads((run / "design" / "design.json").read_text())
+    assert (design["recommended"] or "finds no experiment") in first
+    schedule = Schedule.load(run / "cvar" / "schedule.csv")
+    rows = [line for line in first.splitlines() if line.startswith("| ") and
+            line.split("|")[1].strip().isdigit()]
+    assert [float(r.split("|")[2]) for r in rows] == pytest.approx(
+        schedule.temperature_c, abs=0.051)
+    other = render(artefacts, settings=ReportSettings(plan="mean")).markdown
+    assert other.split("## ")[1].startswith("The plan to run: mean")
+    with pytest.raises(InputError, match="no such plan"):
+        render(artefacts, settings=ReportSettings(plan="cvar0.3"))
+
+
 HARNESS = """<!DOCTYPE html><html><body><iframe id="r" src="report.html" width="1200"
 height="900"></iframe><script>
 document.getElementById('r').onload = () => {
@@ -345,7 +402,7 @@ def test_report_renders_in_headless_chromium(quick_run, tmp_path):
     result = json.loads(raw.replace("&quot;", '"'))
     assert result["title"] == "bsf-robust report"
     # With the design section and what the plans' gain rests on.
-    assert result["sections"] == 12 and result["tables"] >= 14
+    assert result["sections"] == 13 and result["tables"] >= 15  # the plan to run first
     assert result["images"] >= 13 and result["unloaded"] == 0
     assert result["links"] >= 8 and result["broken"] == 0
 

@@ -428,3 +428,60 @@ def test_decision_sensitivity_keeps_the_draws_at_the_model_bound_apart():
     assert out["paying_share"] == pytest.approx(500 / 800)
     flat = decision_sensitivity(np.ones(50), {"fall_off_c": np.full(50, bound)}, 32.0)
     assert len(flat["bins"]["fall_off_c"]) == 1 and "wherever" in flat["sentence"]
+
+
+@pytest.mark.slow
+def test_a_plan_given_a_posterior_is_the_cvar_plan_unless_asked(paper, draws):
+    """SPEC section 5: without --mode a command given a posterior plans CVaR (alpha 0.1)
+    over new cages, its manifest records it, and the nominal plan on the parameter set is
+    there only by name; without a posterior the default stays the paper's nominal OCP.
+    The operations decisions (a room, --feed auto's per-feed plans) follow the same rule."""
+    from bsf_robust.workflow.stages import PlanCageOptions, PlanOCPSettings
+
+    ocp = PlanOCPSettings(n_days=SHORT)
+    small = {"scenarios": "8", "held_out": 40}
+    given = run_optimize(OptimizeSettings(ocp, **small), paper, draws, {})
+    assert given.summary["mode"] == "cvar" and given.summary["alpha"] == 0.1
+    assert given.manifest.settings["ocp"]["mode"] == "cvar"
+    assert given.summary["scenario_source"].endswith("new cages")
+    assert "in_sample" in given.summary and "nominal_schedule" in given.summary
+    alone = run_optimize(OptimizeSettings(ocp, **small), paper, None, {})
+    assert alone.summary["mode"] == "nominal" and alone.manifest.settings["ocp"]["mode"] == \
+        "nominal"
+    named = run_optimize(OptimizeSettings(replace(ocp, mode="nominal"), **small), paper,
+                         draws, {})
+    assert named.summary["mode"] == "nominal"
+    room = run_optimize(OptimizeSettings(PlanOCPSettings(n_days=SHORT, cage_starts=(0, 3)),
+                                         **small), paper, draws, {})
+    assert room.summary["mode"] == "cvar"
+    assert OptimizeSettings(cage=PlanCageOptions(feed="auto")).resolved(True).ocp.mode == "cvar"
+
+
+def test_optimize_given_the_quick_posterior_plans_well_in_the_census_world(quick_run,
+                                                                           tmp_path):
+    """Issue 36's check of the default: ``optimize --posterior`` with no other flag, judged
+    in the truth of the shipped census's own world (data/worlds/reference.toml, 300 new
+    cages): at least 0.97x the pipeline's CVaR plan, where the nominal plan on the parameter
+    set, which was the default, lays about 0.8x (277 against 347 mg at full size)."""
+    from bsf_robust.decisions.closedloop import Truths
+    from bsf_robust.model.census import World
+
+    from .conftest import REPO
+
+    run, _, _ = quick_run
+    default, nominal = tmp_path / "default", tmp_path / "nominal"
+    assert main(["optimize", "--posterior", str(run / "calibrate"), "--out", str(default),
+                 "--quiet"]) == 0
+    assert main(["optimize", "--posterior", str(run / "calibrate"), "--mode", "nominal",
+                 "--out", str(nominal), "--quiet"]) == 0
+    assert json.loads((default / "summary.json").read_text())["mode"] == "cvar"
+    world = World.load(REPO / "data" / "worlds" / "reference.toml")
+    truth = Truths.of_world(world, 300, 7, Cage()).theta
+    simulate = BatchSimulator(14).run
+
+    def laid(folder):
+        return float(simulate(truth, Schedule.load(folder / "schedule.csv"))[:, -1, EGG].mean())
+
+    cvar, plain = laid(run / "cvar"), laid(default)
+    assert plain >= 0.97 * cvar, (plain, cvar)
+    assert laid(nominal) < 0.9 * cvar, (laid(nominal), cvar)

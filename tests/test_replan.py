@@ -1,5 +1,6 @@
 """Replanning a running cage from its census (SPEC section 9): the numpy likelihood against
-PyMC's, the update against a cage whose truth is known, the observed days fixed, bad input."""
+PyMC's, the update of an outlying cage against its exact posterior (brute force on a grid of
+effects) and its known truth, the observed days fixed, bad input."""
 
 from __future__ import annotations
 
@@ -8,26 +9,111 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy import stats
+from scipy.special import logsumexp
 
-from benchmarks.replan_speed import WORLD
-from benchmarks.replan_speed import running_census as benchmark_census
 from bsf_robust.core.errors import InputError, NumericalError
 from bsf_robust.decisions import replan as replan_module
+from bsf_robust.decisions.control import EGG
 from bsf_robust.inference.posterior import ParameterDraws
-from bsf_robust.model.census import CensusData, ExperimentDesign, World, synthesize
+from bsf_robust.model.census import (
+    CensusData,
+    Experiment,
+    ExperimentDesign,
+    World,
+    synthesize,
+)
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.observation import NoiseDraws, ObservationNoise, ObservationPairs, measure
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
-from bsf_robust.model.simulate import Simulator
+from bsf_robust.model.simulate import BatchSimulator, Simulator
+from bsf_robust.workflow import worlds
 from bsf_robust.workflow.cli import main
 from tests.conftest import DATA
 
-LOW = 0.5  # the running cage's fecundity effect (about -3 cage sd of the shipped world)
+LOW = 0.5  # the running cage's fecundity effect: -3.5 sd of CAGE_SD (-4.6 of the reference 0.15)
+CAGE_SD, HORIZON = 0.2, 14  # the toy posteriors' cage sd; the season the predictions are for
+NODES = 15  # effects simulated per draw in the update (the default)
 
 
 def running_census(path, days: int, effect: float = LOW, name: str = "running_cage"):
-    return benchmark_census(path, days, effect, name)
+    return worlds.running_census(path, days, effect, name)
+
+
+def outlying_cage(days: int, seed: int, effect: float = LOW) -> tuple[Experiment, float]:
+    """A cage of the paper's parameters laying at LOW times the usual rate (its effect
+    log 0.5 = -3.5 cage sd of CAGE_SD), days 0..days of the benchmark climate observed
+    with the observation model's noise; and its truth, the final egg mass of day HORIZON
+    under the benchmark continued."""
+    theta = paper_parameters().theta()
+    theta[THETA_INDEX["k_ovi"]] *= effect
+    states = Simulator().run(Schedule.benchmark(HORIZON), theta).states
+    observed = ObservationNoise().sample(measure(states[: days + 1]),
+                                         np.random.default_rng(seed))
+    exp = Experiment("outlying", Cage(), Schedule.benchmark(days), *observed.T)
+    return exp, float(states[-1, EGG])
+
+
+def exact_posterior(exp: Experiment, k_ovi: np.ndarray, schedule: Schedule | None = None,
+                    cage_sd: float = CAGE_SD) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Brute force for draws that differ in k_ovi only: draw i with effect z is the cage of
+    fecundity u = log k_ovi_i + CAGE_SD z, all the census sees of either, so the census is
+    simulated once at 3,201 u (z steps of 0.005) and ``p(i, u | y) = L(y | u) phi((u -
+    log k_ovi_i) / CAGE_SD) / Z`` summed on that grid. Returns each draw's normalised
+    weight (its likelihood with the effect integrated out), and the final egg mass under
+    ``schedule`` (its first days the census's; default the benchmark's HORIZON days) at each
+    u with its posterior probability."""
+    schedule = schedule or Schedule.benchmark(HORIZON)
+    paper = paper_parameters()
+    u = np.log(paper.theta()[THETA_INDEX["k_ovi"]]) + np.linspace(-1.6, 1.6, 3201)
+    theta = np.tile(paper.theta(exp.cage), (u.size, 1))
+    theta[:, THETA_INDEX["k_ovi"]] = np.exp(u)
+    states = BatchSimulator(schedule.n_days).run(theta, schedule)
+    census = measure(states[:, : exp.n_days + 1]).reshape(u.size, -1)  # day-major
+    log_l = ObservationPairs.of(CensusData((exp,))).log_likelihood(census,
+                                                                   np.full(u.size, 0.1))
+    log_joint = log_l + stats.norm.logpdf(u, np.log(k_ovi)[:, None], cage_sd)
+    log_w = logsumexp(log_joint, axis=1)
+    p = np.exp(log_joint - log_joint.max()).sum(axis=0)
+    return np.exp(log_w - logsumexp(log_w)), states[:, -1, EGG], p / p.sum()
+
+
+def exact_band(eggs: np.ndarray, p: np.ndarray) -> dict:
+    """Mean, p05 and p95 of the discrete predictive ``eggs`` with probabilities ``p``."""
+    order = np.argsort(eggs)
+    cdf = np.cumsum(p[order])
+    p05, p95 = np.interp([0.05, 0.95], cdf, eggs[order])
+    return {"mean": float(p @ eggs), "p05": float(p05), "p95": float(p95)}
+
+
+def predictive_of(exp: Experiment, k_ovi: np.ndarray, seed: int, cage_sd: float = CAGE_SD):
+    """The update of draws of the paper's parameters with ``k_ovi`` each (cage sd CAGE_SD,
+    egg noise 0.1) by ``exp``, and its predictive band of day HORIZON's egg mass under the
+    benchmark continued."""
+    n = k_ovi.size
+    draws = ParameterDraws(("k_ovi",), k_ovi[:, None], "paper", cage_sd=np.full(n, cage_sd))
+    update = replan_module.importance_update(exp, draws, NoiseDraws(np.full(n, 0.1)),
+                                             paper_parameters(), NODES, seed)
+    eggs = replan_module.final_egg_mass(update.draws, paper_parameters(), exp.cage,
+                                        Schedule.benchmark(HORIZON))
+    return update, replan_module.band(eggs)
+
+
+def test_a_cage_beyond_four_and_a_half_cage_sd_is_updated_exactly():
+    """A census of many cages pins cage_sd: at 0.12 a cage at 0.4 of the usual fecundity is
+    7.6 sd out. The effect grid reaches 8 sd, so the update is still the exact posterior
+    (brute force: mean within 1 %, ESS of identical draws their number); with the former
+    grid of 4.5 sd its effect was piled at the grid's edge (+32 % at 0.3, cage sd 0.15, in
+    the review's check)."""
+    exp, truth = outlying_cage(6, seed=2, effect=0.4)
+    k_ovi = np.full(300, paper_parameters().theta()[THETA_INDEX["k_ovi"]])
+    update, band = predictive_of(exp, k_ovi, seed=3, cage_sd=0.12)
+    _, eggs, p = exact_posterior(exp, k_ovi[:1], cage_sd=0.12)
+    exact = exact_band(eggs, p)
+    assert update.effective_sample_size == pytest.approx(300, abs=1e-9)
+    assert band["mean"] == pytest.approx(exact["mean"], rel=0.01), (band, exact, truth)
+    assert band["p05"] <= exact["mean"] <= band["p95"]
 
 
 def test_numpy_likelihood_equals_the_pymc_model():
@@ -37,7 +123,7 @@ def test_numpy_likelihood_equals_the_pymc_model():
 
     census = CensusData.load(DATA)
     pairs = ObservationPairs.of(census)
-    world = World.load(WORLD)
+    world = World.load(worlds.REFERENCE_WORLD)
     levels = np.concatenate([measure(Simulator().run(e.schedule, world.params.theta(e.cage))
                                      .states).ravel() for e in census])
     with pm.Model() as model:
@@ -47,31 +133,51 @@ def test_numpy_likelihood_equals_the_pymc_model():
         float(expected), rel=1e-9)
 
 
-def test_replan_of_a_low_fecundity_cage_predicts_it_and_keeps_the_observed_days(
-        quick_run, tmp_path, capsys):
-    """Known truth: a cage laying at half the usual rate, observed for 6 days. The update
-    moves the predicted final egg mass much closer to the truth (under the replanned
-    schedule, simulated with the world's parameters); days 0-5 are the census climate; the
-    plan's own scenarios start from the updated predictive (their egg mass is the updated
-    prediction's, not the prior's)."""
-    run, _, _ = quick_run
+def test_replan_of_an_outlying_cage_predicts_its_exact_posterior_and_keeps_the_observed_days(
+        tmp_path, capsys):
+    """Known truth through the command line: a posterior file of 300 draws (k_ovi +-10 %,
+    cage sd 0.2; no census to recalibrate with) and a cage at half the usual fecundity
+    observed for 6 days, replanned in the default mode (CVaR at the plan's alpha). The fast
+    update's ESS is the draws' weights' (59 of 300: the cage is far out), above --min-ess 40
+    (Monte Carlo over 32 effects per draw put it at 7, and the replan was refused); the
+    predicted final egg mass under the replanned schedule is the exact posterior predictive
+    (brute force on a grid: mean within 1 %, band within 3 %; Monte Carlo, under the
+    benchmark: +25 %) and holds the truth (the cage's own parameters under that schedule);
+    days 0-5 are the census climate; the plan's own scenarios start from the updated
+    predictive (their egg mass is the updated prediction's, not the prior's)."""
+    import arviz as az
+
+    exp, _ = outlying_cage(6, seed=0)
     census = tmp_path / "running.csv"
-    world = running_census(census, 6)
+    CensusData((exp,)).save(census)
+    k_ovi = paper_parameters().theta()[THETA_INDEX["k_ovi"]] * np.exp(
+        0.1 * np.random.default_rng(6).standard_normal(300))
+    post = {"k_ovi": k_ovi[None], "cage_sd": np.full((1, 300), CAGE_SD),
+            "cage_effect": np.ones((1, 300, 1)), "egg_sigma_log": np.full((1, 300), 0.1)}
+    posterior = tmp_path / "posterior.nc"
+    az.from_dict(posterior=post, dims={"cage_effect": ["experiment"]},
+                 coords={"experiment": ["earlier"]}).to_netcdf(str(posterior),
+                                                               engine="h5netcdf")
     out = tmp_path / "replan"
-    # The default mode (CVaR at the plan's alpha), as a user gets it; smaller sets.
-    assert main(["replan", "--quiet", "--census", str(census), "--posterior",
-                 str(run / "calibrate"), "--days", "14", "--scenarios", "20",
-                 "--held-out", "60", "--min-ess", "5", "--out", str(out)]) == 0
+    assert main(["replan", "--quiet", "--census", str(census), "--posterior", str(posterior),
+                 "--days", "14", "--scenarios", "10", "--held-out", "40", "--min-ess", "40",
+                 "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "cvar" and s["alpha"] == 0.1
     schedule = Schedule.load(out / "schedule.csv")
-    theta = world.params.theta()
+    theta = paper_parameters().theta()
     theta[THETA_INDEX["k_ovi"]] *= LOW
     truth = Simulator().run(schedule, theta).egg_mass_mg[-1]
+    weights, eggs, p = exact_posterior(exp, k_ovi, schedule)
+    exact = exact_band(eggs, p)
     now, before = s["predicted_egg_mass_mg"], s["prior_predicted_egg_mass_mg"]
     assert s["replanned_from_day"] == 6 and s["update"]["method"] == "importance"
-    assert abs(now["mean"] - truth) < 0.5 * abs(before["mean"] - truth)
-    assert now["p05"] < now["mean"] < now["p95"]
+    assert s["update"]["effective_sample_size"] == pytest.approx(1 / (weights ** 2).sum(),
+                                                                 rel=0.01)
+    assert now["mean"] == pytest.approx(exact["mean"], rel=0.01)
+    assert now["p05"] == pytest.approx(exact["p05"], rel=0.03)
+    assert now["p95"] == pytest.approx(exact["p95"], rel=0.03)
+    assert now["p05"] < truth < now["p95"]
     assert "egg_mass_mg_posterior_90" not in s["held_out"]  # this cage's, not a new one's
     np.testing.assert_array_equal(schedule.temperature_c[:6], 25.0)
     np.testing.assert_array_equal(schedule.light_h[:6], 16.0)
@@ -98,50 +204,103 @@ def test_nominal_replan_plans_on_the_updated_centre(quick_run, tmp_path):
     assert abs(s["egg_mass_mg"] - paper_eggs) > 0.25 * abs(before["mean"] - now["mean"])
 
 
-def test_importance_weights_are_the_integrated_likelihood(quick_run, tmp_path):
-    """Brute force on a small case: the weight of each of 4 draws is its likelihood with
-    the cage effect integrated out, computed here on a fine grid of z (the likelihood is
-    peaked in z: Gauss-Hermite nodes miss it) instead of the update's Monte Carlo; the
-    effective sample size follows."""
-    run, _, _ = quick_run
-    census = tmp_path / "running.csv"
-    running_census(census, 3, effect=1.0)  # a typical cage: z near 0, where M draws land
-    exp = CensusData.load(census).experiments[0]
-    draws, noise, _ = replan_module.load_posterior(run / "calibrate")
-    pick = np.array([0, 50, 100, 150])
-    draws, noise = draws.subset(pick), noise.subset(pick)
-    update = replan_module.importance_update(exp, draws, noise, paper_parameters(), 4000, 1)
-    nodes = np.linspace(-6.0, 6.0, 2401)
-    weights = np.exp(-nodes ** 2 / 2)  # the standard normal density, up to a constant
-    log_l = np.array([replan_module.cage_log_likelihood(
-        exp, draws.subset(np.full(nodes.size, i)).with_cage_effects(nodes, "quadrature"),
-        paper_parameters(), noise.subset(np.full(nodes.size, i))) for i in range(len(draws))])
-    log_w = np.log(np.exp(log_l - log_l.max()) @ weights)
-    expected = np.exp(log_w - log_w.max())
-    expected /= expected.sum()
-    np.testing.assert_allclose(update.weights, expected, atol=0.02)
-    assert update.effective_sample_size == pytest.approx(1 / (expected ** 2).sum(), rel=0.05)
+@pytest.mark.parametrize("days", [6, pytest.param(12, marks=pytest.mark.slow)])
+def test_the_update_of_an_outlying_cage_is_its_exact_posterior(days):
+    """Known truth, parameters known (300 identical draws): a cage at half the usual
+    fecundity, observed for 6 or 12 days, in 10 censuses (noise seeds). Each update's
+    predictive of its day-14 egg mass is the exact posterior predictive (brute force on a
+    grid of effects): the mean within 1 %, the 90 % band within 3 % and holding the exact
+    mean; identical draws weigh alike, so the ESS is their number (Monte Carlo over 32 prior
+    effects each reported 1.5 to 14 and predicted +24 to +37 %). Against the truth: within 5 %
+    on average over the censuses (the exact posterior's error is +3 +- 4 % at 6 days, the
+    prior's pull on a cage 3.5 sd out, so one census alone misses 5 % a third of the time)
+    and inside the band in at least 7 of 10."""
+    k_ovi = np.full(300, paper_parameters().theta()[THETA_INDEX["k_ovi"]])
+    errors, inside = [], 0
+    for seed in range(10):
+        exp, truth = outlying_cage(days, seed)
+        update, now = predictive_of(exp, k_ovi, seed)
+        exact = exact_band(*exact_posterior(exp, k_ovi[:1])[1:])
+        print(f"{days} days, census {seed}: update {now}, exact {exact}, truth {truth:.1f}, "
+              f"ESS {update.effective_sample_size}")
+        assert update.effective_sample_size == pytest.approx(300, abs=1e-9)
+        assert now["mean"] == pytest.approx(exact["mean"], rel=0.01)
+        assert now["p05"] == pytest.approx(exact["p05"], rel=0.03)
+        assert now["p95"] == pytest.approx(exact["p95"], rel=0.03)
+        assert now["p05"] < exact["mean"] < now["p95"]
+        errors.append(now["mean"] / truth - 1)
+        inside += now["p05"] < truth < now["p95"]
+    print(f"error against the truth {np.mean(errors):+.3f} +- {np.std(errors):.3f}, "
+          f"inside the band {inside} of 10")
+    assert abs(np.mean(errors)) < 0.05
+    assert inside >= 7
 
 
-def test_a_draw_that_cannot_be_simulated_gets_weight_zero(quick_run, tmp_path):
+def test_the_update_weighs_uncertain_fecundity_exactly():
+    """1,500 draws of k_ovi (lognormal, sd 0.1) and the outlying cage's 6 days: each draw's
+    weight is its exact likelihood with the effect integrated out (brute force on a grid),
+    the ESS theirs, and the predictive's mean within 1 % and band within 3 % of the exact
+    ones (Monte Carlo over 32 effects: ESS 87 against 294, +11 %, its band 226-325 mg
+    against the exact 225-256)."""
+    exp, truth = outlying_cage(6, seed=11)
+    paper_k_ovi = paper_parameters().theta()[THETA_INDEX["k_ovi"]]
+    k_ovi = paper_k_ovi * np.exp(0.1 * np.random.default_rng(4).standard_normal(1500))
+    update, now = predictive_of(exp, k_ovi, 2)
+    weights, eggs, p = exact_posterior(exp, k_ovi)
+    exact = exact_band(eggs, p)
+    ess = 1.0 / (weights ** 2).sum()
+    print(f"update {now}, ESS {update.effective_sample_size:.1f}; exact {exact}, ESS "
+          f"{ess:.1f}; truth {truth:.1f}; weights off by at most "
+          f"{np.abs(update.weights - weights).max() / weights.max():.2g} of the largest")
+    np.testing.assert_allclose(update.weights, weights, atol=0.01 * weights.max())
+    assert update.effective_sample_size == pytest.approx(ess, rel=0.01)
+    assert now["mean"] == pytest.approx(exact["mean"], rel=0.01)
+    assert now["p05"] == pytest.approx(exact["p05"], rel=0.03)
+    assert now["p95"] == pytest.approx(exact["p95"], rel=0.03)
+    assert now["p05"] < truth < now["p95"]
+
+
+def test_importance_weights_are_the_integrated_likelihood():
+    """Brute force where every parameter differs between draws (4 draws of the paper's
+    parameters +-5 %, cage sd 0.2) and the cage is outlying (half the usual fecundity, 6
+    days): the weight of each draw is its likelihood with the cage effect integrated out on
+    a fine grid of 2,401 effects, and the effective sample size follows."""
+    exp, _ = outlying_cage(6, seed=12)
+    draws = ParameterDraws.from_prior(paper_parameters(), 4, sigma_log=0.05, seed=3)
+    draws, noise = replace(draws, cage_sd=np.full(4, CAGE_SD)), NoiseDraws(np.full(4, 0.1))
+    update = replan_module.importance_update(exp, draws, noise, paper_parameters(), NODES, 1)
+    grid = np.linspace(-6.0, 6.0, 2401)
+    pairs = ObservationPairs.of(CensusData((exp,)))
+    log_w = []
+    for i in range(len(draws)):
+        cages = draws.subset(np.full(grid.size, i)).with_cage_effects(grid, "grid")
+        states = BatchSimulator(exp.n_days).run(cages.theta(paper_parameters(), exp.cage),
+                                                exp.schedule)
+        log_l = pairs.log_likelihood(measure(states).reshape(grid.size, -1),
+                                     np.full(grid.size, 0.1))
+        log_w.append(logsumexp(log_l + stats.norm.logpdf(grid)))
+    expected = np.exp(np.array(log_w) - logsumexp(log_w))
+    print(f"update {update.weights}, exact {expected}")
+    np.testing.assert_allclose(update.weights, expected, atol=1e-3)
+    assert update.effective_sample_size == pytest.approx(1 / (expected ** 2).sum(), rel=1e-3)
+
+
+def test_a_draw_that_cannot_be_simulated_gets_weight_zero():
     """One draw with a NaN rate constant (its states are NaN): weight 0, the others' weights
     finite and the update made; every draw NaN is a one-line numerical error."""
-    run, _, _ = quick_run
-    census = tmp_path / "running.csv"
-    running_census(census, 3)
-    exp = CensusData.load(census).experiments[0]
-    draws, noise, _ = replan_module.load_posterior(run / "calibrate")
-    draws, noise = draws.subset(np.arange(40)), noise.subset(np.arange(40))
+    exp, _ = outlying_cage(3, seed=0)
+    draws = ParameterDraws.from_prior(paper_parameters(), 40, sigma_log=0.05, seed=3)
+    draws, noise = replace(draws, cage_sd=np.full(40, CAGE_SD)), NoiseDraws(np.full(40, 0.1))
     values = draws.values.copy()
     values[7, draws.names.index("k1")] = np.nan
     broken = replace(draws, values=values)
-    update = replan_module.importance_update(exp, broken, noise, paper_parameters(), 8, 1)
+    update = replan_module.importance_update(exp, broken, noise, paper_parameters(), NODES, 1)
     assert update.weights[7] == 0.0 and np.isfinite(update.weights).all()
     assert update.weights.sum() == pytest.approx(1.0) and 7 not in update.draws.origin
     values[:, draws.names.index("k1")] = np.nan
     with pytest.raises(NumericalError, match="every weight is zero"):
         replan_module.importance_update(exp, replace(draws, values=values), noise,
-                                        paper_parameters(), 8, 1)
+                                        paper_parameters(), NODES, 1)
 
 
 def test_recalibration_adds_the_cage_to_the_posteriors_own_census(quick_run, tmp_path,
@@ -296,16 +455,20 @@ def test_refits_and_recalibrations_keep_the_posteriors_likelihood(tmp_path):
 @pytest.mark.parametrize("min_ess", ["1", "1e9"])
 def test_a_posterior_file_without_its_census_updates_but_cannot_recalibrate(
         tmp_path, capsys, min_ess):
-    """A bare posterior.nc (no observed_data; beta-binomial here) replans on the importance
-    update; where that is below --min-ess it says in one line that it has no census to
-    recalibrate with."""
+    """A bare posterior.nc (no observed_data; beta-binomial, with cage effects, here)
+    replans on the importance update; where that is below --min-ess it says in one line
+    that it has no census to recalibrate with. (The cage's own effect makes room for the
+    shipped cage's fecundity: pooled, the 80 draws' ESS was 3, and the plan's split of
+    the resampled copies could fail by chance.)"""
     import arviz as az
 
     rng = np.random.default_rng(0)
     post = {"k_ovi": rng.normal(0.79, 0.01, (1, 80)), "egg_sigma_log": np.full((1, 80), 0.1),
-            "death_dispersion": np.full((1, 80), 0.01)}
+            "death_dispersion": np.full((1, 80), 0.01), "cage_sd": np.full((1, 80), CAGE_SD),
+            "cage_effect": np.ones((1, 80, 1))}
     path = tmp_path / "posterior.nc"
-    az.from_dict(posterior=post).to_netcdf(str(path), engine="h5netcdf")
+    az.from_dict(posterior=post, dims={"cage_effect": ["experiment"]},
+                 coords={"experiment": ["earlier"]}).to_netcdf(str(path), engine="h5netcdf")
     code = main(["replan", "--quiet", "--census", str(DATA), "--experiment",
                  "base_25C_16h_water", "--days", "20", "--posterior", str(path), "--mode",
                  "mean", "--scenarios", "10", "--min-ess", min_ess, "--out",

@@ -26,9 +26,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from ..core.errors import InputError
+from ..core.estimates import mean_ci
 from ..core.parallel import Execution, run_units, study_key
 from ..core.progress import say
 from ..core.settings import Settings, group, option
@@ -52,10 +52,13 @@ MIN_PLANNER_DRAWS = 10
 
 @dataclass(frozen=True)
 class StudyOCPSettings(OCPSettings):
-    """The OCP of a closed-loop study: a scenario mode (the open-loop plan and every replan
-    are scenario plans)."""
+    """The OCP of a closed-loop study: a scenario mode over the posterior's new cages (the
+    open-loop plan and every replan; never the parameter set). The mean by default: the
+    study's figure, the value of replanning, is a mean over its cages, and the CVaR plan's
+    multistart is not bit-identical across processes (1.6e-14 between a loky worker and
+    the main process), which a study on joblib or Dask must be."""
 
-    mode: str = option("mean", "mean, cvar or worst: one schedule over S scenarios",
+    mode: str = option("mean", "mean, cvar or worst: one schedule over S new cages",
                        choices=MODES[1:])
 
 
@@ -71,8 +74,8 @@ class ClosedLoopSettings(Settings):
                             minimum=1, metavar="S")
     draws: int = option(1000, "posterior draws the updates weigh (a seeded subset)",
                         minimum=10, metavar="D")
-    cage_effect_samples: int = option(16, "cage effects per draw in each update",
-                                      minimum=1, metavar="M")
+    effect_nodes: int = option(15, "cage effects simulated per draw in each update, between "
+                               "which the cage's likelihood is interpolated", minimum=5)
     seed: int = option(0, "seed of the cages, their censuses and the updates")
     cage: CageOptions = group(CageOptions, "cage")
     execution: Execution = group(Execution, "execution")
@@ -152,9 +155,8 @@ def run_cage(k: int, truth: np.ndarray, truth_noise: ObservationNoise,
         applied = Schedule(schedule.temperature_c[:day], schedule.light_h[:day])
         observed = truth_noise.extend(observed, measure(sim.run(applied, truth).states), rng)
         exp = Experiment(f"cage_{k}", cage, applied, *observed.T)
-        update = importance_update(exp, draws, planner_noise, params,
-                                   settings.cage_effect_samples, settings.seed * 1009 + k,
-                                   ocp.threads)
+        update = importance_update(exp, draws, planner_noise, params, settings.effect_nodes,
+                                   settings.seed * 1009 + k, ocp.threads)
         ess.append(update.effective_sample_size)
         theta = update.draws.theta(params, cage)[: settings.scenarios]
         schedule = optimize(theta, ocp, (schedule, Schedule.benchmark(n)),
@@ -262,9 +264,4 @@ def _distribution(values) -> dict:
 def _paired(values: np.ndarray) -> dict:
     """Mean of a paired difference over the cages with its 95 % CI: Student's t, as K is
     often a few tens or fewer, where the normal interval is too narrow."""
-    mean = float(values.mean())
-    if values.size < 2:
-        return {"mean": mean, "ci": None, "n": int(values.size)}
-    half = float(stats.t.ppf(0.975, values.size - 1) * values.std(ddof=1)
-                 / np.sqrt(values.size))
-    return {"mean": mean, "ci": [mean - half, mean + half], "n": int(values.size)}
+    return mean_ci(values).as_dict()

@@ -19,40 +19,49 @@ learning alone brings. Per outcome:
   (:class:`~bsf_robust.model.observation.ObservationPairs`), its own cage effect integrated
   out (:class:`~bsf_robust.inference.predictive.EffectIntegral`: the log-likelihood at a
   few simulated effects, interpolated in the effect and integrated on a fine grid), Pareto-
-  smoothed (:func:`arviz.psislw`; k-hat and the effective sample size reported). Where k-hat
-  exceeds ``max_khat`` the weights cannot be trusted and the census plus y is refitted by
-  the calibration's Laplace approximation, importance-corrected to the exact posterior
-  (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`). On cages far above
-  the data that correction's own k-hat is often above the limit too
+  smoothed (:func:`arviz.psislw`; k-hat and the effective sample size reported). Weights
+  are trusted where k-hat is at most ``max_khat`` and the ESS at least ``min_ess``
+  (:meth:`OutcomePosterior.trusted`); others are refitted (``refit``, the default): the
+  census plus y by the calibration's Laplace approximation, importance-corrected to the
+  exact posterior (:meth:`bsf_robust.inference.calibrate.Calibration.laplace_draws`), and
+  the outcome is then valued, judged and reported (k-hat, ESS) on the refit's weights. On
+  cages far above the data that correction's own k-hat is often above the limit too
   (benchmarks/design_refit.py at 38 C: 0.65-0.73; its means NUTS's, its egg-limb sd 64-85 %
   of NUTS's, its plans at most 0.94 mg short of NUTS's): such outcomes are counted as
-  ``untrusted``, beside the refits.
+  ``untrusted``, beside the refits, as are those not refitted (``--no-refit``, no census)
+  and those whose refit left no usable draws (they keep their smoothed weights).
 * The draws are split, seeded, into a planning half (S new cages resampled by weight) and a
   valuation half (new cages of fixed effects, weighted): a plan is never valued on the
   cages it was fitted to, so EVSI carries the small negative bias of re-optimising on a
   finite sample (its noise floor) rather than an optimistic one. The outcomes' own draws are
   a third, disjoint part (held out means disjoint draws).
+* The information gain on each curve parameter: the log ratio of its sd before and after y
+  (Gaussian: nats), both in the same approximation: the study's draws unweighted and
+  weighted, or for a refitted outcome the Laplace approximation of the census alone
+  (:class:`CensusLaplace`) and of the census plus y.
 
-EVSI is reported in the plan's objective and in egg mass per future cage, with a 95 % CI
-over the outcomes (Student's t), beside the information gain on the curve parameters (the
-expected log ratio of their sd before and after, Gaussian: nats), the experiment cage's
-own expected eggs against a production cage's (its cost) and the net value for K future
-cages, in egg mass and in the expected objective; candidates are ranked by the latter
-(:func:`recommend`). Units (candidate x outcome) run on
-:func:`bsf_robust.core.parallel.run_units`.
+EVSI is reported in the plan's objective and in egg mass per future cage, beside the
+information gain, the experiment cage's own expected eggs against a production cage's (its
+cost) and the net value for K future cages, in egg mass and in the expected objective, all
+per outcome and averaged over them, each with a 95 % CI that holds the Monte Carlo error of
+the outcomes and of the valuation cages every outcome shares (:func:`summarise`);
+candidates are ranked by the net value in the expected objective (:func:`recommend`).
+Units (candidate x outcome) run on :func:`bsf_robust.core.parallel.run_units`, on every
+core by default (:class:`DesignExecution`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
 from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
+from ..core.estimates import Estimate, t_half_width
 from ..core.parallel import Execution, run_units, study_key
 from ..core.settings import Settings, group, option, to_dict
 from ..inference.posterior import ParameterDraws
@@ -82,6 +91,25 @@ class DesignOCPSettings(OCPSettings):
 
 
 @dataclass(frozen=True)
+class DesignExecution(Execution):
+    """Where a design study's units run: on every core by default (``workers`` 0), since a
+    study is tens to hundreds of independent re-optimisations (32 outcomes of one candidate
+    on a 1,000-draw posterior: 510 s serially, 241 s on 2 workers) and a user expects a
+    tool to use the machine; the other stages' studies keep :class:`Execution`'s default.
+    Results do not depend on the workers (each unit is seeded and starts from the same
+    points whichever process runs it)."""
+
+    workers: int = option(0, "local processes for the outcomes (0: one per core)",
+                          minimum=0, metavar="N")
+
+
+def local_execution(execution: Execution) -> Execution:
+    """``execution`` with ``workers`` 0 (:class:`DesignExecution`'s default) replaced by the
+    machine's cores; any other (an :class:`Execution` of a caller's) as it is."""
+    return replace(execution, workers=execution.workers or os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
 class DesignSettings(Settings):
     """Rank candidate experiments by their EVSI for the plan (SPEC section 10)."""
 
@@ -100,14 +128,20 @@ class DesignSettings(Settings):
                             metavar="S")
     draws: int = option(2000, "posterior draws weighted per outcome (half plan, half "
                         "value; the outcomes come from others)", minimum=20)
-    effect_nodes: int = option(9, "cage effects simulated per draw, between which the "
+    effect_nodes: int = option(15, "cage effects simulated per draw, between which the "
                                "experiment's likelihood is interpolated", minimum=5)
     max_khat: float = option(0.7, "Pareto k-hat above which an outcome's weights are not "
-                             "trusted and its posterior is refitted (Laplace, corrected)",
-                             above=0.0)
+                             "trusted (refitted where --refit)", above=0.0)
+    min_ess: float = option(100.0, "effective sample size below which an outcome's weights "
+                            "are not trusted (refitted where --refit): each half then has "
+                            "under 50 effective draws, a weighted mean's Monte Carlo error "
+                            "over 14 % of its sd", minimum=1.0)
+    refit: bool = option(True, "refit the posterior of an outcome whose weights are not "
+                         "trusted (Laplace, corrected); off, such outcomes are valued on "
+                         "their smoothed weights and counted untrusted")
     refit_draws: int = option(1000, "draws of a refit", minimum=50)
-    seed: int = option(0, "seed of the outcomes, the split and the cages")
-    execution: Execution = group(Execution, "execution")
+    seed: int = option(0, "seed of the outcomes, the split, the cages and the bootstrap")
+    execution: DesignExecution = group(DesignExecution, "execution")
 
     def __post_init__(self):
         super().__post_init__()
@@ -307,32 +341,85 @@ def _integral(ctx: Context, design: ExperimentDesign) -> EffectIntegral:
     return _INTEGRALS[key]
 
 
+@dataclass(frozen=True)
+class OutcomePosterior:
+    """An outcome's posterior as weighted draws: the study's weighted draws under the
+    outcome's Pareto-smoothed importance weights, or a refit's corrected Laplace draws;
+    ``khat`` and ``ess`` are those of these weights (the ones the outcome is valued on),
+    ``variance_before`` each curve parameter's variance before the outcome in the same
+    approximation (the information gain's baseline: like with like), None where that
+    approximation has no usable draws."""
+
+    draws: ParameterDraws
+    weights: np.ndarray  # normalised over `draws`
+    khat: float
+    ess: float
+    plan_rows: np.ndarray
+    value_rows: np.ndarray
+    variance_before: dict[str, float] | None
+
+    def trusted(self, settings: DesignSettings) -> bool:
+        """Whether these weights can be trusted: k-hat at most ``max_khat`` (their tail
+        is finite enough for the estimates to converge) and an effective sample size of
+        at least ``min_ess`` (a k-hat below 0 with 54 effective draws of 400 is a small
+        sample, not a good one). A NaN or infinite k-hat is not trusted."""
+        return bool(self.khat <= settings.max_khat and self.ess >= settings.min_ess)
+
+    def information_gain(self) -> dict[str, float | None]:
+        """Per curve parameter: the log ratio of its sd before and after the outcome
+        (Gaussian: nats), both in this posterior's approximation; 0 for a parameter the
+        draws hold fixed, None without a baseline."""
+        gain = {}
+        for name in LIMB_NAMES:
+            if name not in self.draws.names:
+                continue
+            before = None if self.variance_before is None else self.variance_before[name]
+            after = weighted_variance(self.draws.values[:, self.draws.names.index(name)],
+                                      self.weights)
+            gain[name] = (None if before is None else 0.0 if before <= 0 else
+                          float(0.5 * np.log(before / max(after, 1e-300))))
+        return gain
+
+
+def weighted_variance(values: np.ndarray, weights: np.ndarray) -> float:
+    """The unbiased weighted variance (``1 / (1 - sum w^2)``, ``weights`` normalised): at a
+    small ESS the plain one is low and an information gain would look larger than it is."""
+    mean = weights @ values
+    return float(weights @ (values - mean) ** 2 / max(1 - weights @ weights, 1e-12))
+
+
+def _variances(draws: ParameterDraws, weights: np.ndarray) -> dict[str, float]:
+    """Each curve parameter's weighted variance (:func:`weighted_variance`)."""
+    return {n: weighted_variance(draws.values[:, draws.names.index(n)], weights)
+            for n in LIMB_NAMES if n in draws.names}
+
+
 def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dict:
     """One unit: outcome j of candidate c, its posterior, the re-optimised plan and the
-    paired difference of the two plans' values under that posterior."""
+    paired difference of the two plans' values under that posterior, with the per-cage
+    values it is the weighted mean of (``valuation``: :func:`summarise` resamples the
+    valuation cages from them)."""
     s = ctx.settings
     observed, laid = draw_outcome(design, ctx.outcome_draws, ctx.outcome_noise, ctx.params,
                                   np.random.default_rng([s.seed, 24, c, j]))
     log_w = _integral(ctx, design).log_likelihood(observed, ctx.noise.egg_sigma_log,
                                                   ctx.noise.death_dispersion)
     w, khat, ess = psis(log_w)
-    # Without the census (a posterior file with no observed_data, or toy draws) there is
-    # nothing to refit: the smoothed weights stand, and the outcome counts as untrusted.
-    refit = bool(khat > s.max_khat) and ctx.census is not None
-    if refit:
-        draws, w_all, refit_khat = _refit(ctx, design, observed, c, j)
-        half = len(draws) // 2
-        plan_draws, value_draws = draws.subset(np.arange(half)), draws.subset(
-            np.arange(half, len(draws)))
-        w_plan, w_value = _normalised(w_all[:half]), _normalised(w_all[half:])
-        before = draws
-        w_before = w_all
-    else:
-        refit_khat = None
-        plan_draws = ctx.weighted.subset(ctx.plan_rows)
-        value_draws = ctx.weighted.subset(ctx.value_rows)
-        w_plan, w_value = _normalised(w[ctx.plan_rows]), _normalised(w[ctx.value_rows])
-        before, w_before = ctx.weighted, w
+    uniform = np.full(len(ctx.weighted), 1.0 / len(ctx.weighted))
+    importance = OutcomePosterior(ctx.weighted, w, khat, ess, ctx.plan_rows, ctx.value_rows,
+                                  _variances(ctx.weighted, uniform))
+    posterior, refit_failed = importance, False
+    # Without the census (a posterior file with no observed_data, or toy draws), or with
+    # --no-refit, the smoothed weights stand and the outcome counts as untrusted; so does
+    # one whose refit has no usable draws (it keeps its smoothed weights, flagged).
+    if not importance.trusted(s) and s.refit and ctx.census is not None:
+        refitted = _refit(ctx, design, observed, c, j)
+        refit_failed = refitted is None
+        posterior = importance if refitted is None else refitted
+    plan_draws = posterior.draws.subset(posterior.plan_rows)
+    value_draws = posterior.draws.subset(posterior.value_rows)
+    w_plan = _normalised(posterior.weights[posterior.plan_rows])
+    w_value = _normalised(posterior.weights[posterior.value_rows])
     try:
         plan, failed = ctx.replan(w_plan, plan_draws), None
     except NumericalError as err:
@@ -350,18 +437,6 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
         obj_new, obj_old, eggs_new, eggs_old = (np.where(finite, v, 0.0) for v in (
             obj_new, obj_old, eggs_new, eggs_old))
     mode, alpha = s.ocp.mode, s.ocp.alpha
-    gain = {}
-    for name in LIMB_NAMES:
-        if name in ctx.weighted.names:
-            prior = ctx.weighted.values[:, ctx.weighted.names.index(name)]
-            after = before.values[:, before.names.index(name)]
-            mean = w_before @ after
-            # Unbiased weighted variance (1 / (1 - sum w^2)): at a small ESS the plain one
-            # is low and the gain would look larger than it is.
-            var_after = w_before @ (after - mean) ** 2 / max(1 - w_before @ w_before, 1e-12)
-            spread = prior.var(ddof=1)  # 0 for a parameter the draws hold fixed
-            gain[name] = float(0.5 * np.log(spread / max(var_after, 1e-300))) if spread > 0 \
-                else 0.0
     return {"candidate": design.name, "outcome": j,
             "evsi_objective": risk_measure(obj_old, mode, alpha, w_value)
             - risk_measure(obj_new, mode, alpha, w_value),
@@ -369,14 +444,23 @@ def outcome_value(ctx: Context, c: int, design: ExperimentDesign, j: int) -> dic
             # The expected objective's gain: the net value's (the objective's own, CVaR,
             # is not additive over future cages).
             "evsi_mean_objective": float(w_value @ (obj_old - obj_new)),
-            "khat": khat, "ess": ess, "refit": refit, "refit_khat": refit_khat,
+            # The weights valued on (a refit's where one is used), and the importance
+            # weights the outcome started from.
+            "khat": posterior.khat, "ess": posterior.ess, "trusted": posterior.trusted(s),
+            "importance_khat": khat, "importance_ess": ess,
+            "refit": posterior is not importance, "refit_failed": refit_failed,
             "failed_plan": failed, "unvalued_cages": int((~finite).sum()),
-            "information_gain": gain,
+            "information_gain": posterior.information_gain(),
             "experiment_egg_mass_mg": float(laid[-1]),
             # The experiment cage's own objective (what it lays and its climate, as a
             # plan's), beside a production cage's under the current plan.
             "experiment_objective": float(s.ocp.objectives(design.schedule, laid[None, :])[0]),
-            "plan_temperature_c": plan.temperature_c.tolist()}
+            "plan_temperature_c": plan.temperature_c.tolist(),
+            # Per valuation cage (in the order of their fresh effects): its weight and the
+            # two plans' values; unvalued cages weigh 0.
+            "valuation": {"weight": w_value.tolist(), "objective_new": obj_new.tolist(),
+                          "objective_old": obj_old.tolist(),
+                          "egg_gain_mg": (eggs_new - eggs_old).tolist()}}
 
 
 def _normalised(w: np.ndarray) -> np.ndarray:
@@ -389,36 +473,73 @@ def _normalised(w: np.ndarray) -> np.ndarray:
 #: Each process's refit models (census plus one new cage, its climate, cage and
 #: observations as data), by context key and the new cage's days.
 _REFITS: dict[tuple[str, int], object] = {}
-#: Each process's Laplace mode of the posterior's own census (a point), by context key.
-_CENSUS_MODES: dict[str, dict | None] = {}
+#: Each process's Laplace approximation of the posterior's own census, by context key.
+_CENSUS_LAPLACE: dict[str, CensusLaplace] = {}
+#: The seed of the census's own Laplace draws: beyond every refit's
+#: ``(seed * 1000 + c) * 1000 + j`` of the study's seeds.
+_CENSUS_DRAWS_SEED = 2 ** 40
 
 
-def _census_mode(ctx: Context) -> dict | None:
-    """The Laplace mode of the census the posterior was calibrated on, found once per
-    process from the prior centre: the refits start there (a fifth of the time from the
-    prior centre's, the same mode to the search's tolerance), and every unit from the same
-    point whichever units its process ran before; None where it finds no mode."""
+@dataclass(frozen=True)
+class CensusLaplace:
+    """The calibration's Laplace approximation of the census the posterior was calibrated
+    on: its mode (a point; None where none is found), where every refit starts, and each
+    curve parameter's variance under its corrected draws (None where it has no usable
+    draws): the information gain's "before" for a refitted outcome, the same
+    approximation as the refit's "after" (against NUTS's spread a refit's narrower one,
+    64-85 % of NUTS's sd on the egg limb above the data, added 0.16-0.45 nats per
+    refitted outcome from the approximation alone)."""
+
+    mode: dict | None
+    variance: dict[str, float] | None
+
+
+def _census_laplace(ctx: Context) -> CensusLaplace:
+    """The census's :class:`CensusLaplace`, found once per process from the prior centre
+    (a refit from its mode takes a fifth of the time from the prior centre's, the same mode
+    to the search's tolerance) and drawn with a fixed seed: every unit sees the same one
+    whichever units its process ran before."""
     from ..inference.calibrate import Calibration
 
-    if ctx.key not in _CENSUS_MODES:
-        _CENSUS_MODES.clear()
+    if ctx.key not in _CENSUS_LAPLACE:
+        _CENSUS_LAPLACE.clear()
+        cal = Calibration(ctx.census, ctx.calibration, ctx.params)
+        mode = cal.mode_point()
         # Without a mode the refits search from the prior centre, as their own fallback.
-        _CENSUS_MODES[ctx.key] = Calibration(ctx.census, ctx.calibration,
-                                             ctx.params).mode_point()
-    return _CENSUS_MODES[ctx.key]
+        draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
+                                            _CENSUS_DRAWS_SEED + ctx.settings.seed,
+                                            cal.raveled_start(mode))
+        usable = _usable(ctx, draws, log_w)
+        _CENSUS_LAPLACE[ctx.key] = CensusLaplace(
+            mode, None if usable is None else _variances(*usable[:2]))
+    return _CENSUS_LAPLACE[ctx.key]
+
+
+def _usable(ctx: Context, draws: ParameterDraws, log_w: np.ndarray
+            ) -> tuple[ParameterDraws, np.ndarray, float, float] | None:
+    """Laplace draws corrected by their Pareto-smoothed importance weights: the draws the
+    model can simulate (valid curves) and of positive weight (0 x NaN is NaN), their
+    renormalised weights, k-hat and ESS; None where fewer than 2 are left (every draw
+    invalid, every log-weight -inf): no posterior to plan and value on."""
+    w, khat, _ = psis(log_w)
+    keep = np.flatnonzero(draws.valid(ctx.params) & np.isfinite(w) & (w > 0))
+    if keep.size < 2:
+        return None
+    kept = w[keep] / w[keep].sum()
+    return draws.subset(keep), kept, khat, float(1.0 / np.sum(kept ** 2))
 
 
 def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int, j: int
-           ) -> tuple[ParameterDraws, np.ndarray, float]:
+           ) -> OutcomePosterior | None:
     """The posterior given the census plus this outcome, by the calibration's Laplace
-    approximation corrected by Pareto-smoothed importance weights; draws the model cannot
-    simulate (invalid curves) or of no weight are left out (0 x NaN is NaN). One model per
-    experiment length and process, the new cage's climate, feed and observations swapped
-    per candidate and outcome (:meth:`Calibration.observe`: no recompile); each
-    Laplace search starts from the census's own mode (:func:`_census_mode`) with the new
-    cage's effect at its prior centre (from the prior centre if the search finds none
-    there), so a unit's result does not depend on which units its process ran before
-    (serial and parallel studies agree)."""
+    approximation corrected by Pareto-smoothed importance weights (:func:`_usable`), its
+    first half planned on and its second valued on; None where no usable draws are left.
+    One model per experiment length and process, the new cage's climate, feed and
+    observations swapped per candidate and outcome (:meth:`Calibration.observe`: no
+    recompile); each Laplace search starts from the census's own mode
+    (:func:`_census_laplace`) with the new cage's effect at its prior centre (from the
+    prior centre if the search finds none there), so a unit's result does not depend on
+    which units its process ran before (serial and parallel studies agree)."""
     from ..inference.calibrate import Calibration
 
     exp = experiment_of(design, observed)
@@ -431,68 +552,184 @@ def _refit(ctx: Context, design: ExperimentDesign, observed: np.ndarray, c: int,
         _REFITS[key] = Calibration(census, ctx.calibration, ctx.params, shared=True)
     cal = _REFITS[key]
     cal.observe(census)
+    baseline = _census_laplace(ctx)
     draws, log_w, _ = cal.laplace_draws(ctx.settings.refit_draws,
                                         (ctx.settings.seed * 1000 + c) * 1000 + j,
-                                        cal.raveled_start(_census_mode(ctx)))
-    w, khat, _ = psis(log_w)
-    keep = np.flatnonzero(draws.valid(ctx.params) & (w > 0) & np.isfinite(w))
-    return draws.subset(keep), _normalised(w[keep]), khat
+                                        cal.raveled_start(baseline.mode))
+    usable = _usable(ctx, draws, log_w)
+    if usable is None:
+        return None
+    draws, w, khat, ess = usable
+    half = len(draws) // 2
+    return OutcomePosterior(draws, w, khat, ess, np.arange(half), np.arange(half, len(draws)),
+                            baseline.variance)
+
+
+#: Bootstrap replicates of the valuation cages (:func:`summarise`): the variance they
+#: estimate to about 4.5 % (sqrt(2 / B)); a fraction of a second per candidate in mean
+#: mode, about ten seconds for 32 outcomes on 1,000 cages in CVaR mode.
+BOOTSTRAP_REPLICATES = 1000
+
+
+@dataclass(frozen=True)
+class Production:
+    """The current plan's production cage on the study's valuation cages (unweighted, in
+    the order of their fresh effects): per cage its objective and final egg mass. Their
+    means are what the experiment's cage does not give, the same for every outcome."""
+
+    objective: np.ndarray
+    egg_mass_mg: np.ndarray
+
+
+def _resampled_means(counts: np.ndarray, weights: np.ndarray, values: np.ndarray,
+                     own: np.ndarray) -> np.ndarray:
+    """(B, J) each outcome's weighted mean of its ``values`` on each replicate's cages:
+    ``counts`` (B, slots) per valuation slot, ``weights`` and ``values`` (J, slots) per
+    outcome (0 past an outcome's own cages), the weights renormalised on the resampled
+    cages; ``own`` (J,), the means on the cages as drawn, where a replicate leaves an
+    outcome none of positive weight."""
+    num, den = counts @ (weights * values).T, counts @ weights.T
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), own)
+
+
+def _resampled_risks(counts: np.ndarray, valuation: dict, mode: str, alpha: float,
+                     own: float) -> np.ndarray:
+    """(B,) an outcome's EVSI in the plan's risk measure on each replicate's cages, in CVaR
+    mode (each replicate's CVaR of the two plans, sorted afresh)."""
+    w, new, old = (valuation[k] for k in ("weight", "objective_new", "objective_old"))
+    out = np.full(counts.shape[0], own)
+    for b, slot_counts in enumerate(counts[:, :w.size]):
+        weights = slot_counts * w
+        if weights.sum() > 0:
+            out[b] = (risk_measure(old, mode, alpha, weights)
+                      - risk_measure(new, mode, alpha, weights))
+    return out
+
+
+def two_way_estimate(values: np.ndarray, replicates: np.ndarray) -> dict:
+    """The mean over outcomes of per-outcome ``values`` with its 95 % CI, counting both
+    sources of its Monte Carlo error. The outcomes are independent given the valuation
+    cages: the variance of their values over J (Student's t's), which also holds the noise
+    of each outcome's own weighting of the cages. The cages are shared: they move every
+    outcome's value together, which the outcomes' spread cannot show; that part is the
+    mean covariance between two different outcomes' values over the bootstrap
+    ``replicates`` (B, J) (the cages resampled, the outcomes held), ``(J var(mean) -
+    mean(var)) / (J - 1)``: the replicates' variance of the mean over outcomes less each
+    outcome's own, already counted (counted twice, it widened the intervals of a nil
+    experiment valued on 20 cages by 7 %). Student's t on the outcomes' J - 1 degrees of
+    freedom of the total (the cages' part has hundreds). ``se``, ``se_outcomes`` and
+    ``se_valuation_cages`` report the parts."""
+    v = np.asarray(values, dtype=float)
+    n = v.size
+    se_outcomes = float(v.std(ddof=1) / np.sqrt(n))
+    shared = (n * replicates.mean(axis=1).var(ddof=1)
+              - replicates.var(axis=0, ddof=1).mean()) / (n - 1)
+    se_cages = float(np.sqrt(max(shared, 0.0)))
+    se = float(np.hypot(se_outcomes, se_cages))
+    mean = float(v.mean())
+    half = t_half_width(se * np.sqrt(n), n)
+    return {**Estimate(mean, (mean - half, mean + half), n).as_dict(), "se": se,
+            "se_outcomes": se_outcomes, "se_valuation_cages": se_cages}
 
 
 def summarise(design: ExperimentDesign, rows: list[dict], settings: DesignSettings,
-              production_egg_mass_mg: float, production_objective: float,
-              posterior_sd: dict[str, float]) -> dict:
-    """A candidate's line of ``design.json``: EVSI with 95 % CIs over its outcomes (t), and
-    the net value for K future cages in egg mass and in the plan's objective."""
-    def mean_ci(values) -> dict:
-        v = np.asarray(values, dtype=float)
-        half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / np.sqrt(v.size)
-        return {"mean": float(v.mean()), "ci": [float(v.mean() - half), float(v.mean() + half)]}
+              production: Production, posterior_sd: dict[str, float]) -> dict:
+    """A candidate's line of ``design.json``: EVSI, the experiment's cost and the net value
+    for K future cages, in egg mass and in the plan's objective, each a mean over the
+    outcomes with its 95 % CI (:func:`two_way_estimate`).
 
-    egg = mean_ci([r["evsi_egg_mass_mg"] for r in rows])
-    expected = float(np.mean([r["experiment_egg_mass_mg"] for r in rows]))
-    # What the cage would have laid in production over the experiment's days (the plan's
-    # egg mass per day of its horizon), less what the experiment's cage lays.
-    share = design.schedule.n_days / settings.ocp.n_days
-    cost = production_egg_mass_mg * share - expected
-    # The same in the objective (lower is better): the experiment cage's objective less a
-    # production cage's over as many days (prorated: exact when the experiment runs as
-    # long as the plan, the default).
-    cost_objective = float(np.mean([r["experiment_objective"] for r in rows])) \
-        - production_objective * share
-    k = settings.future_cages
-    expected_gain = mean_ci([r["evsi_mean_objective"] for r in rows])
+    Per outcome j the cost is what the experiment's cage lays less than a production cage
+    over as many days (the current plan's egg mass per day of its horizon, prorated:
+    exact when the experiment runs as long as the plan, the default), and in the
+    objective (lower is better) its own objective less a production cage's; the net value
+    is ``K x gain_j - cost_j``, so its CI holds the cost's spread over outcomes (the
+    experiment cage's eggs vary as the outcomes' cages do) beside the gain's.
 
-    def net(evsi: dict, cost: float) -> dict:
-        """K future cages' gain less the experiment's cost, with the gain's CI."""
-        return {"mean": k * evsi["mean"] - cost, "ci": [k * c - cost for c in evsi["ci"]]}
+    The CIs include the Monte Carlo error of the outcomes and of the valuation cages (their
+    draws, their fresh effects and the production cage's value on them), by a seeded
+    bootstrap of the cages: each valuation slot (one fresh effect, and for the outcomes
+    valued on the study's draws one draw) gets a Poisson(1) count per replicate, common to
+    every outcome and the production cage, each outcome's weights renormalised on the
+    resampled cages (a refitted outcome values on draws of its own: their noise is then
+    its own, already in the outcomes' spread, and the common counts add only its share of
+    the fresh effects). They are conditional on the current plan u0 and the planning
+    half's S scenario cages, which every outcome's plan shares (common random numbers);
+    an independent rerun with another seed draws those afresh too."""
+    k, share = settings.future_cages, design.schedule.n_days / settings.ocp.n_days
+    mode, alpha = settings.ocp.mode, settings.ocp.alpha
+    valuations = [{key: np.asarray(v) for key, v in r["valuation"].items()} for r in rows]
+    slots = max(production.objective.size, *(v["weight"].size for v in valuations))
+    counts = np.random.default_rng([settings.seed, 25]).poisson(
+        1.0, (BOOTSTRAP_REPLICATES, slots)).astype(float)
+    cages = counts[:, :production.objective.size]
+    produced = {"objective": float(production.objective.mean()),
+                "egg_mass_mg": float(production.egg_mass_mg.mean())}
+    produced_b = {key: cages @ getattr(production, key) / cages.sum(axis=1)
+                  for key in produced}
 
-    gains = {n: float(np.mean([r["information_gain"][n] for r in rows]))
-             for n in rows[0]["information_gain"]}
+    egg = np.array([r["evsi_egg_mass_mg"] for r in rows])
+    gain = np.array([r["evsi_mean_objective"] for r in rows])
+    risk = np.array([r["evsi_objective"] for r in rows])
+    laid = np.array([r["experiment_egg_mass_mg"] for r in rows])
+    objective = np.array([r["experiment_objective"] for r in rows])
+
+    def padded(arrays: list[np.ndarray]) -> np.ndarray:
+        """(J, slots): each outcome's per-cage values, 0 past its own cages."""
+        out = np.zeros((len(arrays), slots))
+        for row, values in zip(out, arrays, strict=True):
+            row[:values.size] = values
+        return out
+
+    weights = padded([v["weight"] for v in valuations])
+    egg_b = _resampled_means(counts, weights, padded([v["egg_gain_mg"] for v in valuations]),
+                             egg)
+    gain_b = _resampled_means(counts, weights, padded(
+        [v["objective_old"] - v["objective_new"] for v in valuations]), gain)
+    # In mean mode the plan's risk measure is the expectation: its EVSI is the gain's.
+    risk_b = gain_b if mode == "mean" else np.column_stack([
+        _resampled_risks(counts, v, mode, alpha, r)
+        for v, r in zip(valuations, risk, strict=True)])
+    cost_egg = share * produced["egg_mass_mg"] - laid
+    cost_egg_b = share * produced_b["egg_mass_mg"][:, None] - laid[None, :]
+    cost_objective = objective - share * produced["objective"]
+    cost_objective_b = objective[None, :] - share * produced_b["objective"][:, None]
+    cost_egg_line = two_way_estimate(cost_egg, cost_egg_b)
+    cost_objective_line = two_way_estimate(cost_objective, cost_objective_b)
+
+    gains = {}
+    for name in rows[0]["information_gain"]:
+        known = [r["information_gain"][name] for r in rows
+                 if r["information_gain"][name] is not None]
+        gains[name] = float(np.mean(known)) if known else None
+    refitted = [r for r in rows if r["refit"]]
     return {"name": design.name, "temperature_c": design.schedule.temperature_c.tolist(),
             "light_h": design.schedule.light_h.tolist(), "feed": design.cage.feed,
             "n0": [design.cage.n_female_0, design.cage.n_male_0],
             "days": design.schedule.n_days,
-            "evsi_egg_mass_mg": egg,
-            "evsi_objective": mean_ci([r["evsi_objective"] for r in rows]),
-            "evsi_mean_objective": expected_gain,
+            "evsi_egg_mass_mg": two_way_estimate(egg, egg_b),
+            "evsi_objective": two_way_estimate(risk, risk_b),
+            "evsi_mean_objective": two_way_estimate(gain, gain_b),
             "information_gain": gains,
             "posterior_sd_before": posterior_sd,
-            "expected_egg_mass_mg": expected, "cost_egg_mass_mg": cost,
+            "expected_egg_mass_mg": float(laid.mean()),
+            "cost_egg_mass_mg": cost_egg_line["mean"],
+            "cost_egg_mass_mg_ci": cost_egg_line["ci"],
             "future_cages": k,
-            "net_value_egg_mass_mg": net(egg, cost),
-            "cost_objective": cost_objective,
-            "net_value_objective": net(expected_gain, cost_objective),
+            "net_value_egg_mass_mg": two_way_estimate(k * egg - cost_egg,
+                                                      k * egg_b - cost_egg_b),
+            "cost_objective": cost_objective_line["mean"],
+            "cost_objective_ci": cost_objective_line["ci"],
+            "net_value_objective": two_way_estimate(k * gain - cost_objective,
+                                                    k * gain_b - cost_objective_b),
             "outcomes": len(rows),
+            # Of the weights each outcome is valued on (a refit's where one is used).
             "min_ess": float(min(r["ess"] for r in rows)),
             "median_ess": float(np.median([r["ess"] for r in rows])),
             "max_khat": float(max(r["khat"] for r in rows)),
-            "refits": int(sum(r["refit"] for r in rows)),
-            "untrusted": int(sum((r["khat"] > settings.max_khat and not r["refit"])
-                                 or (r["refit"] and r["refit_khat"] > settings.max_khat)
-                                 for r in rows)),
-            "max_refit_khat": max((r["refit_khat"] for r in rows if r["refit"]),
-                                  default=None),
+            "refits": len(refitted),
+            "failed_refits": int(sum(r["refit_failed"] for r in rows)),
+            "untrusted": int(sum(not r["trusted"] for r in rows)),
+            "max_refit_khat": max((r["khat"] for r in refitted), default=None),
             "failed_plans": int(sum(r["failed_plan"] is not None for r in rows))}
 
 
@@ -525,9 +762,10 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     if len(set(names)) != len(names):
         raise InputError("candidate experiments need distinct names")
     ctx = Context.of(settings, draws, noise, params, census, calibration, progress)
+    execution = local_execution(settings.execution)
     # The key comes from the settings as given; the units run on their own threads.
     unit_ctx = replace(ctx, settings=replace(settings,
-                                             ocp=settings.ocp.for_units(settings.execution)))
+                                             ocp=settings.ocp.for_units(execution)))
     units = [(f"{d.name}_{j:03d}", (unit_ctx, c, d, j)) for c, d in enumerate(candidates)
              for j in range(settings.outcomes)]
     digest = hashlib.sha256(ctx.key.encode())
@@ -535,21 +773,24 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
         digest.update(json.dumps([d.name, d.cage.feed, d.cage.n_female_0, d.cage.n_male_0,
                                   d.schedule.temperature_c.tolist(),
                                   d.schedule.light_h.tolist()]).encode())
-    done = run_units(outcome_value, units, settings.execution,
+    done = run_units(outcome_value, units, execution,
                      None if store is None else store / digest.hexdigest()[:16], progress)
-    objectives, eggs = ctx.judge(ctx.current, ctx.value_theta())
-    production, production_objective = float(eggs.mean()), float(objectives.mean())
+    production = Production(*ctx.judge(ctx.current, ctx.value_theta()))
     sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
           for n in LIMB_NAMES if n in ctx.weighted.names}
     rows = [summarise(d, [done[f"{d.name}_{j:03d}"] for j in range(settings.outcomes)],
-                      settings, production, production_objective, sd)
+                      settings, production, sd)
             for d in candidates]
     best, largest = recommend(rows)
     return {"candidates": rows, "recommended": best, "largest_evsi": largest,
             "current_plan_temperature_c": ctx.current.temperature_c.tolist(),
             "current_plan_light_h": ctx.current.light_h.tolist(),
-            "production_egg_mass_mg": production,
-            "production_objective": production_objective,
+            "production_egg_mass_mg": float(production.egg_mass_mg.mean()),
+            "production_objective": float(production.objective.mean()),
             "weighted_draws": len(ctx.weighted), "outcome_draws": len(ctx.outcome_draws),
             "mode": settings.ocp.mode, "alpha": settings.ocp.alpha,
-            "outcomes": list(done.values())}
+            # The CIs hold the current plan u0 and its planning cages fixed (SPEC section 10).
+            "intervals_conditional_on": "the current plan and its planning cages",
+            # Each unit without its per-cage values (thousands of numbers per outcome).
+            "outcomes": [{key: v for key, v in unit.items() if key != "valuation"}
+                         for unit in done.values()]}

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import InputError
+from ..core.estimates import mean_ci
 from ..core.io import read_text
 from ..core.parallel import SERIAL, Execution, run_units
 from ..inference.posterior import ParameterDraws
@@ -122,8 +123,6 @@ def _bins(value: np.ndarray, gain: np.ndarray, atom: float | None) -> list[dict]
     """Equal-count bins of ``value`` with the mean gain and its 95 % t interval (draws
     taken as independent: NUTS draws are nearly so, and the interval is a guide); the
     draws at ``atom`` (the model's bound) are a bin of their own."""
-    from scipy import stats
-
     at = np.zeros(value.size, bool) if atom is None else value >= atom - 1e-9
     inner = value[~at]
     parts = []
@@ -141,11 +140,11 @@ def _bins(value: np.ndarray, gain: np.ndarray, atom: float | None) -> list[dict]
         g = gain[members]
         if g.size == 0:
             continue
-        half = (float(stats.t.ppf(0.975, g.size - 1) * g.std(ddof=1) / np.sqrt(g.size))
-                if g.size > 1 else float("nan"))
+        est = mean_ci(g)
         rows.append({"low": low, "high": high, "centre": float(np.median(value[members])),
-                     "n": int(g.size), "at_bound": bound, "gain_mean": float(g.mean()),
-                     "gain_ci": [float(g.mean() - half), float(g.mean() + half)]})
+                     "n": int(g.size), "at_bound": bound, "gain_mean": est.value,
+                     "gain_ci": list(est.ci) if est.ci is not None else
+                     [float("nan"), float("nan")]})
     return rows
 
 
@@ -224,7 +223,8 @@ def decision_sensitivity(gain: np.ndarray, drivers: dict[str, np.ndarray],
 
 @dataclass(frozen=True)
 class PairedDifference:
-    """Mean of paired differences with a normal 95 % confidence interval."""
+    """Mean of paired differences with its Student's t 95 % confidence interval
+    (:func:`~bsf_robust.core.estimates.mean_ci`: EVPI is a mean over a few draws)."""
 
     mean: float
     ci_low: float
@@ -233,9 +233,9 @@ class PairedDifference:
 
     @classmethod
     def of(cls, differences: np.ndarray) -> PairedDifference:
-        d = np.asarray(differences, dtype=float)
-        half = 1.96 * d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
-        return cls(float(d.mean()), float(d.mean() - half), float(d.mean() + half), int(d.size))
+        est = mean_ci(differences)
+        low, high = est.ci if est.ci is not None else (float("nan"), float("nan"))
+        return cls(est.value, low, high, est.n)
 
 
 @dataclass

@@ -31,6 +31,7 @@ import numpy as np
 from scipy import stats
 
 from ..core.errors import InputError, NumericalError
+from ..core.estimates import Estimate, mean_ci
 from ..inference.posterior import ParameterDraws
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
@@ -74,39 +75,20 @@ def level_draws(draws: ParameterDraws, params: ParameterSet, cage: Cage, schedul
     return eggs.reshape(rows.size, nodes) @ (weights / weights.sum())
 
 
-@dataclass(frozen=True)
-class Estimate:
-    """A Monte Carlo estimate with its 95 % confidence interval."""
-
-    value: float
-    ci: tuple[float, float]
-    n: int
-
-    def contains(self, x: float) -> bool:
-        """``x`` inside the CI, up to rounding (a CI of zero width, identical values, would
-        otherwise miss the same mean summed in another order)."""
-        slack = 1e-9 * max(abs(x), 1.0)
-        return self.ci[0] - slack <= x <= self.ci[1] + slack
-
-
 def estimate(values: np.ndarray, mode: str, alpha: float, seed: int,
              n_boot: int = 1000) -> Estimate:
-    """The OCP's risk measure of ``values`` with a 95 % CI: normal for the mean, a seeded
-    percentile bootstrap for CVaR and the maximum (no closed form for either)."""
+    """The OCP's risk measure of ``values`` with a 95 % CI: Student's t for the mean
+    (:func:`~bsf_robust.core.estimates.mean_ci`), a seeded percentile bootstrap for CVaR
+    and the maximum (no closed form for either)."""
     values = np.asarray(values, dtype=float)
-    value = risk_measure(values, mode, alpha)
     if mode in ("nominal", "mean"):
-        half = 1.96 * values.std(ddof=1) / np.sqrt(values.size)
-        return Estimate(value, (value - half, value + half), values.size)
+        return mean_ci(values)
+    value = risk_measure(values, mode, alpha)
     rng = np.random.default_rng([seed, 11])
     boot = [risk_measure(values[rng.integers(0, values.size, values.size)], mode, alpha)
             for _ in range(n_boot)]
     low, high = np.quantile(boot, [0.025, 0.975])
     return Estimate(value, (float(low), float(high)), values.size)
-
-
-def mean_estimate(values: np.ndarray) -> Estimate:
-    return estimate(values, "mean", 1.0, 0)
 
 
 @dataclass(frozen=True)
@@ -265,11 +247,11 @@ def validate(schedule: Schedule, in_sample: np.ndarray, held_out: np.ndarray,
     chance_in = chance_out = None
     if settings.min_egg_mass_mg is not None:
         chance_in = float(np.mean(eggs_in >= settings.min_egg_mass_mg))
-        chance_out = mean_estimate((eggs_out >= settings.min_egg_mass_mg).astype(float))
+        chance_out = mean_ci((eggs_out >= settings.min_egg_mass_mg).astype(float))
     return Validation(len(in_sample), risk_measure(obj_in, settings.mode, settings.alpha),
                       float(eggs_in.mean()),
                       estimate(obj_out, settings.mode, settings.alpha, seed),
-                      mean_estimate(eggs_out),
+                      mean_ci(eggs_out),
                       tuple(float(q) for q in np.percentile(eggs_out, [5, 95])), chance_in,
                       chance_out)
 

@@ -4,11 +4,16 @@ The census of one running cage (days 0..d observed; the climate of day d, the la
 the decision and is ignored) updates the posterior of the earlier cages. Fast path,
 importance reweighting: draw i's weight is this cage's likelihood (the observation model,
 :meth:`bsf_robust.model.observation.ObservationPairs.log_likelihood`) with its own cage
-effect integrated by Monte Carlo, ``w_i = mean_m L(theta_i, u_im)``, ``u_im`` standard
-normal (``--cage-effect-samples`` M per draw). The updated predictive of this cage is drawn
-by sampling-importance-resampling: a draw by its weight, then its cage effect among M fresh
-ones by their likelihoods (so copies of one draw are distinct cages). The effective sample
-size ``(sum w)^2 / sum w^2`` is reported; below ``--min-ess`` the replanning stage
+effect integrated by quadrature, ``w_i = int L(y | theta_i, exp(sd_i z)) phi(z) dz``
+(:class:`bsf_robust.inference.predictive.EffectIntegral`, as the design step and
+leave-one-cage-out: the census simulated at ``--effect-nodes`` effects per draw, its
+log-likelihood splined in z and summed on a grid of 0.01). A few days of eggs pin the
+effect to about a tenth of its prior sd, a peak Monte Carlo over the prior's effects misses
+for an outlying cage. The updated predictive of this cage is drawn by
+sampling-importance-resampling: a draw by its weight, then its cage effect from its exact
+conditional ``p(z | y, theta_i)`` on that grid (copies of one draw are distinct cages). The
+effective sample size ``(sum w)^2 / sum w^2`` of the draws' weights is reported (identical
+draws: their number); below ``--min-ess`` the replanning stage
 (:mod:`bsf_robust.workflow.stages.replanning`) recalibrates with the cage instead.
 """
 
@@ -22,9 +27,10 @@ from scipy.special import logsumexp
 
 from ..core.errors import InputError, NumericalError
 from ..inference.posterior import ParameterDraws, noise_draws
+from ..inference.predictive import EffectIntegral
 from ..inference.priors import EGG_SIGMA_NAME
-from ..model.census import CensusData, Experiment
-from ..model.observation import OBSERVED_COLUMNS, NoiseDraws, ObservationPairs, measure
+from ..model.census import CensusData, Experiment, ExperimentDesign
+from ..model.observation import OBSERVED_COLUMNS, NoiseDraws
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
 from ..model.simulate import DEFAULT_THREADS, BatchSimulator
@@ -65,64 +71,32 @@ def running_cage(census: CensusData, name: str | None, n_days: int) -> Experimen
     return exp
 
 
-def cage_log_likelihood(exp: Experiment, draws: ParameterDraws, params: ParameterSet,
-                        noise: NoiseDraws, threads: int = DEFAULT_THREADS) -> np.ndarray:
-    """log L of the running cage's census under each draw (its cage effect applied) with
-    that draw's ``noise``, the draws simulated over ``threads``."""
-    pairs = ObservationPairs.of(CensusData((exp,), source=exp.name))
-    states = BatchSimulator(exp.n_days, threads=threads).run(draws.theta(params, exp.cage),
-                                                             exp.schedule)
-    levels = measure(states).reshape(len(draws), -1)  # day-major, as ObservationPairs
-    return pairs.log_likelihood(levels, noise.egg_sigma_log, noise.death_dispersion)
-
-
 def importance_update(exp: Experiment, draws: ParameterDraws, noise: NoiseDraws,
-                      params: ParameterSet, samples: int, seed: int,
+                      params: ParameterSet, nodes: int, seed: int,
                       threads: int = DEFAULT_THREADS) -> Update:
-    """The fast path: posterior draws reweighted by this cage's likelihood under each
-    draw's ``noise``, its own cage effect integrated over ``samples`` standard-normal
-    effects per draw (simulated over ``threads``)."""
-    n = len(draws)
-    rng = np.random.default_rng([seed, 9])
-    each = np.repeat(np.arange(n), samples)
-
-    def loglik(rows: ParameterDraws, rows_noise: NoiseDraws, z: np.ndarray) -> np.ndarray:
-        """log L of draw i of ``rows`` as the cage with effect z[i, m]: (n, samples)."""
-        cages = rows.subset(each).with_cage_effects(z.ravel(), draws.source)
-        return cage_log_likelihood(exp, cages, params, rows_noise.subset(each),
-                                   threads).reshape(n, samples)
-
-    log_w = logsumexp(_finite(loglik(draws, noise, rng.standard_normal((n, samples)))),
-                      axis=1) - np.log(samples)
+    """The fast path (module docstring): posterior draws reweighted by this cage's
+    likelihood under each draw's ``noise``, its own cage effect integrated by quadrature
+    (:class:`EffectIntegral`, the census simulated at ``nodes`` effects per draw over
+    ``threads``), then resampled, each copy with its effect drawn from its exact
+    conditional."""
+    design = ExperimentDesign(exp.name, exp.cage, exp.schedule)
+    integral = EffectIntegral.of(design, draws, params, nodes, threads)
+    log_joint = integral.log_joint(exp.observations().T, noise.egg_sigma_log,
+                                   noise.death_dispersion)
+    log_w = logsumexp(log_joint, axis=1)
     if not np.isfinite(log_w).any():
         raise NumericalError(f"no posterior draw can produce the census of '{exp.name}' "
                              "(every weight is zero): check the census, or recalibrate")
     weights = np.exp(log_w - log_w.max())
     weights /= weights.sum()
     ess = float(1.0 / (weights ** 2).sum())
-    # Sampling-importance-resampling: a draw by its weight, then its cage effect among
-    # `samples` fresh ones by their likelihood (a row with none finite: uniformly).
-    chosen = rng.choice(n, size=n, p=weights)
-    z = rng.standard_normal((n, samples))
-    fresh = draws.subset(chosen)
-    ll = _finite(loglik(fresh, noise.subset(chosen), z))
-    ll = np.where(np.isfinite(ll).any(axis=1, keepdims=True), ll, 0.0)
-    p = np.exp(ll - ll.max(axis=1, keepdims=True))
-    pick = np.array([rng.choice(samples, p=row / row.sum()) for row in p])
-    updated = fresh.with_cage_effects(
-        z[np.arange(n), pick],
+    rng = np.random.default_rng([seed, 9])
+    chosen = rng.choice(len(draws), size=len(draws), p=weights)
+    updated = draws.subset(chosen).with_cage_effects(
+        integral.draw_effects(log_joint, chosen, rng),
         f"{draws.source}, updated with '{exp.name}' days 0..{exp.n_days} (importance "
         f"reweighting, effective sample size {ess:.0f})")
-    return Update(updated, "importance", ess, n, weights)
-
-
-def _finite(log_likelihood: np.ndarray) -> np.ndarray:
-    """Log-likelihoods with NaN and +inf (a draw whose states overflow) as -inf: such a
-    draw cannot have produced the census, so its weight is 0 (one NaN would make every
-    normalised weight NaN)."""
-    return np.where(np.isfinite(log_likelihood), log_likelihood, -np.inf)
-
-
+    return Update(updated, "importance", ess, len(draws), weights)
 
 
 def updated_centre(draws: ParameterDraws, params: ParameterSet) -> ParameterSet:

@@ -44,7 +44,7 @@ class LimbPrior:
     (:func:`bsf_robust.model.equations.logan_t_let_max`) and ``margin`` lognormal with sigma_log
     ``scale`` around the parameter set's margin. Positivity then holds by construction: a
     prior truncated at ``T_max`` (the first design) put the density's edge where the curve
-    breaks and made NUTS take four times as many steps (README, calibration).
+    breaks and made NUTS take four times as many steps (docs/results.md, calibration).
     """
 
     name: str

@@ -256,7 +256,7 @@ def _optimize(settings: OptimizeSettings, args, say) -> None:
     from .stages import run_optimize
 
     params = _params(args)
-    robust = settings.ocp.mode != "nominal"
+    robust = settings.ocp.mode not in ("nominal", None)  # None: cvar given --posterior
     draws = _draws(args, params, say) if robust or args.posterior else None
     clock = time.perf_counter()
     artefact = run_optimize(settings, params, draws,
@@ -365,11 +365,17 @@ def _compare(settings: CompareSettings, args, say) -> None:
     artefact.save(args.out, time.perf_counter() - clock)
     discard_partial(Path(args.out))
     s = artefact.summary
+    # k>0.7: PSIS-LOO's cells; LOCO k: the largest k-hat of a held-out cage's score (and how
+    # many cages were refitted); a row whose ranking score has a k-hat above 0.7 is marked.
     print(f"{'model':>22} {'elpd':>9} {'se':>6} {'diff':>7} {'dse':>6} {'k>0.7':>5} "
-          f"{'90% band':>8}   ({s['method']}; PSIS-LOO's k over {s['cells']} cells)")
+          f"{'LOCO k':>6} {'refits':>6} {'90% band':>8}   ({s['method']}; PSIS-LOO's k over "
+          f"{s['cells']} cells)")
     for m in s["models"]:
+        loco = ("     -      -" if m["loco_khat_max"] is None else
+                f"{m['loco_khat_max']:6.2f} {m['loco_refits']:6d}")
         print(f"{m['name']:>22} {m['elpd']:9.1f} {m['se']:6.1f} {m['elpd_diff']:7.1f} "
-              f"{m['dse']:6.1f} {m['n_high_k']:5d} {m['coverage90']:8.0%}")
+              f"{m['dse']:6.1f} {m['n_high_k']:5d} {loco} {m['coverage90']:8.0%}"
+              + ("" if m["reliable"] else "   unreliable"))
     print(f"{s['verdict']}; wrote {args.out}/")
 
 
@@ -515,26 +521,29 @@ COMMANDS: tuple[Command, ...] = (
             "on cages it was not fitted to. Writes design.json (EVSI with 95 % CIs, "
             "information gain, cost and net value per candidate; recommended), design.csv "
             "(the recommended experiment as the census sheet a lab fills in) and design.png "
-            "(SPEC section 10). Units run serially, on --workers or on --scheduler; finished "
+            "(SPEC section 10). Units run on every core by default, on --workers or on "
+            "--scheduler; finished "
             "ones wait in <out>.partial/ so an interrupted study resumes.",
             DesignSettings, {"posterior": True, "candidates": False, "params": False},
             _design,
             "Example:\n  bsf-robust design --posterior runs/posterior --outcomes 32 "
-            "--workers 2 --out runs/design\n  then run design.csv's cage, append it to the "
+            "--out runs/design\n  then run design.csv's cage, append it to the "
             "census, calibrate and optimize"),
     Command("compare", "model criticism: which observation model the census supports",
             "Calibrate model variants on one census (binomial or beta-binomial deaths, with "
             "or without cage effects) and rank them by the expected log predictive density "
             "of data they were not fitted to: PSIS-LOO over census cells, and "
-            "leave-one-cage-out refits (the honest score for the next cage). Writes "
-            "compare.json (per model: elpd, se, elpd_diff, dse, Pareto k, the 90 % band's "
-            "coverage; best; method), compare.png (az.plot_compare) and each model's "
-            "posterior folder under models/ (SPEC section 11). Refits run serially, on "
-            "--workers or on --scheduler; finished ones wait in <out>.partial/.",
+            "leave-one-cage-out (the honest score for the next cage), warm from each "
+            "model's posterior, refitting only the cages whose k-hat says its draws cannot "
+            "stand in. A verdict resting on a k-hat above 0.7 is never clear. Writes "
+            "compare.json (per model: elpd, se, elpd_diff, dse, Pareto k, LOCO k-hat, the "
+            "90 % band's coverage; best; method), compare.png (az.plot_compare) and each "
+            "model's posterior folder under models/ (SPEC section 11). Refits run serially, "
+            "on --workers or on --scheduler; finished ones wait in <out>.partial/.",
             CompareSettings, {"data": True, "params": False}, _compare,
             "Example:\n  bsf-robust compare --data data/synthetic/census.csv --out "
-            "runs/compare\n  (4 models x (1 + 8 refits) default calibrations: about an "
-            "hour on 2 cores; --method loo: minutes)"),
+            "runs/compare\n  (4 default calibrations, about 25 minutes on 2 cores, then "
+            "leave-one-cage-out, about 6 more; benchmarks/compare_loco.json)"),
     Command("evaluate", "compare schedules out of sample on held-out posterior draws",
             "Simulate the benchmark and each --schedule on posterior draws NOT used by any of "
             "the optimisations (read from the summary.json beside each schedule.csv): mean, "

@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ..core.errors import InputError, NumericalError
-from ..core.parallel import Execution
 from ..core.progress import steps as progress_steps
 from ..core.settings import Settings, option, to_dict
 from ..decisions.control import OCPSettings
-from ..decisions.design import DesignOCPSettings, DesignSettings
+from ..decisions.design import DesignExecution, DesignOCPSettings, DesignSettings
 from ..inference.priors import CalibrationSettings
 from .artefacts import Artefact, Manifest, freshness, input_hash
 from .report import ReportSettings
@@ -32,6 +31,7 @@ from .stages import (
     FitSettings,
     OptimizeSettings,
     PlanCageOptions,
+    PlanOCPSettings,
     SensitivitySettings,
 )
 
@@ -45,8 +45,11 @@ class PipelineSettings(Settings):
     data: str = option("data/synthetic/census.csv", "census data", metavar="CSV")
     params: str | None = option(None, "parameter set TOML (default: the paper's)",
                                 metavar="TOML")
-    out: str = option("runs/all", "run folder", metavar="DIR")
-    reports: str = option("reports", "report folder", metavar="DIR")
+    out: str | None = option(None, "run folder (off: runs/all, or runs/quick with --quick)",
+                             metavar="DIR")
+    reports: str | None = option(None, "report folder (off: reports, the committed report of "
+                                 "the full run; with --quick the run folder's report/, so a "
+                                 "quick run in a checkout leaves the tree clean)", metavar="DIR")
     seed: int = option(0, "seed of every random step")
     min_egg_mass_mg: float = option(200.0, "the chance-constrained plan's target: final egg "
                                     "mass at least M in --confidence of new cages (the "
@@ -56,6 +59,14 @@ class PipelineSettings(Settings):
                                     metavar="M")
     confidence: float = option(0.9, "probability of the chance-constrained plan's target",
                                above=0.0, below=1.0)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.out is None:
+            object.__setattr__(self, "out", "runs/quick" if self.quick else "runs/all")
+        if self.reports is None:
+            object.__setattr__(self, "reports", str(Path(self.out) / "report") if self.quick
+                               else "reports")
 
 
 #: The scenario plans of ``all`` besides the nominal one.
@@ -81,10 +92,14 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
     files = {"data": settings.data, "params": settings.params}
     params = {"params": settings.params}
     scenarios = 30 if quick else 100
+    # The operations decisions solve a plan per cycle length, cage or feed: quick, the mean
+    # over 10 new cages (a fifth of the CVaR multistart's time); default, optimize's default
+    # given a posterior, the CVaR plan. Either way over new cages, never the parameter set.
+    operations, ops_ocp = ("10", {"mode": "mean"}) if quick else (scenarios, {})
     validation = {"held_out": 200 if quick else 1000, "gap_replications": 2 if quick else 5}
     calibration = CalibrationSettings(draws=150, tune=150, chains=2, seed=seed) if quick else \
         CalibrationSettings(seed=seed)
-    return [
+    steps = [
         Step("data", "fit", FitSettings(parameters=("k_ovi", "gamma_f", "gamma_m"), starts=1),
              files),
         Step("calibrate", "calibrate", calibration, files),
@@ -104,33 +119,39 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
         Step("evaluate", "evaluate", EvaluateSettings(draws=400 if quick else None,
                                                       evpi_draws=5 if quick else 20, seed=seed),
              params, ("calibrate", "nominal", *PLANS)),
-        # Quick: the nominal plan of each N (judged on held-out new cages); default: the
-        # mean over the new cages, N up to three weeks.
+        # Quick: N up to two weeks; default: up to three weeks.
         Step("cycle", "optimize", OptimizeSettings(
-            OCPSettings(mode="nominal" if quick else "mean"), scenarios,
+            PlanOCPSettings(**ops_ocp), operations,
             cycle="4:14" if quick else "4:21", seed=seed + 3,
             held_out=validation["held_out"]), params, ("calibrate",)),
-        Step("room", "optimize", OptimizeSettings(OCPSettings(cage_starts=(0, 4, 8)),
-                                                  seed=seed + 4,
+        Step("room", "optimize", OptimizeSettings(PlanOCPSettings(cage_starts=(0, 4, 8),
+                                                                  **ops_ocp),
+                                                  operations, seed=seed + 4,
                                                   held_out=validation["held_out"]),
              params, ("calibrate",)),
-        Step("feeds", "optimize", OptimizeSettings(cage=PlanCageOptions(feed="auto"),
+        Step("feeds", "optimize", OptimizeSettings(PlanOCPSettings(**ops_ocp), operations,
+                                                   cage=PlanCageOptions(feed="auto"),
                                                    seed=seed + 5,
                                                    held_out=validation["held_out"]),
              params, ("calibrate",)),
-        # Quick: three outcomes per candidate and no refits (a refit model's compile and the
-        # census's Laplace mode, about 20 s per process, would be most of a quick step's
-        # time; its outcomes then count as untrusted);
-        # default: 16 outcomes on 2 workers (`bsf-robust design` takes 32).
+        # Quick: three outcomes per candidate, serially, and no refits (a refit model's
+        # compile and the census's Laplace mode, about 20 s per process, would be most of a
+        # quick step's time): the outcomes the full run would refit (its k-hat and ESS
+        # rule) are valued on their smoothed weights and counted untrusted;
+        # default: 16 outcomes on every core (`bsf-robust design` takes 32).
         Step("design", "design", DesignSettings(
             DesignOCPSettings(mode="mean"), outcomes=3, scenarios=10, draws=200,
-            max_khat=1e9, seed=seed) if quick else DesignSettings(outcomes=16, seed=seed,
-                                                    execution=Execution(workers=2)),
+            refit=False, seed=seed, execution=DesignExecution(workers=1)) if quick else
+             DesignSettings(outcomes=16, seed=seed),
              params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
              ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate",
               *OPERATIONS, "design")),
     ]
+    # optimize's --mode default depends on whether a posterior is given (the CVaR plan
+    # with one): settle it here, so each step's key is that of the settings it records.
+    return [replace(step, settings=step.settings.resolved("calibrate" in step.after))
+            if isinstance(step.settings, OptimizeSettings) else step for step in steps]
 
 
 def step_folder(step: Step, settings: PipelineSettings) -> Path:

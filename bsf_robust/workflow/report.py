@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ..core.errors import InputError
 from ..core.settings import Settings, describe, from_dict, option, to_dict
-from ..decisions.control import Economics, OCPSettings
+from ..decisions.control import Economics
 from ..decisions.design import DesignSettings
 from ..inference.priors import CAGE_SD_NAME, LIMB_NAMES, CalibrationSettings
 from ..model.parameters import paper_parameters
@@ -50,6 +50,9 @@ class ReportSettings(Settings):
     """What the report shows."""
 
     top_factors: int = option(8, "factors in the sensitivity table", minimum=1)
+    plan: str | None = option(None, "the plan the report recommends, by its label (nominal, "
+                              "mean, cvar0.1, ...; off: the CVaR plan, optimize's default "
+                              "given a posterior)", metavar="LABEL")
 
 
 @dataclass(frozen=True)
@@ -147,32 +150,65 @@ def _n(value, spec: str = ".6g") -> str:
     return "-" if value is None else format(value, spec)
 
 
-def _ci(d: dict, digits: int = 4) -> str:
-    return f"{d['ci_low']:.{digits}g} .. {d['ci_high']:.{digits}g}"
+def _ci(low: float, high: float, spec: str = ".4g") -> str:
+    """The report's one form of a confidence interval: "low .. high"."""
+    return f"{low:{spec}} .. {high:{spec}}"
 
 
 def _mean_ci(d: dict, spec: str = ".4g") -> str:
-    """A design figure ``{"mean", "ci": [low, high]}`` as "mean (low .. high)"."""
-    return f"{d['mean']:{spec}} ({d['ci'][0]:.3g} .. {d['ci'][1]:.3g})"
+    """A figure ``{"mean", "ci": [low, high]}`` as "mean (low .. high)"."""
+    return f"{d['mean']:{spec}} ({_ci(*d['ci'], spec=spec)})"
 
 
 def render(run: RunArtefacts, provenance: dict[str, str] | None = None,
            settings: ReportSettings = ReportSettings()) -> ReportArtefact:
-    """The report of a run, every number and setting from its artefacts."""
-    doc = _Doc()
-    post, sens, evaluation = run.posterior, run.sensitivity, run.evaluation
-    nominal = run.plans["nominal"]
-    cal = CalibrationSettings.of_manifest(post.manifest.settings)
-    sens_settings = from_dict(SensitivitySettings, sens.manifest.settings)
-    eval_settings = from_dict(EvaluateSettings, evaluation.manifest.settings)
-    plan_settings = {k: from_dict(OptimizeSettings, p.manifest.settings)
-                     for k, p in run.plans.items()}
-    ocp: OCPSettings = plan_settings["nominal"].ocp
-    integrator: Integrator = ocp.integrator
-    diag = post.diagnostics
-    const = post.idata.constant_data
-    voi = evaluation.value_of_information
+    """The report of a run, every number and setting from its artefacts: the plan to run
+    first, then one section per step (:class:`_Context` holds what several read)."""
+    doc, ctx = _Doc(), _Context.of(run)
+    _recommendation(doc, run, recommended_label(run, settings.plan))
+    _model_section(doc, ctx)
+    _data_section(doc, run)
+    _calibration_section(doc, run)
+    _sensitivity_section(doc, run, settings)
+    _reproduction_section(doc, ctx)
+    _plans_section(doc, run, ctx)
+    _evaluation_section(doc, run)
+    _operations(doc, run)
+    _design(doc, run)
+    _settings_section(doc, run)
+    return _assemble(doc, provenance or {}, settings)
 
+
+@dataclass(frozen=True)
+class _Context:
+    """What several sections read: the nominal plan's settings (horizon, integrator, cage),
+    the paper's parameters, the benchmark and nominal optimum simulated with them, and the
+    plans' economics."""
+
+    plan_settings: OptimizeSettings
+    paper: object
+    bench: object  # Trajectory of the benchmark under the paper's parameters
+    opt: object  # Trajectory of the nominal optimum
+    econ: Economics
+
+    @classmethod
+    def of(cls, run: RunArtefacts) -> _Context:
+        nominal = run.plans["nominal"]
+        plan_settings = from_dict(OptimizeSettings, nominal.manifest.settings)
+        ocp = plan_settings.ocp
+        sim, paper = Simulator(integrator=ocp.integrator), paper_parameters()
+        cage = plan_settings.cage.cage()
+        return cls(plan_settings, paper,
+                   sim.simulate(Schedule.benchmark(ocp.n_days), paper, cage),
+                   sim.simulate(nominal.schedule, paper, cage),
+                   Economics(**nominal.summary["economics"]))
+
+
+def _model_section(doc: _Doc, ctx: _Context) -> None:
+    """The model, the paper's ambiguities as decided, and the benchmark against the nominal
+    optimum."""
+    integrator: Integrator = ctx.plan_settings.ocp.integrator
+    cage_options = ctx.plan_settings.cage
     doc.section("model", "The model and its assumptions", f"""
 The adult black soldier fly life-cycle model of Kobelski et al.: young, active, mating,
 fertilised and old flies of both sexes, energy reserves, and temperature (Logan-10), light and
@@ -181,18 +217,21 @@ paper is ambiguous (SPEC section 2): mating pairs are counted once in each sex; 
 <code>mu = 1 - E/E0</code> with <code>E0 = N0</code>; stage rates normalised at 25 C; the other
 curves as printed. Integration: fixed-step {html.escape(integrator.method)} with
 {integrator.steps_per_day} steps per day. Plans are for a cage of N0 =
-{plan_settings['nominal'].cage.n0:g} pupae per sex with {html.escape(
-        plan_settings['nominal'].cage.feed)}.""")
-    sim, paper = Simulator(integrator=integrator), paper_parameters()
-    cage = plan_settings["nominal"].cage.cage()
-    bench = sim.simulate(Schedule.benchmark(ocp.n_days), paper, cage)
-    opt = sim.simulate(nominal.schedule, paper, cage)
+{cage_options.n0:g} pupae per sex with {html.escape(
+        cage_options.feed)}.""")
     doc.figure("benchmark_vs_optimum.png", png(
-        plot_trajectories, {"benchmark": bench, "nominal optimum": opt},
+        plot_trajectories, {"benchmark": ctx.bench, "nominal optimum": ctx.opt},
         title="benchmark vs nominal optimum (paper parameters)"),
         "Benchmark (25 C, 16 h) and the nominal optimum of the paper's OCP, simulated with "
         "the paper's parameters.")
 
+
+
+def _data_section(doc: _Doc, run: RunArtefacts) -> None:
+    """The census: where it came from (a banner for synthetic data), its climates and feeds,
+    and the least-squares data check per experiment."""
+    diag = run.posterior.diagnostics
+    const = run.posterior.idata.constant_data
     synthetic = any(line.startswith("generator: bsf-robust") for line in diag["provenance"])
     temps, lights = const["temperature_c"].values, const["light_h"].values
     banner = ("<b>Synthetic data</b>: this census was made by the project's own generator "
@@ -210,6 +249,14 @@ squares of {html.escape(', '.join(run.data_check.report['parameters']))}): egg n
               [[e["name"], _f(e["rmse_females"], 2), _f(e["rmse_males"], 2),
                 _f(e["rmse_egg_mass_mg"], 2)] for e in run.data_check.report["experiments"]])
 
+
+
+def _calibration_section(doc: _Doc, run: RunArtefacts) -> None:
+    """The calibration: model, priors, sampler diagnostics, what the data teach, the prior's
+    weight (az.psens), the figures and the plausibility against the literature."""
+    post = run.posterior
+    diag = post.diagnostics
+    cal = CalibrationSettings.of_manifest(post.manifest.settings)
     warnings = diag["warnings"]
     priors = diag.get("priors", {})
     model = ("the curve upper limbs fixed at the parameter set" if cal.fixed_curves else
@@ -282,6 +329,12 @@ predictive with observation noise (the noise-free model band holds
     if "plausibility" in diag:  # runs calibrated before it was recorded have none
         _plausibility(doc, diag["plausibility"])
 
+
+
+def _sensitivity_section(doc: _Doc, run: RunArtefacts, settings: ReportSettings) -> None:
+    """The Sobol or Morris ranking of the final egg mass."""
+    sens = run.sensitivity
+    sens_settings = from_dict(SensitivitySettings, sens.manifest.settings)
     key = "ST" if sens.method == "sobol" else "mu_star"
     space = (f"each of the 12 dynamic parameters uniform on &plusmn;{sens_settings.spread:.0%} "
              "of its value" if sens_settings.space == "parameters" else
@@ -304,6 +357,12 @@ predictive with observation noise (the noise-free model band holds
     doc.figure("sensitivity_time_resolved.png", sens.figures["time_resolved.png"],
                f"{key} of cumulative egg mass on each day.")
 
+
+
+def _reproduction_section(doc: _Doc, ctx: _Context) -> None:
+    """Table III of the paper against this implementation."""
+    ocp, bench, opt = ctx.plan_settings.ocp, ctx.bench, ctx.opt
+    nominal_schedule = opt.schedule
     doc.section("reproduction", "Paper reproduction",
                 "Table III of the paper (quoted) against this implementation (paper "
                 "parameters, the run's integrator).")
@@ -312,17 +371,24 @@ predictive with observation noise (the noise-free model band holds
         ["ours: benchmark", _f(bench.schedule.sum_temperature_cd),
          _f(bench.schedule.sum_light_h), _f(bench.egg_mass_mg_final),
          bench.day_egg_mass_reaches(400)],
-        ["ours: nominal optimum", _f(nominal.schedule.sum_temperature_cd),
-         _f(nominal.schedule.sum_light_h), _f(opt.egg_mass_mg_final),
+        ["ours: nominal optimum", _f(nominal_schedule.sum_temperature_cd),
+         _f(nominal_schedule.sum_light_h), _f(opt.egg_mass_mg_final),
          opt.day_egg_mass_reaches(400)]])
 
-    econ = Economics(**nominal.summary["economics"])
+
+
+def _plans_section(doc: _Doc, run: RunArtefacts, ctx: _Context) -> None:
+    """Every plan beside the recommended one: in sample and held out, energy, validation and
+    what drives each."""
+    ocp, econ, evaluation = ctx.plan_settings.ocp, ctx.econ, run.evaluation
+    voi = evaluation.value_of_information
     modes = "; ".join(f"<code>{html.escape(k)}</code>: {_describe_plan(p)}"
                       for k, p in run.plans.items())
-    doc.section("plan", "The plans", f"""
-One {ocp.n_days}-day schedule per mode ({modes}). In-sample egg mass is what each plan was
-optimised on; the held-out columns simulate every schedule on the same
-{voi['held_out_draws']} posterior draws that no optimisation used, so they compare like with
+    doc.section("plan", "The plans compared", f"""
+The recommended plan beside the others: one {ocp.n_days}-day schedule per mode
+({modes}). In-sample egg mass is what each plan was optimised on; the held-out columns
+simulate every schedule on the same {voi['held_out_draws']} posterior draws that no
+optimisation used, so they compare like with
 like. Energy and cost with <code>Economics</code>: {econ.ua_w_per_k:g} W/K cage, cooling COP
 {econ.cop_cooling:g}, {econ.light_w:g} W light, {econ.price_eur_per_kwh:.2f} EUR/kWh, ambient
 {econ.T_amb:g} C.""")
@@ -342,9 +408,16 @@ like. Energy and cost with <code>Economics</code>: {econ.ua_w_per_k:g} W/K cage,
     doc.figure("evaluate_schedules.png", evaluation.figures["schedules.png"],
                "Benchmark, nominal and robust schedules.")
     _plan_validation(doc, run)
-    _plan_drivers(doc, run, paper)
-    _daily_table(doc, run, econ)
+    _plan_drivers(doc, run, ctx.paper)
 
+
+
+def _evaluation_section(doc: _Doc, run: RunArtefacts) -> None:
+    """Every schedule on the same held-out draws: distribution, VSS and EVPI, and what the
+    gains rest on."""
+    evaluation = run.evaluation
+    voi = evaluation.value_of_information
+    eval_settings = from_dict(EvaluateSettings, evaluation.manifest.settings)
     evpi_n = len(voi.get("evpi_draw_indices", []))
     doc.section("evaluation", "Out of sample: egg mass against the benchmark", f"""
 Every schedule simulated on {voi['held_out_draws']} posterior draws not used by any
@@ -357,7 +430,8 @@ the robust schedule, with 95 % confidence intervals.""")
          _f(v["prob_beats_benchmark"], 2), _f(v["sum_temperature_cd"], 0),
          _f(v["sum_light_h"], 0)] for k, v in evaluation.stats.items()])
     doc.table(["quantity", "estimate", "95 % CI", "draws"], [
-        [f"{label.upper()} {k}", f"{d['mean']:.4g}", _ci(d), d["n"]]
+        [f"{label.upper()} {k}", f"{d['mean']:.4g}", _ci(d["ci_low"], d["ci_high"]),
+         d["n"]]
         for label in ("vss", "evpi") for k, d in voi[label].items()])
     doc.figure("evaluate_egg_mass_distributions.png",
                evaluation.figures["egg_mass_distributions.png"],
@@ -366,9 +440,11 @@ the robust schedule, with 95 % confidence intervals.""")
                "Egg mass over time on held-out draws (median, 25-75 % and 5-95 % bands).")
     _decision_sensitivity(doc, evaluation)
 
-    _operations(doc, run)
-    _design(doc, run)
 
+
+def _settings_section(doc: _Doc, run: RunArtefacts) -> None:
+    """Versions, the source hash and every setting of every step."""
+    post, sens, evaluation = run.posterior, run.sensitivity, run.evaluation
     versions = {p: version(p) for p in ("bsf-robust", "casadi", "numpy", "scipy", "pymc",
                                         "arviz", "SALib", "matplotlib")}
     doc.section("settings", "Settings and versions", f"""
@@ -383,7 +459,6 @@ Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v i
         [step, name, value, meaning] for step, artefact in steps
         for name, value, meaning in describe(from_dict(SETTINGS_OF[artefact.manifest.stage],
                                                        artefact.manifest.settings))])
-    return _assemble(doc, provenance or {}, settings)
 
 
 def _prior_posterior_rows(post: PosteriorArtefact) -> list[list[str]]:
@@ -444,10 +519,13 @@ The plans above hedge where the data do not reach. Each candidate experiment bel
 of {settings.cage.n0:g} + {settings.cage.n0:g} flies with {html.escape(settings.cage.feed)},
 {settings.days} days) was simulated {settings.outcomes} times from the posterior predictive of
 a new cage; each outcome's posterior (importance weights, Pareto-smoothed; a Laplace refit where
-k-hat > {settings.max_khat:g}) re-optimised the {html.escape(s['mode'])} plan over
-{settings.scenarios} new cages, valued against the current plan on other cages. EVSI is the
-mean gain (the current plan's value less the re-optimised one's, so positive is better) with
-its 95 % CI over the outcomes, in egg mass and in the expected objective (the paper's loss:
+k-hat > {settings.max_khat:g} or the effective sample size is below {settings.min_ess:g}
+{"" if settings.refit else "(refits off in this run: such outcomes count as untrusted)"})
+re-optimised the {html.escape(s['mode'])} plan over {settings.scenarios} new cages, valued
+against the current plan on other cages. EVSI is the mean gain (the current plan's value less
+the re-optimised one's, so positive is better) with its 95 % CI over the outcomes and the
+valuation cages they share (a bootstrap of those cages; conditional on the current plan), in
+egg mass and in the expected objective (the paper's loss:
 eggs of every day and the climate's effort); the net value counts {settings.future_cages}
 future cages' expected gain against what the experiment's cage does not give as a
 production cage ({s['production_egg_mass_mg']:.1f} mg, objective
@@ -463,7 +541,7 @@ value in the objective.
                "max k-hat", "refits (untrusted)", "failed plans"], [
         [r["name"], f"{max(r['temperature_c']):g}",
          _mean_ci(r["evsi_egg_mass_mg"], ".2f"), _mean_ci(r["evsi_mean_objective"]),
-         _f(r["information_gain"].get("T_let_egg"), 3), _f(r["cost_egg_mass_mg"]),
+         _n(r["information_gain"].get("T_let_egg"), ".3f"), _f(r["cost_egg_mass_mg"]),
          f"{r['cost_objective']:.4g}", _mean_ci(r["net_value_objective"]),
          _f(r["max_khat"], 2), f"{r['refits']}/{r['outcomes']} ({r['untrusted']})",
          str(r["failed_plans"])]
@@ -512,11 +590,9 @@ where a posterior is at hand.""")
               "the parameter set")
         held_text = "" if held is None else (
             f"; on {s['held_out']['draws']} held-out new cages {held['egg_mass_per_cage_day']:.1f}"
-            f" (95 % CI {held['egg_mass_per_cage_day_ci'][0]:.1f} .. "
-            f"{held['egg_mass_per_cage_day_ci'][1]:.1f}; 5-95 % of cages "
-            f"{held['egg_mass_per_cage_day_band'][0]:.1f} .. "
-            f"{held['egg_mass_per_cage_day_band'][1]:.1f}) against the benchmark climate's best "
-            f"cycle ({bench['held_out']['cycle_days']} days) "
+            f" (95 % CI {_ci(*held['egg_mass_per_cage_day_ci'], spec='.1f')}; 5-95 % of "
+            f"cages {_ci(*held['egg_mass_per_cage_day_band'], spec='.1f')}) against the "
+            f"benchmark climate's best cycle ({bench['held_out']['cycle_days']} days) "
             f"{bench['held_out']['egg_mass_per_cage_day']:.1f}")
         doc.paragraph(
             f"Cycle length: {s['mode']} plans for N = {s['cycle_search'][0]['cycle_days']}.."
@@ -538,8 +614,7 @@ where a posterior is at hand.""")
             [r["cycle_days"], _n(r["egg_mass_mg"], ".1f"), _n(r["egg_mass_per_cage_day"], ".2f"),
              "-" if r.get("held_out", {}).get("egg_mass_per_cage_day") is None else
              f"{r['held_out']['egg_mass_per_cage_day']:.2f} "
-             f"({r['held_out']['egg_mass_per_cage_day_band'][0]:.1f} .. "
-             f"{r['held_out']['egg_mass_per_cage_day_band'][1]:.1f})",
+             f"({_ci(*r['held_out']['egg_mass_per_cage_day_band'], spec='.1f')})",
              _f(r["benchmark_egg_mass_per_cage_day"], 2), html.escape(r["solver_status"]),
              _n(r["solve_seconds"], ".2f")] for r in s["cycle_search"]])
     room = ops.get("room")
@@ -587,20 +662,19 @@ def _plan_validation(doc: _Doc, run: RunArtefacts) -> None:
         inside = out["objective_ci"][0] <= s["in_sample"]["objective"] <= out["objective_ci"][1]
         rows.append([label, s["n_scenarios"] if s["mode"] != "nominal" else "parameter set",
                      f"{s['in_sample']['objective']:.6g}",
-                     f"{out['objective']:.6g} ({out['objective_ci'][0]:.6g} .. "
-                     f"{out['objective_ci'][1]:.6g})", "yes" if inside else "no",
-                     _f(s["in_sample"]["egg_mass_mg"]),
-                     f"{out['egg_mass_mg']:.1f} ({out['egg_mass_mg_ci'][0]:.1f} .. "
-                     f"{out['egg_mass_mg_ci'][1]:.1f})",
+                     f"{out['objective']:.6g} ({_ci(*out['objective_ci'], spec='.6g')})",
+                     "yes" if inside else "no", _f(s["in_sample"]["egg_mass_mg"]),
+                     f"{out['egg_mass_mg']:.1f} ({_ci(*out['egg_mass_mg_ci'], spec='.1f')})",
                      "-" if "egg_mass_mg_posterior_90" not in out else
-                     "{:.1f} .. {:.1f}".format(*out["egg_mass_mg_posterior_90"]),
+                     _ci(*out["egg_mass_mg_posterior_90"], spec=".1f"),
                      "-" if not gap else "n/a" if not gap["available"] else
                      f"{gap['estimate']:.3g} (<= {gap['ci_high']:.3g})",
                      "-" if ext["days_outside"] is None else ext["days_outside"],
                      "-" if ext["max_excess_c"] is None else _f(ext["max_excess_c"])])
         growth += [[label, g["scenarios"], f"{g['in_sample_objective']:.6g}",
-                    f"{g['held_out_objective']:.6g} ({g['held_out_objective_ci'][0]:.6g} .. "
-                    f"{g['held_out_objective_ci'][1]:.6g})", "yes" if g["inside_ci"] else "no",
+                    f"{g['held_out_objective']:.6g} "
+                    f"({_ci(*g['held_out_objective_ci'], spec='.6g')})",
+                    "yes" if g["inside_ci"] else "no",
                     _f(g["solve_seconds"], 1)] for g in s.get("scenario_growth", [])]
         chance = s.get("chance")
         if chance:
@@ -672,14 +746,74 @@ def _plan_drivers(doc: _Doc, run: RunArtefacts, base) -> None:
                "temperature.")
 
 
-def _daily_table(doc: _Doc, run: RunArtefacts, econ: Economics) -> None:
-    """The daily climate of the plan to run (the CVaR plan if there is one, else the
-    first scenario plan, else the nominal), with its energy and cost."""
+def recommended_label(run: RunArtefacts, asked: str | None) -> str:
+    """The plan the report recommends: ``asked`` (ReportSettings.plan) if given, else the
+    CVaR plan (``optimize``'s default given a posterior), else the first scenario plan, else
+    the nominal one."""
+    if asked is not None:
+        if asked not in run.plans:
+            raise InputError(f"--plan {asked}: the run has no such plan (it has "
+                             f"{', '.join(run.plans)})", run.folder)
+        return asked
+    return next((k for k in run.plans if k.startswith("cvar")),
+                next((k for k in run.plans if k != "nominal"), "nominal"))
+
+
+def _recommendation(doc: _Doc, run: RunArtefacts, label: str) -> None:
+    """The report's opening: the plan to run, why (its held-out eggs against the
+    benchmark's, what its gain rests on, how far it leaves the data, what the design step
+    would change) and the daily table a climate controller is programmed from."""
+    plan, stats = run.plans[label], run.evaluation.stats
+    s, held, bench = plan.summary, stats.get(label), stats["benchmark"]
+    why = [f"It is the {html.escape(_describe_plan(plan))}."]
+    if held is not None:
+        why.append(f"On {run.evaluation.value_of_information['held_out_draws']} new cages no "
+                   f"plan was optimised on, it lays {held['mean']:.1f} mg on average against "
+                   f"the benchmark's {bench['mean']:.1f} ({held['mean'] / bench['mean'] - 1:+.1%})"
+                   f"; one cage in 20 lays less than {held['p05']:.1f} mg (its p05) against "
+                   f"the benchmark's {bench['p05']:.1f}; it beats the benchmark in "
+                   f"{held['prob_beats_benchmark']:.0%} of cages.")
+    if "held_out" in s:
+        out = s["held_out"]
+        level = out.get("egg_mass_mg_posterior_90")
+        own = _mean_ci({"mean": out["egg_mass_mg"], "ci": out["egg_mass_mg_ci"]}, ".1f")
+        why.append(f"Its own validation: {own} mg on its held-out new cages" + (
+                       f"; what the census leaves open about that level, its posterior 90 % "
+                       f"interval: {_ci(*level, spec='.1f')} mg." if level else "."))
+    rests = (held or {}).get("decision_sensitivity") or {}
+    if "sentence" in rests:
+        why.append(f"What its gain rests on: {html.escape(rests['sentence'])}.")
+    ext = s["extrapolation"]
+    if ext["days_outside"]:
+        low, high = ext["data_temperature_range_c"]
+        why.append(f"It spends {ext['days_outside']} day(s) outside the data's {low:g}-{high:g} "
+                   f"C, up to {ext['max_excess_c']:.1f} C beyond: there it rests on the "
+                   "prior of the curves' fall-off.")
+    if run.design is not None:
+        d = run.design.summary
+        best = next((c for c in d["candidates"] if c["name"] == d["recommended"]), None)
+        untrusted = "" if best is None or not best["untrusted"] else (
+            f" ({best['untrusted']} of its {best['outcomes']} outcomes rest on weights the "
+            "design step does not trust)")
+        why.append(
+            f"The design step recommends the experiment <b>{html.escape(best['name'])}</b>: "
+            f"for its own {html.escape(d['mode'])} plan, an expected gain of "
+            f"{_mean_ci(best['evsi_egg_mass_mg'], '.2f')} mg per future cage and a net value "
+            f"for {best['future_cages']} cages of {_mean_ci(best['net_value_objective'])} in "
+            f"the expected objective (above 0: worth running){untrusted}; run it, calibrate again "
+            "and this plan may change." if best is not None else
+            "The design step finds no experiment whose net value lies above 0 with "
+            "confidence: the data already teach what this plan needs, or the candidates do "
+            "not reach it.")
+    doc.section("recommendation", f"The plan to run: {label}", " ".join(why) + (
+        " The other plans follow as comparisons."))
+    _daily_table(doc, label, plan.schedule, Economics(**s["economics"]))
+
+
+def _daily_table(doc: _Doc, label: str, sch: Schedule, econ: Economics) -> None:
+    """The daily climate of the recommended plan, with its energy and cost."""
     import numpy as np
 
-    label = next((k for k in run.plans if k.startswith("cvar")),
-                 next((k for k in run.plans if k != "nominal"), "nominal"))
-    sch = run.plans[label].schedule
     heat, light = econ.heating_kwh(sch.temperature_c), econ.lighting_kwh(sch.light_h)
     cost = (heat + light) * econ.price_eur_per_kwh
     text = (f"Daily climate of the {label} plan, as a climate controller takes it (heating or "
@@ -699,7 +833,7 @@ def _describe_plan(plan: PlanArtefact) -> str:
         return "the paper's OCP for the parameter set"
     what = {"mean": "expected value", "worst": "worst case"}.get(s["mode"]) or \
         f"CVaR at alpha {s['alpha']:g} (the mean of the worst {s['alpha']:.0%})"
-    return f"{what} of the egg-related loss over {s['n_scenarios']} posterior draws"
+    return f"{what} of the egg-related loss over {s['n_scenarios']} new cages of the posterior"
 
 
 def _assemble(doc: _Doc, provenance: dict[str, str], settings: ReportSettings) -> ReportArtefact:

@@ -1,6 +1,10 @@
 """The compare stage (SPEC section 11): model variants calibrated on one census and ranked
 by how well they predict what they were not fitted to (:mod:`bsf_robust.inference.criticism`):
-``compare.json``, ``compare.png`` and each model's posterior folder under ``models/``."""
+``compare.json``, ``compare.png`` and each model's posterior folder under ``models/``.
+
+Leave-one-cage-out runs warm from each model's full posterior (importance sampling per cage)
+and refits only the cages whose k-hat says its draws cannot stand in for the posterior
+without them; a verdict is clear only where no score it rests on has a k-hat above 0.7."""
 
 from __future__ import annotations
 
@@ -15,8 +19,11 @@ from ...core.progress import Progress, say
 from ...core.settings import Settings, group, option, to_dict
 from ...inference.criticism import (
     HIGH_KHAT,
+    REFITS,
     SIMPLEST_FIRST,
     VARIANTS,
+    census_laplace,
+    importance_loco,
     loco_unit,
     loo_scores,
     pointwise_scores,
@@ -40,11 +47,23 @@ class CompareSettings(Settings):
     models: tuple[str, ...] = option(tuple(v.name for v in VARIANTS), "comma-separated "
                                      "models: binomial or beta-binomial deaths, with cage "
                                      "effects or '-pooled'", metavar="NAMES")
-    method: str = option("loco", "the score that ranks: 'loco' leaves each cage out and "
-                         "refits (the honest score for the next cage; one calibration per "
-                         "model and cage), 'loo' PSIS-LOO over census cells only (one "
-                         "calibration per model; optimistic about a new cage)",
-                         choices=tuple(METHODS))
+    method: str = option("loco", "the score that ranks: 'loco' leaves each cage out (the "
+                         "honest score for the next cage; warm from each model's posterior, "
+                         "see --loco-refit), 'loo' PSIS-LOO over census cells only "
+                         "(optimistic about a new cage)", choices=tuple(METHODS))
+    loco_refit: str = option("laplace", "how leave-one-cage-out refits a cage whose score by "
+                             "importance sampling from the full posterior has a k-hat above "
+                             "--refit-khat: 'laplace' fits the census without it by the "
+                             "calibration's Laplace approximation, importance-corrected "
+                             "(seconds), 'nuts' calibrates it anew (the exact refit; minutes "
+                             "each)", choices=REFITS)
+    refit_khat: float = option(HIGH_KHAT, "k-hat of a cage's importance-sampling score above "
+                               "which leave-one-cage-out refits it (0 refits every cage: with "
+                               "--loco-refit nuts the exact loop of models x cages "
+                               "calibrations)", minimum=0.0)
+    refit_draws: int = option(2000, "draws of a Laplace refit's importance sampling (on a "
+                              "test world 1,000 left k-hats up to 0.72, 2,000 up to 0.62)",
+                              minimum=50)
     effect_nodes: int = option(17, "cage effects at which a held-out cage's likelihood is "
                                "simulated and interpolated (9 leave about 0.01 nats where the "
                                "cage's eggs pin its effect tightly; a refit costs far more)",
@@ -92,8 +111,10 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
                 provenance: dict[str, str], store: Path | None = None,
                 progress: Progress = None) -> CompareArtefact:
     """Calibrate every model on the whole census (its posterior folder, PSIS-LOO, the 90 %
-    band's coverage), then with ``method="loco"`` refit each without each cage in turn
-    (units on :func:`~bsf_robust.core.parallel.run_units`, resumable from ``store``)."""
+    band's coverage), then with ``method="loco"`` score each cage left out, warm from each
+    posterior (:func:`_leave_one_cage_out`), and rank: ``clear`` only where the runner-up
+    is more than 2 SE behind and no model's ranking score has a k-hat above 0.7, and
+    ``preferred`` only a model whose score has none."""
     models = variants(settings.models)
     if settings.method == "loco" and len(census) < 2:
         raise InputError("leave-one-cage-out needs at least two experiments (or --method "
@@ -113,57 +134,133 @@ def run_compare(settings: CompareSettings, census: CensusData, params: Parameter
                      "coverage90": diag["predictive_coverage_90"],
                      "max_r_hat": diag["max_r_hat"], "divergences": diag["divergences"]})
     if settings.method == "loco":
-        # A refit's chains in parallel only on the cores its worker is left (2 workers x 2
-        # chain processes on 2 cores oversubscribe); PyMC's draws do not depend on it.
-        refit = replace(settings.calibration, cores=settings.execution.unit_threads(
-            settings.calibration.cores))
-        units = [(f"{v.name}__{e.name}", (v, e.name, census, refit, params,
-                                          settings.effect_nodes))
-                 for v in models for e in census]
-        say(progress, f"leave-one-cage-out: {len(units)} refits ({len(models)} models x "
-                      f"{len(census)} cages)")
-        folder = None if store is None else store / settings.unit_key(census, params)
-        done = run_units(loco_unit, units, settings.execution, folder,
-                         None if progress is None else lambda m: say(progress, m))
-        pointwise = {v.name: np.array([done[f"{v.name}__{e.name}"]["elpd"] for e in census])
-                     for v in models}
-        scores = pointwise_scores(pointwise)
+        cages = _leave_one_cage_out(settings, models, census, params, posteriors, store,
+                                    progress)
         for row in rows:
-            cages = {e.name: done[f"{row['name']}__{e.name}"] for e in census}
-            held = [c["coverage90"] for c in cages.values()]
-            row["leave_one_cage_out"] = scores[row["name"]] | {
-                "coverage90": float(np.mean(held)), "per_cage": cages,
-                "khat_max": max(c["khat"] for c in cages.values()),
-                "n_high_k": sum(c["khat"] > HIGH_KHAT for c in cages.values()),
-                "max_r_hat": max(c["max_r_hat"] for c in cages.values()),
-                "divergences": sum(c["divergences"] for c in cages.values())}
+            row["leave_one_cage_out"] = cages[row["name"]]
     score = "leave_one_cage_out" if settings.method == "loco" else "psis_loo"
     for row in rows:
         main = row[score]
         row.update({k: main[k] for k in ("elpd", "se", "elpd_diff", "dse")})
         row.update({k: row["psis_loo"][k] for k in ("pareto_k_max", "n_high_k")})
+        loco = row.get("leave_one_cage_out")
+        row["loco_khat_max"] = None if loco is None else loco["khat_max"]
+        row["loco_refits"] = None if loco is None else loco["refits"]
     rows.sort(key=lambda r: -r["elpd"])
+    doubts = {r["name"]: d for r in rows if (d := _doubt(r, settings.method))}
+    for row in rows:
+        row["reliable"] = row["name"] not in doubts
     best, runner = rows[0], rows[1]
-    clear = bool(runner["elpd_diff"] > 2 * runner["dse"])
+    # An unreliable score (a k-hat above 0.7) tells nothing apart, so nothing is clear.
+    clear = bool(runner["elpd_diff"] > 2 * runner["dse"]) and not doubts
     # Those the score cannot tell from the best (within 2 SE of the difference): the
-    # simplest of them is the one to use.
-    tied = [r["name"] for r in rows if r["elpd_diff"] <= 2 * r["dse"]]
-    preferred = min(tied, key=SIMPLEST_FIRST.index)
+    # simplest of them scored reliably is the one to use; if none is, the best-ranked
+    # model scored reliably (None: none is).
+    tied = [r for r in rows if r["elpd_diff"] <= 2 * r["dse"] and r["reliable"]]
+    if tied:
+        preferred = min((r["name"] for r in tied), key=SIMPLEST_FIRST.index)
+    else:
+        preferred = next((r["name"] for r in rows if r["reliable"]), None)
     summary = {"method": METHODS[settings.method], "best": best["name"],
                "clear": clear, "preferred": preferred, "data": census.source,
                "cages": len(census), "cells": loo[best["name"]]["n"], "models": rows,
-               "verdict": _verdict(best, runner, clear, preferred, settings.method,
-                                   len(census))}
+               "verdict": _verdict(rows, clear, preferred, doubts, settings, len(census))}
+    if settings.method == "loco":
+        summary["loco_engine"] = (f"importance sampling from each model's posterior; "
+                                  f"{settings.loco_refit} refits of the cages of k-hat above "
+                                  f"{settings.refit_khat:g}")
     say(progress, summary["verdict"])
     figure = png(plot_compare, summary)
     return CompareArtefact(Manifest("compare", to_dict(settings), provenance),
                            {"compare.png": figure}, summary, posteriors)
 
 
-def _verdict(best: dict, runner: dict, clear: bool, preferred: str, method: str,
-             cages: int) -> str:
+def _leave_one_cage_out(settings: CompareSettings, models, census: CensusData,
+                        params: ParameterSet, posteriors: dict, store: Path | None,
+                        progress: Progress) -> dict[str, dict]:
+    """Each model's leave-one-cage-out score: every cage by importance sampling from the
+    model's posterior (:func:`importance_loco`), then the cages of k-hat above
+    ``refit_khat`` refitted (:func:`loco_unit`, units on
+    :func:`~bsf_robust.core.parallel.run_units`, resumable from ``store``); of a cage's two
+    scores the one of the lower k-hat stands (a refit that finds no usable draw leaves the
+    importance score). The model's elpd, se, elpd_diff, dse (:func:`pointwise_scores`),
+    its held-out band coverage, ``per_cage``, ``khat_max``, ``n_high_k``, ``refits`` and,
+    for NUTS refits, their worst R-hat and divergences."""
+    say(progress, f"leave-one-cage-out: {len(census)} cages x {len(models)} models by "
+                  "importance sampling from each model's posterior")
+    scores = {v.name: importance_loco(census, posteriors[v.name].idata, params,
+                                      settings.effect_nodes, settings.calibration.seed)
+              for v in models}
+    todo = [(v, e.name) for v in models for e in census
+            if scores[v.name][e.name]["khat"] > settings.refit_khat]
+    if todo:
+        # A NUTS refit's chains in parallel only on the cores its worker is left (2 workers
+        # x 2 chain processes on 2 cores oversubscribe); PyMC's draws do not depend on it.
+        refit = replace(settings.calibration, cores=settings.execution.unit_threads(
+            settings.calibration.cores))
+        wholes = {} if settings.loco_refit == "nuts" else {
+            v.name: census_laplace(v, census, settings.calibration, params)
+            for v in models if any(u is v for u, _ in todo)}
+        units = [(f"{v.name}__{held}", (v, held, census, refit, params, settings.effect_nodes,
+                                        settings.loco_refit, settings.refit_draws,
+                                        wholes.get(v.name)))
+                 for v, held in todo]
+        say(progress, f"leave-one-cage-out: {len(units)} {settings.loco_refit} refits of "
+                      f"cages of k-hat above {settings.refit_khat:g}")
+        folder = None if store is None else store / settings.unit_key(census, params)
+        done = run_units(loco_unit, units, settings.execution, folder,
+                         None if progress is None else lambda m: say(progress, m))
+        for v, held in todo:
+            fast, refitted = scores[v.name][held], done[f"{v.name}__{held}"]
+            better = (refitted if np.isfinite(refitted["elpd"])
+                      and refitted["khat"] <= fast["khat"] else fast)
+            scores[v.name][held] = better | {
+                "importance_elpd": fast["elpd"], "importance_khat": fast["khat"],
+                "refit_elpd": refitted["elpd"], "refit_khat": refitted["khat"],
+                "refit_seconds": refitted["seconds"]}
+    totals = pointwise_scores({v.name: np.array([scores[v.name][e.name]["elpd"]
+                                                 for e in census]) for v in models})
+    out = {}
+    for v in models:
+        cages = scores[v.name]
+        nuts = [c for c in cages.values() if c["engine"] == "nuts"]
+        out[v.name] = totals[v.name] | {
+            "coverage90": float(np.mean([c["coverage90"] for c in cages.values()])),
+            "per_cage": cages, "khat_max": max(c["khat"] for c in cages.values()),
+            "n_high_k": sum(c["khat"] > HIGH_KHAT for c in cages.values()),
+            "refits": sum(c["engine"] != "importance" for c in cages.values()),
+            "max_r_hat": max((c["max_r_hat"] for c in nuts), default=None),
+            "divergences": sum(c["divergences"] for c in nuts) if nuts else None}
+    return out
+
+
+def _doubt(row: dict, method: str) -> str | None:
+    """Why the model's ranking score is unreliable (a k-hat above 0.7), None if it is not."""
+    if method == "loo":
+        n = row["psis_loo"]["n_high_k"]
+        return f"PSIS-LOO k-hat > {HIGH_KHAT:g} in {n} census cells" if n else None
+    high = [c for c, s in row["leave_one_cage_out"]["per_cage"].items()
+            if s["khat"] > HIGH_KHAT]
+    return f"k-hat > {HIGH_KHAT:g} at {', '.join(high)}" if high else None
+
+
+def _verdict(rows: list[dict], clear: bool, preferred: str | None, doubts: dict[str, str],
+             settings: CompareSettings, cages: int) -> str:
+    best, runner = rows[0], rows[1]
+    method = settings.method
     gap = f"{runner['elpd_diff']:.1f} nats (SE {runner['dse']:.1f}"
     gap += f" over {cages} cages, a rough SE)" if method == "loco" else ")"
+    if doubts:
+        remedy = ("rank by --method loco, or sample more --draws" if method == "loo" else
+                  "--loco-refit nuts refits those cages exactly" if settings.loco_refit ==
+                  "laplace" else "more --draws for the refits")
+        choice = (f"preferred on a reliable score: {preferred}" if preferred else
+                  "no model is scored reliably")
+        return (f"not clear: {best['name']} ranks first by {METHODS[method]}, {gap} ahead "
+                f"of {runner['name']}, but "
+                + "; ".join(f"{name}'s score is unreliable, {why}" for name, why in
+                            doubts.items())
+                + f" ({remedy}); {choice}")
     if clear:
         return (f"{best['name']} predicts best by {METHODS[method]}: ahead of "
                 f"{runner['name']} by {gap}, more than 2 SE")

@@ -54,7 +54,9 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
         if design.schedule.n_days < 2:
             raise InputError(f"candidate '{design.name}' runs {design.schedule.n_days} day(s): "
                              "an experiment needs at least 2", candidates.source)
-    say(progress, f"{len(designs)} candidates x {settings.outcomes} outcomes")
+    say(progress, f"{len(designs)} candidates x {settings.outcomes} outcomes"
+        + ("" if settings.refit else " (--no-refit: outcomes whose weights are not trusted "
+           "are valued on their smoothed weights and counted untrusted)"))
     summary = study(settings, designs, draws, noise, params, census, calibration, store,
                     progress)
     best = summary["recommended"]
@@ -62,10 +64,12 @@ def run_design(settings: DesignSettings, posterior: Path, params: ParameterSet,
     chosen = next(d for d in designs if d.name == name)
     row = next(r for r in summary["candidates"] if r["name"] == name)
     evsi, objective = row["evsi_egg_mass_mg"], row["net_value_objective"]
-    # An EVSI resting on posteriors the refit could not correct is said so where it is used.
+    # An EVSI resting on posteriors that cannot be trusted is said so where it is used.
     caution = (f"; {row['untrusted']} of its {row['outcomes']} outcomes' posteriors could not "
-               "be trusted (k-hat above the limit after the refit): treat its value as "
-               "uncertain beyond its CI" if row["untrusted"] else "")
+               f"be trusted (k-hat above {settings.max_khat:g} or ESS below "
+               f"{settings.min_ess:g}, "
+               + ("after the refit" if settings.refit else "not refitted: --no-refit")
+               + "): treat its value as uncertain beyond its CI" if row["untrusted"] else "")
     blank = np.full((chosen.schedule.n_days + 1, 3), np.nan)
     sheet = CensusData((experiment_of(chosen, blank),), (
         ("recommended" if best else "NOT recommended (no candidate's net value is above 0 "

@@ -12,7 +12,7 @@ import numpy as np
 from ...core.errors import InputError
 from ...core.progress import Progress, say, steps
 from ...core.settings import Settings, group, option, to_dict
-from ...decisions.control import ControlBox, OCPSettings, optimize
+from ...decisions.control import MODES, ControlBox, OCPSettings, optimize
 from ...decisions.evaluate import NamedSchedule, plan_label
 from ...decisions.operations import FeedCosts, parse_cycle
 from ...inference.posterior import ParameterDraws
@@ -45,11 +45,28 @@ class PlanCageOptions(CageOptions):
 
 
 @dataclass(frozen=True)
+class PlanOCPSettings(OCPSettings):
+    """The OCP of ``optimize``: without ``--mode``, the CVaR plan over new cages when a
+    posterior is given and the paper's nominal OCP when none is (SPEC section 5). The
+    nominal plan of a posterior's census lays 577 mg on its parameter set and 277 mg in
+    the truth of the census's own world (the CVaR plan 347, the benchmark 339): a command
+    given a posterior plans on the parameter set only when asked by name."""
+
+    mode: str | None = option(None, "nominal: the parameter set (the paper's OCP); mean, "
+                              "cvar (at --alpha), worst: one schedule over S new cages "
+                              "(off: cvar with --posterior, nominal without)", choices=MODES)
+
+
+#: ``--mode``'s default once the posterior is known (:meth:`OptimizeSettings.resolved`).
+POSTERIOR_MODE, NO_POSTERIOR_MODE = "cvar", "nominal"
+
+
+@dataclass(frozen=True)
 class OptimizeSettings(Settings):
     """One schedule: the paper's OCP (nominal) or a scenario OCP over new cages, with its
     out-of-sample validation (SPEC sections 4, 7, 8)."""
 
-    ocp: OCPSettings = group(OCPSettings, "problem")
+    ocp: PlanOCPSettings = group(PlanOCPSettings, "problem")
     scenarios: str = option("100", "new cages (posterior draw + fresh cage effect) optimised "
                             "over, or auto: grow S = 50, 100, 200, ... until the in-sample "
                             "value lies inside the held-out 95 % CI", metavar="S|auto")
@@ -86,12 +103,20 @@ class OptimizeSettings(Settings):
             parse_cycle(self.cycle)
             if self.ocp.cage_starts != (0,):
                 raise InputError("--cycle plans one cage: leave out --cage-starts")
-            if self.scenarios == "auto" and self.ocp.mode != "nominal":
+            if self.scenarios == "auto" and self.ocp.mode not in ("nominal", None):
                 raise InputError("--cycle needs a number of --scenarios, not auto")
         if self.scenarios == "auto" and self.ocp.mode == "worst":
             raise InputError("--scenarios auto cannot settle --mode worst: the maximum over S "
                              "scenarios lies below the maximum over more held-out cages for "
                              "every S; give a number of --scenarios")
+
+    def resolved(self, posterior: bool) -> OptimizeSettings:
+        """These settings with ``--mode`` settled: as given, or CVaR (at ``--alpha``) with a
+        posterior and nominal without (the settings a plan's manifest records)."""
+        if self.ocp.mode is not None:
+            return self
+        mode = POSTERIOR_MODE if posterior else NO_POSTERIOR_MODE
+        return replace(self, ocp=replace(self.ocp, mode=mode))
 
     @property
     def scenario_count(self) -> int | None:
@@ -175,8 +200,12 @@ def run_optimize(settings: OptimizeSettings, params: ParameterSet,
     of the best objective with its feed cost (the summary lists every feed's result). A feed
     whose plan fails numerically is listed as failed with its message and the others go on;
     :class:`NumericalError` only if no feed is planned successfully.
-    ``applied``: the first days, already run (replanning), fixed in every plan."""
+    ``applied``: the first days, already run (replanning), fixed in every plan. Without
+    ``--mode`` the plan is CVaR's given ``draws``, nominal without
+    (:meth:`OptimizeSettings.resolved`)."""
     from ...core.errors import NumericalError
+
+    settings = settings.resolved(draws is not None)
 
     if settings.cage.feed != "auto":
         summary, schedule, figures = _plan_for_feed(settings, params, draws, progress, applied)
@@ -341,8 +370,9 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
     on the held-out new cages: mean, 95 % CI, 5-95 % band), the best N validated. A failed
     N keeps its row with its message and None for its plan's numbers; the benchmark
     climate's, simulated and not solved, stand in every row."""
+    from ...core.estimates import mean_ci
     from ...decisions.operations import FailedCycle, cycle_settings, search_cycles
-    from ...decisions.planning import ScenarioPool, mean_estimate, validate
+    from ...decisions.planning import ScenarioPool, validate
 
     ocp, cage, d = settings.ocp, settings.cage.cage(), settings.turnaround_days
     low, high = parse_cycle(settings.cycle)
@@ -384,7 +414,7 @@ def _cycle_plan(settings: OptimizeSettings, params: ParameterSet,
                     ocp.judge(bench, held, run)[1].mean() / (n + d))}
             if not isinstance(r, FailedCycle):
                 plan_days = ocp.judge(r.schedule, held, run)[1] / (n + d)
-                estimate = mean_estimate(plan_days)
+                estimate = mean_ci(plan_days)
                 row["held_out"] |= {
                     "egg_mass_per_cage_day": estimate.value,
                     "egg_mass_per_cage_day_ci": list(estimate.ci),

@@ -53,8 +53,8 @@ class ReplanSettings(OptimizeSettings):
     ocp: ReplanOCPSettings = group(ReplanOCPSettings, "problem")
     experiment: str | None = option(None, "the running cage in the census file (needed when "
                                     "it holds several)", metavar="NAME")
-    cage_effect_samples: int = option(32, "cage effects per posterior draw over which the "
-                                      "fast update integrates", minimum=1, metavar="M")
+    effect_nodes: int = option(15, "cage effects simulated per draw, between which the "
+                               "running cage's likelihood is interpolated", minimum=5)
     min_ess: float = option(200.0, "effective sample size of the fast update below which "
                             "the posterior is recalibrated with this cage (NUTS)",
                             minimum=1.0, metavar="ESS")
@@ -88,9 +88,10 @@ def replan(settings: ReplanSettings, census: CensusData, posterior: Path,
     valid = np.flatnonzero(draws.valid(params))
     draws, noise = draws.subset(valid), noise.subset(valid)
     say(progress, f"updating {len(draws)} posterior draws with '{exp.name}' days "
-                  f"0..{exp.n_days} ({settings.cage_effect_samples} cage effects each)")
+                  f"0..{exp.n_days} (cage effect integrated over {settings.effect_nodes} "
+                  "nodes each)")
     try:
-        update = importance_update(exp, draws, noise, params, settings.cage_effect_samples,
+        update = importance_update(exp, draws, noise, params, settings.effect_nodes,
                                    settings.seed)
         say(progress, f"importance reweighting: effective sample size "
                       f"{update.effective_sample_size:.0f} of {len(draws)}")
