@@ -123,3 +123,18 @@ def test_no_benchmark_script_imports_another():
     assert len(scripts) > 10
     for path in BENCHMARKS.glob("*.py"):
         assert not absolute_imports(path) & (scripts | {BENCHMARKS.name}), path.name
+
+
+def test_the_readme_is_what_a_newcomer_reads():
+    """Issue 37: the README is at most 300 lines (what it is, quick start, the commands,
+    your own data, where to read more); the method and the measured history live in docs/,
+    and every local link of the README and docs/ exists."""
+    import re
+
+    root = PACKAGE.parent
+    readme = root / "README.md"
+    assert len(readme.read_text().splitlines()) <= 300
+    for page in (readme, *sorted((root / "docs").glob("*.md"))):
+        for target in re.findall(r"\]\(([^)#\s]+)", page.read_text()):
+            if "://" not in target:
+                assert (page.parent / target).exists(), (page.name, target)

@@ -45,8 +45,7 @@ def study(paper, cages: int, cage_sd: float, **options):
     theta[:, THETA_INDEX["k_ovi"]] *= np.exp(
         cage_sd * np.random.default_rng(5).standard_normal(cages))
     settings = ClosedLoopSettings(ocp=StudyOCPSettings(n_days=DAYS), cages=cages,
-                                  replan_every=2, scenarios=20, draws=DRAWS,
-                                  effect_nodes=5, **options)
+                                  replan_every=2, scenarios=20, draws=DRAWS, **options)
     return settings, draws, Truths(theta, ObservationNoise(), "test world")
 
 

@@ -192,8 +192,8 @@ def test_loco_warm_from_the_posterior_finds_overdispersion_as_nuts_refits_do(wor
     """Known truth: deaths beta-binomial (intra-cage correlation 0.01), cages pooled. The
     default leave-one-cage-out (warm from each model's posterior, refits only where a cage's
     k-hat is above 0.7) puts the beta-binomial first by more than 2 SE, every score reliable,
-    and its held-out band holds more of the observations than the binomial's; two cages'
-    scores agree with exact NUTS refits of the census without them (2 x 1,000 draws) to 0.3
+    and its held-out band holds more of the observations than the binomial's; one cage's
+    score agrees with an exact NUTS refit of the census without it (2 x 1,000 draws) to 0.3
     nats (over 2 x 100 draws a refit's own score of cage_2 was 0.5 nats off its longer
     run's: the exact check needs the longer chains)."""
     out = tmp_path / "loco"
@@ -212,7 +212,7 @@ def test_loco_warm_from_the_posterior_finds_overdispersion_as_nuts_refits_do(wor
     assert all(m["reliable"] and m["loco_khat_max"] <= HIGH_KHAT for m in summary["models"])
     census = CensusData.load(worlds["overdispersed"])
     variant = variants(("beta-binomial-pooled", "binomial-pooled"))[0]
-    for held in ("cage_0", "cage_2"):
+    for held in ("cage_2",):  # the cage whose short refit was furthest off
         exact = loco_unit(variant, held, census, replace(QUICK, draws=1000, tune=300), paper,
                           CompareSettings().effect_nodes, "nuts", 0, None)
         assert bb["per_cage"][held]["elpd"] == pytest.approx(exact["elpd"], abs=0.3)

@@ -64,9 +64,10 @@ class CompareSettings(Settings):
     refit_draws: int = option(2000, "draws of a Laplace refit's importance sampling (on a "
                               "test world 1,000 left k-hats up to 0.72, 2,000 up to 0.62)",
                               minimum=50)
-    effect_nodes: int = option(17, "cage effects at which a held-out cage's likelihood is "
-                               "simulated and interpolated (9 leave about 0.01 nats where the "
-                               "cage's eggs pin its effect tightly; a refit costs far more)",
+    effect_nodes: int = option(25, "cage effects at which a held-out cage's likelihood is "
+                               "simulated and interpolated over +-8 sd (17 leave about 0.007 "
+                               "nats where the cage's eggs pin its effect tightly; a refit "
+                               "costs far more)",
                                minimum=5)
     calibration: CalibrationSettings = group(CalibrationSettings, "calibration (of every "
                                              "model; --likelihood and --cage-effects are "
