@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: run quick test check bench figures clean
+.PHONY: run quick test test-long check bench figures clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,13 +29,18 @@ quick: $(VENV)/.installed
 # the end-to-end run and each module's fixtures are made once).
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks notebooks
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m "not long"
+
+# The known-truth studies of a minute or more each (EVSI coverage over reruns, LOCO against
+# NUTS, the design loop in the reference world, ...): kept out of make test's 8 minutes.
+test-long: $(VENV)/.installed-test
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -m long
 
 # The unit tests: no end-to-end run, notebooks or decision-quality world (marker e2e), none
 # of the few that sample or start a cluster (slow); make test runs them all.
 check: $(VENV)/.installed-test
 	$(BIN)/ruff check bsf_robust tests benchmarks notebooks
-	$(BIN)/python -m pytest -q -m "not e2e and not slow"
+	$(BIN)/python -m pytest -q -m "not e2e and not slow and not long"
 
 # The README's figure (the paper's benchmark simulated); the rest of docs/ cites the report
 # of `make run` (reports/) and the benchmarks' JSON files.

@@ -120,7 +120,7 @@ def test_leave_one_cage_out_is_the_brute_force_refit_loop(monkeypatch, paper):
         brute = logsumexp(per_draw) - np.log(len(draws))
         # compare's nodes are within a few 1e-3 nats; more nodes converge on it.
         assert unit["elpd"] == pytest.approx(brute, abs=5e-3)
-        finer = held_out_score(exp, draws, NoiseDraws(sigma), paper, nodes=25,
+        finer = held_out_score(exp, draws, NoiseDraws(sigma), paper, nodes=41,
                                seed=settings.seed)["elpd"]
         assert finer == pytest.approx(brute, abs=5e-4)
 
@@ -150,7 +150,7 @@ def _compare(path, out) -> dict:
     return json.loads((out / "compare.json").read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_compare_finds_overdispersion_and_no_false_alarm(worlds, tmp_path):
     """Known truths, by PSIS-LOO: on the overdispersed world the beta-binomial comes first
     by more than 2 SE of the difference and its 90 % band holds 85-97 % of the
@@ -186,7 +186,7 @@ def test_compare_finds_overdispersion_and_no_false_alarm(worlds, tmp_path):
     assert bb["elpd"] - binomial["elpd"] < 2 * max(bb["dse"], binomial["dse"])
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_loco_warm_from_the_posterior_finds_overdispersion_as_nuts_refits_do(worlds, tmp_path,
                                                                             paper):
     """Known truth: deaths beta-binomial (intra-cage correlation 0.01), cages pooled. The
@@ -368,7 +368,7 @@ def test_leave_one_cage_out_refits_sample_chains_on_the_cores_a_worker_is_left(
         assert cores == [expected] * 4
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_replan_design_and_closed_loop_take_a_beta_binomial_posterior(worlds, tmp_path):
     """What compare may recommend, the downstream commands take: a beta-binomial posterior
     (pooled, fixed curves) is replanned from a running cage, designed for and studied in

@@ -27,6 +27,7 @@ def low_limbs():
         draws=100, tune=100, chains=2, seed=3))
 
 
+@pytest.mark.long
 def test_cvar_plan_hedges_where_the_data_stop(low_limbs):
     f = low_limbs["finals"]
     bench, nominal, robust = f["benchmark"], f["nominal"], f["cvar"]

@@ -437,7 +437,7 @@ def test_a_design_study_uses_every_core_by_default():
     assert Execution().workers == 1
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_a_design_study_on_every_core_is_the_serial_one():
     """The default study (a process per core) gives the serial study's numbers: each unit
     is seeded and starts from the same points whichever process runs it, and the bootstrap
@@ -469,7 +469,7 @@ class Rerun(Context):
             self.params, self.settings.cage.cage())
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_evsi_interval_covers_independent_reruns_at_its_rate():
     """Issue 36's validation: EVSI's 95 % interval covers the EVSI of independent reruns
     at about its rate. Twelve reruns of a nil experiment (25 C, inside the toy's data) on
@@ -515,7 +515,7 @@ def test_evsi_interval_covers_independent_reruns_at_its_rate():
         assert covered.sum() >= R - 2, (key, covered.sum(), outcomes_only.sum(), means)
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_evsi_is_nil_where_the_limb_is_known_and_largest_above_the_data():
     """Two toy posteriors. With the egg limb known (T_let and dT fixed), no experiment can
     change the plan: EVSI's 95 % CI includes 0 for a hot cage (the scenarios are common
@@ -622,6 +622,7 @@ def test_the_quick_run_designs_an_experiment_and_reports_it(quick_run):
     assert "## Which experiment next: the value of sample information" in md
 
 
+@pytest.mark.long
 def test_the_loop_closes_in_the_reference_world(quick_run, tmp_path):
     """Issue 22's validation, as a user of ``all --quick`` runs the loop: the quick run's
     design sheet (its recommendation, else its largest EVSI) filled in by the shipped
