@@ -21,7 +21,6 @@ from bsf_robust.decisions.design import (
     Production,
     default_candidates,
     draw_outcome,
-    local_execution,
     outcome_value,
     psis,
     recommend,
@@ -431,8 +430,8 @@ def test_a_design_study_uses_every_core_by_default():
 
     settings = DesignSettings()
     assert settings.execution.workers == 0
-    assert local_execution(settings.execution).workers == (os.cpu_count() or 1)
-    assert local_execution(Execution(workers=3)) == Execution(workers=3)
+    assert settings.execution.processes == (os.cpu_count() or 1)
+    assert Execution(workers=3).processes == 3
     assert from_dict(DesignSettings, to_dict(settings)) == settings
     assert Execution().workers == 1
 

@@ -2,8 +2,9 @@
 on a Dask cluster, through joblib; finished units are kept on disk so an interrupted study
 resumes where it stopped.
 
-``workers=1`` runs in this process; ``workers=N`` uses joblib's process pool (loky);
-``scheduler=ADDRESS`` connects a ``dask.distributed.Client`` and runs the same calls through
+``workers=1`` runs in this process; ``workers=N`` uses joblib's process pool (loky), and
+``workers=0`` one process per core; ``scheduler=ADDRESS`` connects a
+``dask.distributed.Client`` and runs the same calls through
 joblib's ``dask`` backend (``pip install 'bsf-robust[cluster]'``). Every unit's result depends
 only on its arguments (each carries its own seed), so all three give the same results.
 """
@@ -34,6 +35,13 @@ class Execution(Settings):
     scheduler: str | None = option(None, "Dask scheduler address: run the units on that "
                                    "cluster", metavar="ADDRESS")
 
+    @property
+    def processes(self) -> int:
+        """The local processes the units run on: ``workers``, or with 0 (the design
+        study's default, :class:`bsf_robust.decisions.design.DesignExecution`) one per
+        core of this machine."""
+        return self.workers or os.cpu_count() or 1
+
     def unit_threads(self, threads: int) -> int:
         """Threads a unit's compiled functions map over: ``threads`` when the units run here;
         on local workers at most the cores each is left (2 workers x 2 threads on 2 cores: a
@@ -41,9 +49,9 @@ class Execution(Settings):
         the digit); one on a cluster, whose workers' cores are not known here."""
         if self.scheduler is not None:
             return 1
-        if self.workers == 1:
+        if self.processes == 1:
             return threads
-        return max(1, min(threads, (os.cpu_count() or 1) // self.workers))
+        return max(1, min(threads, (os.cpu_count() or 1) // self.processes))
 
 
 #: Serial, in this process.
@@ -69,7 +77,7 @@ def run_units(fn: Callable[..., dict], units: Sequence[tuple[str, tuple]],
     if progress and done:
         progress(f"resuming: {len(done)} of {len(units)} units already done")
     with steps(progress, len(todo), "units") as advance:
-        for key, result in _results(fn, todo, execution.workers, execution.scheduler):
+        for key, result in _results(fn, todo, execution.processes, execution.scheduler):
             done[key] = result
             if store is not None:
                 atomic_write_text(store / f"{key}.json", json.dumps(result))

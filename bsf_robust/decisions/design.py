@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -101,12 +100,6 @@ class DesignExecution(Execution):
 
     workers: int = option(0, "local processes for the outcomes (0: one per core)",
                           minimum=0, metavar="N")
-
-
-def local_execution(execution: Execution) -> Execution:
-    """``execution`` with ``workers`` 0 (:class:`DesignExecution`'s default) replaced by the
-    machine's cores; any other (an :class:`Execution` of a caller's) as it is."""
-    return replace(execution, workers=execution.workers or os.cpu_count() or 1)
 
 
 @dataclass(frozen=True)
@@ -762,10 +755,9 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
     if len(set(names)) != len(names):
         raise InputError("candidate experiments need distinct names")
     ctx = Context.of(settings, draws, noise, params, census, calibration, progress)
-    execution = local_execution(settings.execution)
     # The key comes from the settings as given; the units run on their own threads.
-    unit_ctx = replace(ctx, settings=replace(settings,
-                                             ocp=settings.ocp.for_units(execution)))
+    unit_ctx = replace(ctx, settings=replace(
+        settings, ocp=settings.ocp.for_units(settings.execution)))
     units = [(f"{d.name}_{j:03d}", (unit_ctx, c, d, j)) for c, d in enumerate(candidates)
              for j in range(settings.outcomes)]
     digest = hashlib.sha256(ctx.key.encode())
@@ -773,7 +765,7 @@ def study(settings: DesignSettings, candidates: tuple[ExperimentDesign, ...],
         digest.update(json.dumps([d.name, d.cage.feed, d.cage.n_female_0, d.cage.n_male_0,
                                   d.schedule.temperature_c.tolist(),
                                   d.schedule.light_h.tolist()]).encode())
-    done = run_units(outcome_value, units, execution,
+    done = run_units(outcome_value, units, settings.execution,
                      None if store is None else store / digest.hexdigest()[:16], progress)
     production = Production(*ctx.judge(ctx.current, ctx.value_theta()))
     sd = {n: float(ctx.weighted.values[:, ctx.weighted.names.index(n)].std())
