@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from _common import ROOT, this_tree, write_json
 
@@ -37,6 +38,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "season_study.json"))
+    parser.add_argument("--store", default=None,
+                        help="folder keeping finished units (a rerun resumes from it)")
     args = parser.parse_args()
     settings = SeasonStudySettings(
         cages=args.cages, particles=args.particles, scenarios=args.scenarios,
@@ -44,7 +47,8 @@ def main() -> None:
         worlds=args.worlds, execution=Execution(workers=args.workers))
     clock = time.perf_counter()
     artefact = season_study(settings, World.load(REFERENCE_WORLD), paper_parameters(),
-                            open_posterior(args.posterior), {}, progress=print)
+                            open_posterior(args.posterior), {},
+                            Path(args.store) if args.store else None, progress=print)
     seconds = time.perf_counter() - clock
     s = artefact.summary
     for policy, row in s["policies"].items():
