@@ -73,9 +73,10 @@ def fake_run(tmp_path):
 
 
 ALL = ["data", "calibrate", "sensitivity", "nominal", "mean", "cvar", "chance", "evaluate",
-       "cycle", "room", "feeds", "design", "report"]
-#: The steps after the evaluation that read the posterior: operations and the design step.
-OPERATIONS = ["cycle", "room", "feeds", "design"]
+       "cycle", "room", "feeds", "design", "season", "report"]
+#: The steps after the evaluation that read the posterior: operations, the design step and
+#: the season.
+OPERATIONS = ["cycle", "room", "feeds", "design", "season"]
 
 
 def test_every_step_runs_once_then_is_reused(fake_run):
@@ -479,12 +480,12 @@ def test_markdown_report_links_exist(quick_run):
     assert all((reports / link).exists() for link in links)
 
 
-NOTEBOOKS = sorted((REPO / "notebooks").glob("0*.ipynb"))
+NOTEBOOKS = sorted((REPO / "notebooks").glob("[0-9][0-9]_*.ipynb"))
 
 
-def test_the_nine_tutorials_are_there():
+def test_the_ten_tutorials_are_there():
     assert [p.stem[:2] for p in NOTEBOOKS] == ["01", "02", "03", "04", "05", "06", "07", "08",
-                                               "09"]
+                                               "09", "10"]
 
 
 def _execute(notebook: Path, root: Path) -> tuple[object, float]:

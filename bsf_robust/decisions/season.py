@@ -557,8 +557,12 @@ def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
     deviation from the season's first posterior's mean (wider than that posterior, its
     correlations kept), the last ``wide_share`` of them ``wide_spread`` times; draws whose
     curves the model cannot run are passed over. Each with its oracle (the mean-mode plan
-    over 100 new cages of it) and 400 judge cages."""
+    over 100 new cages of it, from the default starts and the season's first plan, which
+    every policy runs first: IPOPT's optimum from the default starts alone was up to 1 %
+    below the policies' plans on the judge's cages) and 400 judge cages."""
     rng = np.random.default_rng([seed, 34])
+    starts = (plan_to_run(belief, settings, params, cycle_seed(settings.seed, 0), None),
+              *default_starts(settings.ocp.n_days))
     w, names = belief.weights, belief.draws.names
     # Temperatures move by degrees, rates and scales by factors (they stay positive).
     additive = np.array([name.startswith(("T_", "dT_")) for name in names])
@@ -583,7 +587,7 @@ def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
         z = np.random.default_rng([seed, 35, m]).standard_normal(500)
         cages[:, THETA_INDEX[CAGE_EFFECT_ON]] *= np.exp(cage_sd * z)
         oracle = optimize(cages[:100], OCPSettings(n_days=settings.ocp.n_days, mode="mean"),
-                          default_starts(settings.ocp.n_days)).schedule
+                          starts).schedule
         worlds.append(SeasonWorld(m, theta, cage_sd, noise, oracle, cages[100:], wide))
     return worlds
 
@@ -593,7 +597,8 @@ def run_season(world: SeasonWorld, policy: str, first: Belief, census: CensusDat
                calibration: CalibrationSettings, cycles: int) -> dict:
     """One policy's season in one world: each cycle decided (:func:`decide`), its cages
     run in the truth (:meth:`SeasonWorld.census`), the posterior updated with them (not
-    under plan-once), every cage judged against the oracle on the judge's cages."""
+    under plan-once, nor after the last cycle), every cage judged against the oracle on the
+    judge's cages."""
     oracle = world.judged(world.oracle)
     belief, previous, first_plan = first, None, None
     rows = []
@@ -607,7 +612,8 @@ def run_season(world: SeasonWorld, policy: str, first: Belief, census: CensusDat
                     for k, u in enumerate(decision.schedules))
         census = CensusData((*census.experiments, *new), census.provenance, census.source)
         update = {"method": "none"}
-        if policy != "plan-once":
+        # After the last cycle no decision is left to use what its cages teach.
+        if policy != "plan-once" and cycle < cycles - 1:
             belief, update = belief.updated(census, settings, params, calibration,
                                             settings.seed * 1000 + cycle)
         rows.append({"cycle": cycle, "egg_mass_mg": judged,

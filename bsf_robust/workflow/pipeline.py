@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from ..core.errors import InputError, NumericalError
+from ..core.parallel import Execution
 from ..core.progress import steps as progress_steps
 from ..core.settings import Settings, option, to_dict
 from ..decisions.control import OCPSettings
@@ -33,6 +34,7 @@ from .stages import (
     OptimizeSettings,
     PlanCageOptions,
     PlanOCPSettings,
+    SeasonStudySettings,
     SensitivitySettings,
 )
 
@@ -146,9 +148,20 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
             if quick else
              DesignSettings(outcomes=16, seed=seed),
              params, ("calibrate",)),
+        # A short season (SPEC section 13) in worlds around the posterior's medians: quick,
+        # two worlds of two cycles of two cages, dual against plan-once; default, five
+        # cycles of four cages in four worlds for dual, passive and plan-once on every core
+        # (`bsf-robust season simulate` takes 20 worlds of 10 cycles and every policy).
+        Step("season", "season simulate", SeasonStudySettings(
+            cages=2, particles=200, scenarios=8, outcomes=8, max_probe_cages=1,
+            policies=("dual", "plan-once"), cycles=2, worlds=2, seed=seed,
+            execution=Execution(workers=1)) if quick else
+            SeasonStudySettings(policies=("dual", "passive", "plan-once"), cycles=5, worlds=4,
+                                seed=seed),
+             params, ("calibrate",)),
         Step("report", "report", ReportSettings(), {},
              ("data", "calibrate", "sensitivity", "nominal", *PLANS, "evaluate",
-              *OPERATIONS, "design")),
+              *OPERATIONS, "design", "season")),
     ]
     # optimize's --mode default depends on whether a posterior is given (the CVaR plan
     # with one): settle it here, so each step's key is that of the settings it records.

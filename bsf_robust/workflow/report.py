@@ -36,6 +36,8 @@ from .stages import (
     OptimizeSettings,
     PlanArtefact,
     PosteriorArtefact,
+    SeasonStudyArtefact,
+    SeasonStudySettings,
     SensitivityArtefact,
     SensitivitySettings,
 )
@@ -66,6 +68,7 @@ class RunArtefacts:
     evaluation: EvaluationArtefact
     operations: dict[str, PlanArtefact] = field(default_factory=dict)  # by PlanArtefact.kind
     design: DesignArtefact | None = None
+    season: SeasonStudyArtefact | None = None
 
     @classmethod
     def load(cls, run: str | Path) -> RunArtefacts:
@@ -88,7 +91,8 @@ class RunArtefacts:
         return cls(str(run), one(FitArtefact), one(PosteriorArtefact), one(SensitivityArtefact),
                    {p.label: p for p in sorted(plans, key=lambda p: p.label != "nominal")},
                    one(EvaluationArtefact), {p.kind: p for p in every if p.kind != "plan"},
-                   one(DesignArtefact) if DesignArtefact.STAGE in found else None)
+                   one(DesignArtefact) if DesignArtefact.STAGE in found else None,
+                   one(SeasonStudyArtefact) if SeasonStudyArtefact.STAGE in found else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,6 +187,7 @@ def render(run: RunArtefacts, provenance: dict[str, str] | None = None,
     _evaluation_section(doc, run)
     _operations(doc, run)
     _design(doc, run)
+    _season(doc, run)
     _settings_section(doc, run)
     return _assemble(doc, provenance or {}, settings)
 
@@ -584,7 +589,8 @@ Python {platform.python_version()}; {html.escape(', '.join(f'{k} {v}' for k, v i
     steps = [("data check", run.data_check), ("calibrate", post), ("sensitivity", sens),
              *((f"optimize {k}", p) for k, p in run.plans.items()), ("evaluate", evaluation),
              *((f"optimize {k}", p) for k, p in run.operations.items()),
-             *((("design", run.design),) if run.design is not None else ())]
+             *((("design", run.design),) if run.design is not None else ()),
+             *((("season simulate", run.season),) if run.season is not None else ())]
     doc.table(["step", "setting", "value", "meaning"], [
         [step, name, value, meaning] for step, artefact in steps
         for name, value, meaning in describe(from_dict(stages()[artefact.manifest.stage].settings,
@@ -682,6 +688,48 @@ value in the objective.
     doc.figure("design.png", run.design.figures["design.png"],
                "EVSI per candidate (red: recommended) and the posterior egg curve with each "
                "candidate's hottest temperature; grey: the data's temperatures.")
+
+
+def _regret(estimate: dict) -> str:
+    """A regret (share of the oracle's eggs) as "mean (low .. high)" in per cent."""
+    ci = estimate["ci"]
+    return f"{estimate['mean']:.2%}" + ("" if ci is None else f" ({ci[0]:.2%} .. {ci[1]:.2%})")
+
+
+def _season(doc: _Doc, run: RunArtefacts) -> None:
+    """A season that learns while it produces (SPEC section 13): each policy's regret to
+    the oracle over the study's worlds, dual's against the others' (paired by world)."""
+    if run.season is None:
+        return
+    s = run.season.summary
+    settings = from_dict(SeasonStudySettings, run.season.manifest.settings)
+    doc.section("season", "A season that learns while it produces", f"""
+Seasons of {s['cycles']} cycles of {settings.cages} production cages under each policy, in
+{s['worlds']} worlds around {html.escape(str(s['world']))} ({html.escape(s['truths'])}); the
+same cages and noise for every policy. Each cycle's posterior is the last one updated with
+the cycle's censuses (exact reweighting; a refit of the whole census where its weights cannot
+be trusted). <i>dual</i> gives a cage to a probe (the plan moved by
+{", ".join(f"{v:+g}" for v in settings.probe_shifts_c)} C) where what its census teaches the
+cages of the cycles left is worth more than the eggs it costs; <i>plan-once</i> runs the first
+posterior's plan all season. Regret is the share of the oracle's eggs (each world's best plan)
+a policy's season misses, with its 95 % CI over the worlds (negative: the oracle's plan,
+optimised over 100 cages of the truth, is not quite the best on the judge's 400).""")
+    doc.table(["policy", "cumulative regret (95 % CI)", "eggs per cycle x oracle",
+               "probes per cycle", "refits"], [
+        [p, _regret(row["cumulative_regret"]),
+         " ".join(f"{v:.3f}" for v in row["ratio_to_oracle_per_cycle"]),
+         " ".join(f"{v:.1f}" for v in row["probes_per_cycle"]), str(row["refits"])]
+        for p, row in s["policies"].items()])
+    if s.get("dual_against"):
+        doc.table(["dual against", "regret difference (95 % CI, paired by world)",
+                   "share of its regret dual closes"], [
+            [p, _regret(row["regret_difference"]),
+             "n/a" if row["relative"] is None else f"{row['relative']:.0%}"]
+            for p, row in s["dual_against"].items()])
+    doc.figure("season.png", run.season.figures["season.png"],
+               "Each policy's eggs per cycle as a share of the oracle's (mean over the "
+               "worlds), its cumulative regret with the 95 % CI, and the probe cages per "
+               "cycle.")
 
 
 def _decision_sensitivity(doc: _Doc, evaluation) -> None:

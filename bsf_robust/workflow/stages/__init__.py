@@ -27,6 +27,14 @@ from .optimize import (
     trust_region,
 )
 from .replanning import ReplanOCPSettings, ReplanSettings, replan
+from .season import (
+    SeasonNextArtefact,
+    SeasonNextSettings,
+    SeasonStudyArtefact,
+    SeasonStudySettings,
+    season_next,
+    season_study,
+)
 from .sensitivity import (
     SensitivityArtefact,
     SensitivitySettings,
@@ -39,9 +47,10 @@ __all__ = [
     "DesignArtefact", "EvaluateSettings",
     "EvaluationArtefact", "FitArtefact", "FitSettings", "OptimizeSettings", "PlanArtefact",
     "PlanCageOptions", "PlanOCPSettings", "PosteriorArtefact", "ReplanOCPSettings",
-    "ReplanSettings",
+    "ReplanSettings", "SeasonNextArtefact", "SeasonNextSettings", "SeasonStudyArtefact",
+    "SeasonStudySettings",
     "SensitivityArtefact", "SensitivitySettings", "SimulateSettings", "SynthSettings",
     "calibrated_folder", "closed_loop", "extrapolation", "factor_space", "replan",
     "run_calibrate", "run_compare", "run_curve_fit", "run_design", "run_evaluate", "run_fit",
-    "run_optimize", "run_sensitivity_stage", "trust_region",
+    "run_optimize", "run_sensitivity_stage", "season_next", "season_study", "trust_region",
 ]

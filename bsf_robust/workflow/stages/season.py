@@ -28,6 +28,7 @@ from ...decisions.season import (
 from ...inference.posterior import Posterior
 from ...inference.priors import CalibrationSettings
 from ...model.census import CensusData, World
+from ...model.observation import ObservationNoise
 from ...model.parameters import ParameterSet
 from ...model.schedule import Schedule
 from ..artefacts import Artefact, Manifest
@@ -229,6 +230,27 @@ def season_study(settings: SeasonStudySettings, world: World, params: ParameterS
                                {"season.png": figure}, summary)
 
 
+def posterior_world(posterior: Posterior, params: ParameterSet) -> World:
+    """A world at the centre of ``posterior``: each calibrated parameter, the cage sd and
+    the egg noise at their posterior medians (``all``'s season study: its truths are drawn
+    around what the run's own census says, whatever census that is)."""
+    draws = posterior.draws
+    values = {name: float(np.median(draws.values[:, j])) for j, name in enumerate(draws.names)}
+    noise = posterior.calibrated_noise("a season")
+    return World(params.with_values(values, posterior.source),
+                 float(np.median(draws.cage_sd)) if draws.cage_sd is not None else 0.0,
+                 ObservationNoise(egg_sigma_log=float(np.median(noise.egg_sigma_log))),
+                 label="the posterior's medians")
+
+
+def _study_step(settings: SeasonStudySettings, inputs, progress: Progress
+                ) -> SeasonStudyArtefact:
+    """``all``'s season study: worlds around the run's posterior (:func:`posterior_world`)."""
+    posterior = inputs.posterior
+    return season_study(settings, posterior_world(posterior, inputs.params), inputs.params,
+                        posterior, inputs.provenance, None, progress)
+
+
 def _simulate_command(settings: SeasonStudySettings, args, say) -> None:
     clock = time.perf_counter()
     world = World.load(args.world)
@@ -277,6 +299,7 @@ STAGES = (
           "ones wait in <out>.partial/ so an interrupted study resumes.",
           SeasonStudySettings, _simulate_command,
           {"world": True, "posterior": False, "params": False}, artefact=SeasonStudyArtefact,
+          step=_study_step,
           epilog="Example:\n  bsf-robust season simulate --world data/worlds/reference.toml "
           "--posterior runs/posterior --cycles 10 --cages 4 --worlds 20 --workers 2 --out "
           "runs/season-study"),
