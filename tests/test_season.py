@@ -126,6 +126,14 @@ def test_dual_does_not_probe_in_the_last_cycle_and_plan_once_keeps_its_plan(pape
                for u in later.schedules)
     with pytest.raises(Exception, match="unknown policy"):
         decide("greedy", belief, settings, paper, 0, 2, None, None)
+    # A single cage is at most one probe, valued as one: with 200 cycles left the net of
+    # two +4 C cages (which a single cage cannot be) exceeds one's, and was taken.
+    alone = replace(settings, cages=1, max_probe_cages=2)
+    one = decide("dual", _belief(paper, limbs=(36.5, 41.0)), alone, paper, 0, 200, None, None)
+    assert len(one.schedules) == 1 and one.cages[0]["role"] == "probe"
+    probe = next(p for p in one.probes if p["shift_c"] == one.cages[0]["shift_c"])
+    assert one.cages[0]["information_nats"] == \
+        probe["value_per_later_cage"]["information_nats"][0]
 
 
 @pytest.mark.slow
@@ -174,3 +182,28 @@ def test_season_commands_refuse_bad_input_in_one_line(tmp_path, capsys):
                  "--policies", "greedy", "--out", str(tmp_path / "s"), "--quiet"])
     err = capsys.readouterr().err
     assert code == 2 and "--policies" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_season_study_of_all_runs_common_cages_from_a_common_first_plan(quick_run):
+    """``all``'s season step (quick: dual against plan-once): in each world both policies
+    face the same oracle, run the same first plan on their plan cages in cycle 0 (so those
+    cages lay the same eggs in the truth), plan-once repeats it every cycle (its share of
+    the oracle is constant), dual probes only while cycles are left, and the report shows
+    the study."""
+    import json
+
+    run, reports, _ = quick_run
+    doc = json.loads((run / "season" / "season.json").read_text())
+    seasons = {(s["world"], s["policy"]): s for s in doc["seasons"]}
+    assert set(doc["policies"]) == {"dual", "plan-once"} and doc["worlds"] == 2
+    for world in range(doc["worlds"]):
+        dual, once = seasons[world, "dual"], seasons[world, "plan-once"]
+        assert dual["oracle_egg_mass_mg"] == once["oracle_egg_mass_mg"]
+        first = once["cycles"][0]
+        k = dual["cycles"][0]["probes"]
+        # Probes come first among a cycle's cages; the rest run the plan.
+        assert dual["cycles"][0]["egg_mass_mg"][k:] == first["egg_mass_mg"][k:]
+        assert dual["cycles"][0]["schedules"][k:] == first["schedules"][k:]
+        assert len({c["ratio_to_oracle"] for c in once["cycles"]}) == 1
+        assert dual["cycles"][-1]["probes"] == 0
+    assert "A season that learns while it produces" in (reports / "report.md").read_text()

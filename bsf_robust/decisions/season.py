@@ -230,6 +230,12 @@ class Belief:
             # The refit found no posterior to stand in: the fast update, said untrusted.
             return candidate, info | {"method": "importance", "trusted": False,
                                       "reason": f"{reason}; the refit failed: {err}"}
+        if not refit["trusted"] and candidate is not None and candidate.ess > belief.ess:
+            # An untrusted refit resting on fewer draws than the fast update: keep the update.
+            return candidate, info | {"method": "importance", "trusted": False,
+                                      "refit": refit, "reason": f"{reason}; the refit is "
+                                      f"no better (k-hat {refit['khat']}, ESS "
+                                      f"{refit['ess']:.0f})"}
         return belief, info | {"method": "refit", "refit": refit, "reason": reason}
 
     def resample(self, n: int, seed) -> ParameterDraws:
@@ -297,6 +303,13 @@ class Valuation:
         judged = [settings.ocp.judge(u, theta, sim.run) for u in schedules]
         return cls(np.stack([j[0] for j in judged], 1), np.stack([j[1] for j in judged], 1))
 
+    def risks(self, weights: np.ndarray, ocp: OCPSettings) -> np.ndarray:
+        """Each schedule's risk measure of the OCP objective over the draws' new cages
+        under ``weights`` (the OCP's mode: the mean, the CVaR of the worst alpha, the
+        worst), the criterion a plan is chosen by."""
+        return np.array([risk_measure(self.objective[:, p], ocp.mode, ocp.alpha, weights)
+                         for p in range(self.objective.shape[1])])
+
     def band(self, weights: np.ndarray, p: int) -> dict:
         """Schedule p's final egg mass of a new cage: weighted mean and 90 % interval."""
         eggs = self.egg_mass_mg[:, p]
@@ -309,8 +322,9 @@ class Valuation:
 def probe_values(belief: Belief, probe: Schedule, valuation: Valuation, settings: SeasonDecision,
                  params: ParameterSet, seed) -> dict:
     """What the censuses of 1..``max_probe_cages`` cages on ``probe`` are worth to a later
-    cage (the pre-posterior value, in the OCP objective and in egg mass, with the Monte
-    Carlo error of the outcomes) and what they teach (the expected information gain of the
+    cage (the pre-posterior value, in the OCP's risk measure of its objective, by which the
+    later cage chooses, and in mean egg mass, with the Monte Carlo error of the outcomes)
+    and what they teach (the expected information gain of the
     weights, nats): ``settings.outcomes`` outcomes drawn from the predictive, each
     reweighting the draws exactly, the later cage's plan the menu's best by the risk
     measure under the posterior given the outcome, against the menu's best under the
@@ -332,16 +346,14 @@ def probe_values(belief: Belief, probe: Schedule, valuation: Valuation, settings
     gain = np.zeros((outcomes, k_max))
     gain_mg = np.zeros((outcomes, k_max))
     information = np.zeros((outcomes, k_max))
-    mode, alpha = settings.ocp.mode, settings.ocp.alpha
-
-    def best(weights: np.ndarray) -> int:
-        return int(np.argmin([risk_measure(valuation.objective[:, p], mode, alpha, weights)
-                              for p in range(valuation.objective.shape[1])]))
+    def best(weights: np.ndarray) -> tuple[int, np.ndarray]:
+        risks = valuation.risks(weights, settings.ocp)
+        return int(np.argmin(risks)), risks
 
     # EVSI's baseline is the menu's best under the posterior as it is, not the plan to run:
     # a census that changes nothing is worth nothing even where the menu holds a better
     # plan than the OCP's over its scenarios.
-    now = best(w)
+    now, _ = best(w)
     for o in range(outcomes):
         log_l = np.zeros(len(w))
         for k in range(k_max):
@@ -351,8 +363,9 @@ def probe_values(belief: Belief, probe: Schedule, valuation: Valuation, settings
             lw = belief.log_weights + log_l
             lw -= logsumexp(lw)
             after = np.exp(lw)
-            choice = best(after)
-            gain[o, k] = after @ (valuation.objective[:, now] - valuation.objective[:, choice])
+            choice, risks = best(after)
+            # In the plan's own risk measure (CVaR by default), as the later cage chooses.
+            gain[o, k] = risks[now] - risks[choice]
             gain_mg[o, k] = after @ (valuation.egg_mass_mg[:, choice]
                                      - valuation.egg_mass_mg[:, now])
             positive = after > 0
@@ -419,7 +432,10 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
             p = shifts.index(shift)
             value = probe_values(belief, menu[p], valuation, settings, params,
                                  [*seed, 3, p])
-            cost = w @ (valuation.objective[:, p] - valuation.objective[:, 0])
+            # The eggs a probe cage does not give, in the risk measure its value is in (the
+            # mean would call a warmer probe than the CVaR plan a gain).
+            risks = valuation.risks(w, settings.ocp)
+            cost = risks[p] - risks[0]
             nets = [future * v["mean"] - (k + 1) * cost
                     for k, v in enumerate(value["objective"])]
             probes.append({"shift_c": shift, "value_per_later_cage": value,
@@ -433,7 +449,7 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
         else:
             # A probe leaves at least one cage on the plan (a single cage may probe).
             k_best = [(net, k + 1, r) for r in probes for k, net in enumerate(r["net_objective"])
-                      if k + 1 < K or K == 1]
+                      if k + 1 < K or (K == 1 and k == 0)]
             if k_best:
                 net, k, r = max(k_best, key=lambda t: t[0])
                 if net > 0:
@@ -564,8 +580,9 @@ def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
     starts = (plan_to_run(belief, settings, params, cycle_seed(settings.seed, 0), None),
               *default_starts(settings.ocp.n_days))
     w, names = belief.weights, belief.draws.names
-    # Temperatures move by degrees, rates and scales by factors (they stay positive).
-    additive = np.array([name.startswith(("T_", "dT_")) for name in names])
+    # Temperatures move by degrees, rates and scales (the limbs' widths dT too, lognormal
+    # in the prior) by factors: they stay positive.
+    additive = np.array([name.startswith("T_") for name in names])
     values = np.where(additive, belief.draws.values, np.log(np.abs(belief.draws.values)))
     mean = w @ values
     base = centre.theta(settings.cage.cage())
@@ -586,8 +603,7 @@ def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
         cages = np.tile(theta, (500, 1))
         z = np.random.default_rng([seed, 35, m]).standard_normal(500)
         cages[:, THETA_INDEX[CAGE_EFFECT_ON]] *= np.exp(cage_sd * z)
-        oracle = optimize(cages[:100], OCPSettings(n_days=settings.ocp.n_days, mode="mean"),
-                          starts).schedule
+        oracle = optimize(cages[:100], replace(settings.ocp, mode="mean"), starts).schedule
         worlds.append(SeasonWorld(m, theta, cage_sd, noise, oracle, cages[100:], wide))
     return worlds
 
