@@ -207,3 +207,17 @@ def test_the_season_study_of_all_runs_common_cages_from_a_common_first_plan(quic
         assert len({c["ratio_to_oracle"] for c in once["cycles"]}) == 1
         assert dual["cycles"][-1]["probes"] == 0
     assert "A season that learns while it produces" in (reports / "report.md").read_text()
+
+
+def test_a_blank_sheet_is_refused_not_marked_seen(paper):
+    """A cage appended before its record is filled in would be marked seen with no
+    likelihood, and its record never read once filled in: refused in one line instead."""
+    from bsf_robust.decisions.season import Decision, next_cycle_census
+
+    settings = SeasonDecision(**QUICK, cages=1)
+    belief = _belief(paper)
+    plan = Schedule.benchmark()
+    sheet = next_cycle_census(Decision((plan,), ({"role": "plan"},), plan), settings, 0,
+                              CensusData(()))
+    with pytest.raises(Exception, match="hold no observations"):
+        belief.updated(sheet, settings, paper, CalibrationSettings(), 0)

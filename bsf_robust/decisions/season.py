@@ -203,6 +203,11 @@ class Belief:
         new = [e for e in census if e.name not in self.seen]
         if not new:
             return self, {"method": "none", "cages": 0}
+        empty = [e.name for e in new if not np.isfinite(e.observations()[:, 1:]).any()]
+        if empty:
+            # Marked seen, a blank sheet would never be read again once filled in.
+            raise InputError(f"the census's new cages {', '.join(empty)} hold no observations "
+                             "after set-up: fill in their records first", census.source)
         log_l = np.zeros(len(self.draws))
         for exp in new:
             integral = EffectIntegral.of(ExperimentDesign(exp.name, exp.cage, exp.schedule),

@@ -103,8 +103,13 @@ def first_belief(census: CensusData, posterior: Posterior | None, settings: Seas
     """The season's first posterior: ``posterior``'s draws where given, else the refit
     engine's posterior of ``census`` (Laplace corrected by importance weights)."""
     if posterior is not None:
+        if posterior.census is None:
+            # Which cages its draws have seen decides which the season's updates count.
+            raise InputError("the posterior holds no census (a season updates it with the "
+                             "cages it has not seen): calibrate with bsf-robust calibrate",
+                             posterior.source)
         belief = Belief.of_draws(posterior.draws, posterior.calibrated_noise("a season"),
-                                 tuple(e.name for e in posterior.census or ()), params,
+                                 tuple(e.name for e in posterior.census), params,
                                  settings.particles, settings.seed)
         return belief, {"method": "posterior", "source": posterior.source}
     say(progress, f"no --posterior: the census's posterior by the refit engine "
