@@ -692,6 +692,8 @@ def plot_season_study(summary: dict, path: str | Path) -> None:
     ax_r.tick_params(axis="x", labelrotation=20)
     ax_p.set(xlabel="cycle", ylabel="probe cages per cycle (mean over worlds)",
              title="probing fades as the posterior contracts")
+    for ax in (ax_c, ax_p):
+        ax.xaxis.get_major_locator().set_params(integer=True)  # cycles are whole
     for ax in (ax_c, ax_r, ax_p):
         ax.grid(alpha=0.3)
     _save(fig, path)

@@ -223,7 +223,7 @@ def season_study(settings: SeasonStudySettings, world: World, params: ParameterS
     results = list(run_units(run_season, units, settings.execution, store, progress).values())
     summary = summarise(results, settings.policies, settings.cycles) | {
         "world": world.label, "first_posterior": origin,
-        "truths": f"{settings.worlds} truths: the world file's parameters moved by "
+        "truths": f"{settings.worlds} truths: the parameters of {world.label} moved by "
                   f"{settings.spread:g}x a draw's deviation from the first posterior's mean "
                   f"(temperatures in degrees, rates by factors), the last "
                   f"{settings.wide_share:.0%} by {settings.wide_spread:g}x; each cage's "
