@@ -102,13 +102,13 @@ def test_a_probe_is_worth_nothing_where_nothing_is_uncertain(paper):
     sure = replace(sure, draws=replace(sure.draws, values=np.tile(sure.draws.values[0], (60, 1))))
     plan = Schedule.constant(31.0, 16, 14)  # where a limb at 36.5 or 41 C changes the best
     menu = [shifted(plan, s) for s in settings.menu_shifts_c]
-    value = probe_values(sure, menu[-1], Valuation.of(sure, menu, settings, paper, [0]),
+    value = probe_values(sure, menu[-1], plan, Valuation.of(sure, menu, settings, paper, [0]),
                          settings, paper, [1])
     assert value["objective"][0]["mean"] == 0.0
     assert abs(value["information_nats"][0]) < 1e-12  # exactly 0 up to rounding
     open_ = _belief(paper, limbs=(36.5, 41.0))
-    value = probe_values(open_, shifted(plan, 4.0), Valuation.of(open_, menu, settings, paper,
-                                                                  [0]), settings, paper, [1])
+    value = probe_values(open_, shifted(plan, 4.0), plan,
+                         Valuation.of(open_, menu, settings, paper, [0]), settings, paper, [1])
     assert value["information_nats"][0] > 0.3
     assert value["egg_mass_mg"][0]["ci"][0] > 0
 

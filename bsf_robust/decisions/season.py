@@ -324,33 +324,50 @@ class Valuation:
         return {"mean": float(weights @ eggs), "p05": float(lo), "p95": float(hi)}
 
 
-def probe_values(belief: Belief, probe: Schedule, valuation: Valuation, settings: SeasonDecision,
-                 params: ParameterSet, seed) -> dict:
-    """What the censuses of 1..``max_probe_cages`` cages on ``probe`` are worth to a later
-    cage (the pre-posterior value, in the OCP's risk measure of its objective, by which the
-    later cage chooses, and in mean egg mass, with the Monte Carlo error of the outcomes)
-    and what they teach (the expected information gain of the
-    weights, nats): ``settings.outcomes`` outcomes drawn from the predictive, each
-    reweighting the draws exactly, the later cage's plan the menu's best by the risk
-    measure under the posterior given the outcome, against the menu's best under the
-    posterior as it is (the columns of ``valuation``: the menu)."""
+def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Valuation,
+                 settings: SeasonDecision, params: ParameterSet, seed) -> dict:
+    """What giving k = 1..``max_probe_cages`` of the cycle's K cages to ``probe`` (the others
+    on ``plan``) is worth to a later cage beyond what K cages on the plan teach it anyway:
+    the pre-posterior value of the cycle's censuses with the probes less that of the
+    censuses without them, paired by outcome, in the OCP's risk measure of its objective
+    (by which the later cage chooses) and in mean egg mass, with the Monte Carlo error of
+    the outcomes; and what the probes add to the plan cages' information (nats).
+
+    ``settings.outcomes`` outcomes are drawn from the predictive (a draw by weight, each
+    cage its own effect, the draw's noise); each reweights the draws exactly; the later
+    cage's plan is the menu's best by the risk measure under the posterior given the
+    outcome, valued against the menu's best under the posterior as it is (the columns of
+    ``valuation``: the menu). Valued against no census at all, a probe was credited with
+    what the plan cages teach too: in a 6-world study dual then probed in every first
+    cycle and lost the probes' eggs to passive, whose plan cages alone learned as much."""
     rng = np.random.default_rng(seed)
-    cage, n_days = settings.cage.cage(), settings.ocp.n_days
-    design = ExperimentDesign("probe", cage, probe, record=settings.record)
-    integral = EffectIntegral.of(design, belief.draws, params, settings.effect_nodes,
-                                 settings.ocp.threads)
-    w, k_max, outcomes = belief.weights, settings.max_probe_cages, settings.outcomes
+    cage, n_days, K = settings.cage.cage(), settings.ocp.n_days, settings.cages
+    k_max = min(settings.max_probe_cages, max(K - 1, 1))
+    w, outcomes = belief.weights, settings.outcomes
     rows = rng.choice(len(w), outcomes, p=w)
-    z = rng.standard_normal((outcomes, k_max))
-    cages = belief.draws.subset(np.repeat(rows, k_max)).with_cage_effects(z.ravel(), "")
-    levels = measure(BatchSimulator(n_days, threads=settings.ocp.threads).run(
-        cages.theta(params, cage), probe))
-    noise = belief.noise.subset(np.repeat(rows, k_max))
-    observed = ObservationNoise().sample(levels, rng, noise.egg_sigma_log, blanks=False,
-                                         death_dispersion=noise.death_dispersion)
-    gain = np.zeros((outcomes, k_max))
-    gain_mg = np.zeros((outcomes, k_max))
-    information = np.zeros((outcomes, k_max))
+    sim = BatchSimulator(n_days, threads=settings.ocp.threads)
+
+    def censuses(schedule: Schedule, n: int):
+        """Each outcome's n cages on ``schedule`` (the outcome's draw, own effects) and the
+        likelihood of each, (outcomes, n, draws)."""
+        design = ExperimentDesign("probe", cage, schedule, record=settings.record)
+        integral = EffectIntegral.of(design, belief.draws, params, settings.effect_nodes,
+                                     settings.ocp.threads)
+        z = rng.standard_normal((outcomes, n))
+        drawn = belief.draws.subset(np.repeat(rows, n)).with_cage_effects(z.ravel(), "")
+        noise = belief.noise.subset(np.repeat(rows, n))
+        observed = ObservationNoise().sample(measure(sim.run(drawn.theta(params, cage),
+                                                             schedule)),
+                                             rng, noise.egg_sigma_log, blanks=False,
+                                             death_dispersion=noise.death_dispersion)
+        return np.array([[integral.log_likelihood(design.kept(observed[o * n + j]),
+                                                  belief.noise.egg_sigma_log,
+                                                  belief.noise.death_dispersion)
+                          for j in range(n)] for o in range(outcomes)]).reshape(
+                              outcomes, n, len(w))
+
+    on_probe, on_plan = censuses(probe, k_max), censuses(plan, K)
+
     def best(weights: np.ndarray) -> tuple[int, np.ndarray]:
         risks = valuation.risks(weights, settings.ocp)
         return int(np.argmin(risks)), risks
@@ -359,23 +376,27 @@ def probe_values(belief: Belief, probe: Schedule, valuation: Valuation, settings
     # a census that changes nothing is worth nothing even where the menu holds a better
     # plan than the OCP's over its scenarios.
     now, _ = best(w)
+
+    def given(o: int, k: int) -> tuple[np.ndarray, float, float]:
+        """Outcome o's posterior with k probe cages and K - k on the plan, and its value
+        to a later cage (risk measure, mean egg mass)."""
+        lw = belief.log_weights + on_probe[o, :k].sum(axis=0) + on_plan[o, :K - k].sum(axis=0)
+        lw = lw - logsumexp(lw)
+        after = np.exp(lw)
+        choice, risks = best(after)
+        return lw, risks[now] - risks[choice], float(
+            after @ (valuation.egg_mass_mg[:, choice] - valuation.egg_mass_mg[:, now]))
+
+    gain, gain_mg, information = (np.zeros((outcomes, k_max)) for _ in range(3))
     for o in range(outcomes):
-        log_l = np.zeros(len(w))
-        for k in range(k_max):
-            y = design.kept(observed[o * k_max + k])
-            log_l += integral.log_likelihood(y, belief.noise.egg_sigma_log,
-                                             belief.noise.death_dispersion)
-            lw = belief.log_weights + log_l
-            lw -= logsumexp(lw)
+        base_lw, base, base_mg = given(o, 0)
+        for k in range(1, k_max + 1):
+            lw, value, value_mg = given(o, k)
+            gain[o, k - 1], gain_mg[o, k - 1] = value - base, value_mg - base_mg
             after = np.exp(lw)
-            choice, risks = best(after)
-            # In the plan's own risk measure (CVaR by default), as the later cage chooses.
-            gain[o, k] = risks[now] - risks[choice]
-            gain_mg[o, k] = after @ (valuation.egg_mass_mg[:, choice]
-                                     - valuation.egg_mass_mg[:, now])
             positive = after > 0
-            information[o, k] = float(after[positive] @ (lw[positive]
-                                                         - belief.log_weights[positive]))
+            information[o, k - 1] = float(after[positive] @ (lw[positive]
+                                                             - base_lw[positive]))
     return {"objective": [mean_ci(gain[:, k]).as_dict() for k in range(k_max)],
             "egg_mass_mg": [mean_ci(gain_mg[:, k]).as_dict() for k in range(k_max)],
             "information_nats": [float(information[:, k].mean()) for k in range(k_max)]}
@@ -435,7 +456,7 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
     if learning and (future > 0 or policy == "design-then-plan"):
         for shift in settings.probe_shifts_c:
             p = shifts.index(shift)
-            value = probe_values(belief, menu[p], valuation, settings, params,
+            value = probe_values(belief, menu[p], menu[0], valuation, settings, params,
                                  [*seed, 3, p])
             # The eggs a probe cage does not give, in the risk measure its value is in (the
             # mean would call a warmer probe than the CVaR plan a gain).
