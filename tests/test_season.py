@@ -221,3 +221,23 @@ def test_a_blank_sheet_is_refused_not_marked_seen(paper):
                               CensusData(()))
     with pytest.raises(Exception, match="hold no observations"):
         belief.updated(sheet, settings, paper, CalibrationSettings(), 0)
+
+
+def test_the_study_pairs_policies_by_world_and_refuses_unpaired_seasons():
+    """Regret differences are paired by world: known shares give known differences, and a
+    policy missing a world's season is refused rather than paired with another world."""
+    from bsf_robust.decisions.season import summarise
+
+    def season(world, policy, share):
+        cycles = [{"ratio_to_oracle": share, "probes": 0}] * 2
+        return {"world": world, "policy": policy, "share_of_oracle": share, "cycles": cycles,
+                "refits": 0}
+
+    results = [season(0, "dual", 0.99), season(1, "dual", 0.97),
+               season(0, "plan-once", 0.90), season(1, "plan-once", 0.95)]
+    s = summarise(results, ("dual", "plan-once"), 2)
+    diff = s["dual_against"]["plan-once"]["regret_difference"]
+    assert diff["mean"] == pytest.approx(((0.10 - 0.01) + (0.05 - 0.03)) / 2)
+    assert s["dual_against"]["plan-once"]["relative"] == pytest.approx(0.055 / 0.075)
+    with pytest.raises(Exception, match="different worlds"):
+        summarise(results[:3], ("dual", "plan-once"), 2)

@@ -679,6 +679,10 @@ def summarise(results: list[dict], policies: tuple[str, ...], cycles: int) -> di
     safety: the worst decile of its season against plan-once's."""
     by = {p: sorted((r for r in results if r["policy"] == p), key=lambda r: r["world"])
           for p in policies}
+    worlds = {p: [r["world"] for r in rows] for p, rows in by.items()}
+    if len({tuple(w) for w in worlds.values()}) != 1:
+        # The CIs pair the policies by world: a missing season would pair other worlds.
+        raise NumericalError(f"the policies' seasons cover different worlds: {worlds}")
     regret = {p: np.array([1 - r["share_of_oracle"] for r in rows]) for p, rows in by.items()}
     ratio = {p: np.array([[c["ratio_to_oracle"] for c in r["cycles"]] for r in rows])
              for p, rows in by.items()}
