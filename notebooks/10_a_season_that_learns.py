@@ -71,7 +71,8 @@ if (folder / "season.json").exists():
     study = SeasonStudyArtefact.load(folder)
 else:
     settings = SeasonStudySettings(cages=2, particles=200, scenarios=8, outcomes=8,
-                                   max_probe_cages=1, policies=("dual", "plan-once"),
+                                   max_probe_cages=1, refit=False,
+                                   policies=("dual", "plan-once"),
                                    cycles=2, worlds=2) if QUICK else SeasonStudySettings()
     study = season_study(settings, posterior_world(posterior, paper), paper, posterior, {})
 s = study.summary

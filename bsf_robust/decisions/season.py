@@ -105,6 +105,9 @@ class SeasonDecision(Settings):
                             "the whole census refitted)", minimum=1.0)
     max_khat: float = option(0.7, "largest Pareto k-hat of a fast update's weights (above: "
                              "the whole census refitted)", above=0.0)
+    refit: bool = option(True, "refit the whole census where the fast update cannot be "
+                         "trusted (off: keep the fast update, said untrusted; all --quick, "
+                         "where a refit's compile would be most of the step)")
     record: str = option("eggs", "what a production cage's census keeps (SPEC section 12): "
                          "daily eggs with the set-up counts, every cell, or the eggs with "
                          "counts at set-up and clearing", choices=(*RECORD_FORMS[:2], "ends"))
@@ -226,6 +229,9 @@ class Belief:
             return candidate, info | {"method": "importance"}
         reason = (f"the fast update's ESS {ess:.0f} (at least {settings.min_ess:g} wanted), "
                   f"k-hat {khat:.2f} (at most {settings.max_khat:g})")
+        if not settings.refit and candidate is not None:
+            return candidate, info | {"method": "importance", "trusted": False,
+                                      "reason": f"{reason}; refits are off"}
         try:
             belief, refit = Belief.refitted(census, calibration, params, settings.particles,
                                             seed, settings.max_khat, self.refits, self.updates)
