@@ -63,7 +63,7 @@ posterior = open_posterior(POSTERIOR)
 # medians, wider than the posterior, and the same cages and noise for every policy (common
 # random numbers). Each season is judged against its world's oracle, the best plan for
 # that truth. We reuse that study when it is there; otherwise we run a small one (quick:
-# two worlds of two cycles of two cages, about a minute and a half).
+# two worlds of two cycles of two cages without refits, about a minute).
 
 # %%
 folder = POSTERIOR.parent / "season"
