@@ -460,13 +460,13 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
     future = K * (cycles_left - 1)
     learning = policy == "dual" or (policy == "design-then-plan" and cycle == 0)
     if learning and (future > 0 or policy == "design-then-plan"):
+        # The eggs a probe cage does not give, in the risk measure its value is in (the
+        # mean would call a warmer probe than the CVaR plan a gain).
+        risks = valuation.risks(w, settings.ocp)
         for shift in settings.probe_shifts_c:
             p = shifts.index(shift)
             value = probe_values(belief, menu[p], menu[0], valuation, settings, params,
                                  [*seed, 3, p])
-            # The eggs a probe cage does not give, in the risk measure its value is in (the
-            # mean would call a warmer probe than the CVaR plan a gain).
-            risks = valuation.risks(w, settings.ocp)
             cost = risks[p] - risks[0]
             nets = [future * v["mean"] - (k + 1) * cost
                     for k, v in enumerate(value["objective"])]

@@ -693,7 +693,7 @@ value in the objective.
 def _regret(estimate: dict) -> str:
     """A regret (share of the oracle's eggs) as "mean (low .. high)" in per cent."""
     ci = estimate["ci"]
-    return f"{estimate['mean']:.2%}" + ("" if ci is None else f" ({ci[0]:.2%} .. {ci[1]:.2%})")
+    return f"{estimate['mean']:.2%}" + ("" if ci is None else f" ({_ci(*ci, spec='.2%')})")
 
 
 def _season(doc: _Doc, run: RunArtefacts) -> None:
