@@ -12,9 +12,12 @@ $(BIN)/python:
 
 # uv installs the same pinned ranges as pip (the same versions, checked with pip freeze) in
 # 18 s against pip's 103 s on a fresh machine, much of make test's budget; pip where uv
-# cannot be had.
+# cannot be had. --compile-bytecode: uv, unlike pip, writes no .pyc, and where
+# PYTHONDONTWRITEBYTECODE is set (this machine's image sets it) no process ever does, so
+# every worker, kernel and sampler process compiled pymc, scipy and arviz from source:
+# 11.2 s per import of the stack against 5.9 s.
 INSTALL = $(BIN)/python -m pip install --quiet uv && \
-	$(BIN)/uv pip install --quiet --python $(BIN)/python -e $(1) || \
+	$(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e $(1) || \
 	$(BIN)/python -m pip install --quiet -e $(1)
 
 $(VENV)/.installed: pyproject.toml | $(BIN)/python

@@ -179,6 +179,19 @@ def test_no_test_imports_the_benchmarks():
     assert not importing, importing
 
 
+def test_every_interval_takes_its_critical_value_from_one_place():
+    """Issue 36 item 9: a mean +- CI was computed in five places with two critical values
+    (1.96 in planning and evaluation); every one is now ``core.estimates``' Student's t."""
+    home = PACKAGE / "core" / "estimates.py"
+    for path in PACKAGE.rglob("*.py"):
+        nodes = list(ast.walk(ast.parse(path.read_text())))
+        t_quantiles = [ast.unparse(n.func) for n in nodes if isinstance(n, ast.Call)
+                       and ast.unparse(n.func).endswith("t.ppf")]
+        normal_values = [n.value for n in nodes if isinstance(n, ast.Constant)
+                         and n.value in (1.96, 1.645)]
+        assert path == home or not t_quantiles + normal_values, path.name
+
+
 def test_no_benchmark_script_imports_another():
     scripts = {p.stem for p in BENCHMARKS.glob("*.py")} - {"_common"}
     assert len(scripts) > 10

@@ -22,7 +22,7 @@ from bsf_robust.decisions.control import (
     optimize,
     paper_objective,
 )
-from bsf_robust.decisions.evaluate import NamedSchedule, evaluate
+from bsf_robust.decisions.evaluate import NamedSchedule, PairedDifference, evaluate
 from bsf_robust.inference.posterior import ParameterDraws
 from bsf_robust.model.equations import THETA_INDEX
 from bsf_robust.model.schedule import Schedule
@@ -172,6 +172,19 @@ def test_robust_schedule_beats_benchmark_out_of_sample(paper, draws):
     assert list(result.evpi_draws) != list(result.held_out[:3])
     evpi = result.evpi["mean"]
     assert evpi.mean >= -1e-3 * abs(result.stats["mean"].paper_objective_mean)
+
+
+def test_evpi_over_the_quick_runs_five_draws_covers_at_its_rate():
+    """Issue 36 item 9: EVPI over 5 draws (the quick run's) had a normal interval, 29 %
+    too narrow at n = 5 (it held the true mean in about 88 % of studies). 2,000 studies of
+    5 skewed paired differences (per-draw EVPIs are >= 0 with a long tail), mean known:
+    Student's t holds it in 93 % (the skew costs t a little), the normal in 87 %."""
+    rng = np.random.default_rng(7)
+    values = rng.gamma(4.0, 1.0, (2000, 5))  # mean 4
+    hits = [(d := PairedDifference.of(v)).ci_low <= 4.0 <= d.ci_high for v in values]
+    assert 0.91 <= np.mean(hits) <= 0.97
+    normal = [abs(v.mean() - 4.0) <= 1.96 * v.std(ddof=1) / np.sqrt(5) for v in values]
+    assert np.mean(normal) < 0.9
 
 
 @pytest.mark.slow

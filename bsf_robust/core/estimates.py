@@ -34,12 +34,18 @@ class Estimate:
                 "n": self.n}
 
 
+def t_critical(df: float, level: float = 0.95) -> float:
+    """Student's t critical value of a two-sided ``level`` interval on ``df`` degrees of
+    freedom (the upper end of the two-sided 0.90 interval is the one-sided 95 % bound)."""
+    return float(stats.t.ppf(0.5 + level / 2, df))
+
+
 def t_half_width(sd: float, n: int, level: float = 0.95) -> float:
     """Half the width of the ``level`` Student's t interval of a mean of ``n`` values of
     standard deviation ``sd`` (NaN for n < 2)."""
     if n < 2:
         return float("nan")
-    return float(stats.t.ppf(0.5 + level / 2, n - 1) * sd / np.sqrt(n))
+    return t_critical(n - 1, level) * sd / float(np.sqrt(n))
 
 
 def mean_ci(values, level: float = 0.95) -> Estimate:

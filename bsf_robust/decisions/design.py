@@ -67,10 +67,9 @@ import json
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy import stats
 
 from ..core.errors import InputError, NumericalError
-from ..core.estimates import Estimate, t_half_width
+from ..core.estimates import Estimate, t_critical, t_half_width
 from ..core.jsonform import JsonRecord
 from ..core.parallel import Execution, run_units, study_key
 from ..core.settings import Settings, group, option, to_dict
@@ -689,7 +688,7 @@ def replicated_estimate(lines: list[dict]) -> dict:
     n = int(sum(line["n"] for line in lines))
     df = r - 1 if spread > within else n - r
     mean = float(means.mean())
-    half = float(stats.t.ppf(0.975, df) * se)
+    half = t_critical(df) * se
 
     def part(key: str) -> float:
         return float(np.sqrt(np.mean([line[key] ** 2 for line in lines]) / r))

@@ -28,10 +28,9 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy import stats
 
 from ..core.errors import InputError, NumericalError
-from ..core.estimates import Estimate, mean_ci
+from ..core.estimates import Estimate, mean_ci, t_half_width
 from ..inference.posterior import ParameterDraws
 from ..model.parameters import Cage, ParameterSet
 from ..model.schedule import Schedule
@@ -382,7 +381,8 @@ def optimality_gap(pool: ScenarioPool, settings: OCPSettings, candidate: Schedul
                 "reason": f"not available: {len(dropped)} of {k} batch solves failed"}
     gaps = np.array(gaps)
     n = gaps.size
-    upper = gaps.mean() + stats.t.ppf(0.95, n - 1) * gaps.std(ddof=1) / np.sqrt(n)
+    # One-sided 95 %: the upper end of the two-sided 90 % interval.
+    upper = gaps.mean() + t_half_width(float(gaps.std(ddof=1)), n, level=0.90)
     return {"available": True, "estimate": float(gaps.mean()), "ci_high": float(upper),
             "replications": n, "dropped": len(dropped), "scenarios_per_replication": size,
             "starts_per_replication": 1 + len(starts), "per_replication": gaps.tolist()}

@@ -21,7 +21,9 @@ by default, over ``--scenarios`` new cages of the season's posterior):
   (the value of its census for the cages to come), then ``passive``.
 - ``dual`` (the default): every cycle, k of the K cages may run a probe (the plan with its
   temperature moved by ``--probe-shifts``) when the pre-posterior value of their censuses
-  for the K x (N - 1) cages still to come exceeds the eggs the probes cost this cycle. The
+  for the K x (N - 1) cages still to come exceeds the eggs the probes cost this cycle, each
+  later cage credited with what the probes teach it beyond the plan cages of the cycles
+  before it (a cage five cycles on has seen five cycles of them). The
   value is the design step's quantity, ``E_y[J(u*) - J(u(y))]`` under the posterior given
   the outcome y (:func:`probe_values`): outcomes drawn from the predictive (a draw by its
   weight, a fresh cage effect, its observation noise, the record the cages keep), the
@@ -99,6 +101,10 @@ class SeasonDecision(Settings):
     max_probe_cages: int = option(2, "most of a cycle's cages dual gives to a probe",
                                   minimum=1)
     outcomes: int = option(32, "pre-posterior outcomes each probe is valued on", minimum=4)
+    lookahead_cycles: int = option(6, "later cycles a probe's value is computed for, each "
+                                   "beyond what the plan cages of the cycles before it teach; "
+                                   "a cycle further on is credited with the last one's",
+                                   minimum=1, metavar="H")
     effect_nodes: int = option(15, "cage effects simulated per draw in each update, between "
                                "which a cage's likelihood is interpolated", minimum=5)
     min_ess: float = option(50.0, "fewest effective draws a fast update may leave (below: "
@@ -331,24 +337,37 @@ class Valuation:
 
 
 def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Valuation,
-                 settings: SeasonDecision, params: ParameterSet, seed) -> dict:
+                 settings: SeasonDecision, params: ParameterSet, seed,
+                 later_cycles: int = 1) -> dict:
     """What giving k = 1..``max_probe_cages`` of the cycle's K cages to ``probe`` (the others
-    on ``plan``) is worth to a later cage beyond what K cages on the plan teach it anyway:
-    the pre-posterior value of the cycle's censuses with the probes less that of the
-    censuses without them, paired by outcome, in the OCP's risk measure of its objective
-    (by which the later cage chooses) and in mean egg mass, with the Monte Carlo error of
-    the outcomes; and what the probes add to the plan cages' information (nats).
+    on ``plan``) is worth to each cage of the ``later_cycles`` cycles to come beyond what the
+    plan cages teach it anyway: the pre-posterior value of the censuses it will have seen
+    with the probes less that of the censuses without them, paired by outcome, in the OCP's
+    risk measure of its objective (by which the later cage chooses) and in mean egg mass,
+    averaged over the K x ``later_cycles`` later cages (those beyond
+    ``settings.lookahead_cycles`` credited with the last computed cycle's value), with the
+    Monte Carlo error of the outcomes; and what the probes add to this cycle's plan cages'
+    information (nats).
+
+    A cage j cycles on has seen this cycle's censuses and those of the j - 1 cycles
+    between, taken as cycles of K plan cages: with the probes, k probe cages and K j - k on
+    the plan; without, K j on the plan. Its value falls with j as the plan cages teach
+    what the probes would have: crediting every later cage with what the probes add to this
+    cycle's census alone (the value at j = 1) had dual probe two cages in the first cycle of
+    every world of a 6-world study, and lose their eggs to passive.
 
     ``settings.outcomes`` outcomes are drawn from the predictive (a draw by weight, each
     cage its own effect, the draw's noise); each reweights the draws exactly; the later
     cage's plan is the menu's best by the risk measure under the posterior given the
     outcome, valued against the menu's best under the posterior as it is (the columns of
-    ``valuation``: the menu). Valued against no census at all, a probe was credited with
-    what the plan cages teach too: in a 6-world study dual then probed in every first
-    cycle and lost the probes' eggs to passive, whose plan cages alone learned as much."""
+    ``valuation``: the menu)."""
     rng = np.random.default_rng(seed)
     cage, n_days, K = settings.cage.cage(), settings.ocp.n_days, settings.cages
     k_max = min(settings.max_probe_cages, max(K - 1, 1))
+    L = max(later_cycles, 1)
+    # The value falls with j; past the lookahead each cycle gets the last one's, an upper
+    # estimate that keeps a long season's decision to H cycles of plan cages.
+    H = min(L, settings.lookahead_cycles)
     w, outcomes = belief.weights, settings.outcomes
     rows = rng.choice(len(w), outcomes, p=w)
     sim = BatchSimulator(n_days, threads=settings.ocp.threads)
@@ -372,7 +391,10 @@ def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Val
                           for j in range(n)] for o in range(outcomes)]).reshape(
                               outcomes, n, len(w))
 
-    on_probe, on_plan = censuses(probe, k_max), censuses(plan, K)
+    on_probe = np.cumsum(censuses(probe, k_max), axis=1)
+    # The log-likelihood of an outcome's first n plan cages, n = 0 .. K L.
+    on_plan = np.concatenate([np.zeros((outcomes, 1, len(w))),
+                              np.cumsum(censuses(plan, K * H), axis=1)], axis=1)
 
     def best(weights: np.ndarray) -> tuple[int, np.ndarray]:
         risks = valuation.risks(weights, settings.ocp)
@@ -383,10 +405,12 @@ def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Val
     # plan than the OCP's over its scenarios.
     now, _ = best(w)
 
-    def given(o: int, k: int) -> tuple[np.ndarray, float, float]:
-        """Outcome o's posterior with k probe cages and K - k on the plan, and its value
-        to a later cage (risk measure, mean egg mass)."""
-        lw = belief.log_weights + on_probe[o, :k].sum(axis=0) + on_plan[o, :K - k].sum(axis=0)
+    def given(o: int, k: int, j: int) -> tuple[np.ndarray, float, float]:
+        """Outcome o's posterior after k probe cages and K j - k on the plan, and its
+        value to a later cage (risk measure, mean egg mass)."""
+        lw = belief.log_weights + on_plan[o, K * j - k]
+        if k:
+            lw = lw + on_probe[o, k - 1]
         lw = lw - logsumexp(lw)
         after = np.exp(lw)
         choice, risks = best(after)
@@ -395,14 +419,18 @@ def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Val
 
     gain, gain_mg, information = (np.zeros((outcomes, k_max)) for _ in range(3))
     for o in range(outcomes):
-        base_lw, base, base_mg = given(o, 0)
-        for k in range(1, k_max + 1):
-            lw, value, value_mg = given(o, k)
-            gain[o, k - 1], gain_mg[o, k - 1] = value - base, value_mg - base_mg
-            after = np.exp(lw)
-            positive = after > 0
-            information[o, k - 1] = float(after[positive] @ (lw[positive]
-                                                             - base_lw[positive]))
+        for j in range(1, H + 1):
+            share = (1 if j < H else L - H + 1) / L
+            base_lw, base, base_mg = given(o, 0, j)
+            for k in range(1, k_max + 1):
+                lw, value, value_mg = given(o, k, j)
+                gain[o, k - 1] += share * (value - base)
+                gain_mg[o, k - 1] += share * (value_mg - base_mg)
+                if j == 1:
+                    after = np.exp(lw)
+                    positive = after > 0
+                    information[o, k - 1] = float(after[positive] @ (lw[positive]
+                                                                     - base_lw[positive]))
     return {"objective": [mean_ci(gain[:, k]).as_dict() for k in range(k_max)],
             "egg_mass_mg": [mean_ci(gain_mg[:, k]).as_dict() for k in range(k_max)],
             "information_nats": [float(information[:, k].mean()) for k in range(k_max)]}
@@ -466,7 +494,7 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
         for shift in settings.probe_shifts_c:
             p = shifts.index(shift)
             value = probe_values(belief, menu[p], menu[0], valuation, settings, params,
-                                 [*seed, 3, p])
+                                 [*seed, 3, p], max(cycles_left - 1, 1))
             cost = risks[p] - risks[0]
             nets = [future * v["mean"] - (k + 1) * cost
                     for k, v in enumerate(value["objective"])]
@@ -493,8 +521,9 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
             value = probe_at["value_per_later_cage"]
             reason = (f"probe: the plan {probe_at['shift_c']:+g} C; its census is worth "
                       f"{value['egg_mass_mg'][n_probe - 1]['mean']:.2f} mg to each of the "
-                      f"{future} later cages against {probe_at['cost_per_cage_egg_mass_mg']:.2f}"
-                      " mg it costs" if policy == "dual" else
+                      f"{future} later cages (their mean) against "
+                      f"{probe_at['cost_per_cage_egg_mass_mg']:.2f} mg it costs"
+                      if policy == "dual" else
                       f"the experiment cage: the probe of the largest value of information "
                       f"(the plan {probe_at['shift_c']:+g} C)")
             record = {"role": "probe", "shift_c": probe_at["shift_c"], "reason": reason,
