@@ -22,7 +22,7 @@ MODEL:CAGE,...`` reruns those refits longer (NUTS with ``--long-factor`` times t
 Laplace with as many times its draws) and adds them to the JSON under ``long_check``,
 with their own command line, leaving the rest as it was.
 
-Run: ``.venv/bin/python benchmarks/compare_loco.py [--draws 300 --tune 300 --chains 2
+Run: ``.venv/bin/python benchmarks/compare_loco.py [--draws 500 --tune 500 --chains 2
 --check-models binomial,binomial-pooled --cages cool_20C_12h_none,hot_32C_8h_agar,
 base_25C_16h_water]``. Writes benchmarks/compare_loco.json under ``_common``'s header
 (commit, source hash, settings, command line).
@@ -59,9 +59,11 @@ DEFAULT_DRAWS = CompareSettings().calibration.chains * CompareSettings().calibra
 def main() -> None:
     this_tree()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--draws", type=int, default=300)
-    parser.add_argument("--tune", type=int, default=300)
-    parser.add_argument("--chains", type=int, default=2)
+    # compare's own calibrations by default: the refits are checked as a user's run makes them.
+    default = CompareSettings().calibration
+    parser.add_argument("--draws", type=int, default=default.draws)
+    parser.add_argument("--tune", type=int, default=default.tune)
+    parser.add_argument("--chains", type=int, default=default.chains)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--check-models", default="binomial,binomial-pooled")
     parser.add_argument("--cages", default="cool_20C_12h_none,hot_32C_8h_agar,"

@@ -137,3 +137,34 @@ def test_batched_compiled_simulation_honours_the_model_options(paper):
     raw_single = Simulator(raw_options).simulate(schedule, paper).egg_mass_mg
     np.testing.assert_allclose(raw_batch, raw_single, rtol=1e-10)
     assert raw_batch[4] > 0.95 * raw_batch[-1] and normal_batch[4] < 0.25 * normal_batch[-1]
+
+
+def test_processes_meeting_a_new_function_at_once_compile_it_once(tmp_path, monkeypatch):
+    """Four threads ask for the same uncompiled function together: gcc runs once (the
+    others wait for its shared object), and every caller gets the same working file."""
+    import subprocess
+    import threading
+
+    import casadi as ca
+
+    from bsf_robust.model import compiled
+
+    monkeypatch.setenv("BSF_ROBUST_CACHE", str(tmp_path))
+    calls, run = [], subprocess.run
+
+    def counted(cmd, *args, **kwargs):
+        calls.append(cmd)
+        return run(cmd, *args, **kwargs)
+
+    monkeypatch.setattr(compiled.subprocess, "run", counted)
+    x = ca.SX.sym("x")
+    fn = ca.Function("square_plus_one", [x], [x * x + 1])
+    paths = []
+    threads = [threading.Thread(target=lambda: paths.append(compiled.compiled_path(fn)))
+               for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(set(paths)) == 1
+    assert float(ca.external("square_plus_one", str(paths[0]))(3.0)) == 10.0

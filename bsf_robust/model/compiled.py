@@ -8,6 +8,7 @@ receive only the path of the shared object.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -48,8 +49,16 @@ def compiled_path(fn: ca.Function, flags: tuple[str, ...] = ("-O2",),
     source = gen.dump()
     key = hashlib.sha256((source + " ".join(flags)).encode()).hexdigest()[:20]
     target = cache_dir() / f"{fn.name()}_{key}.so"
-    if not target.exists():
-        target.parent.mkdir(parents=True, exist_ok=True)
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # One process compiles, the others wait for it: worker processes meeting the same new
+    # function at once (a study's units, the test suite's workers) each spent the 20 s of
+    # gcc an OCP's scenario function takes, on a machine with no core to spare.
+    with open(target.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if target.exists():
+            return target
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
             src = Path(tmp) / f"{fn.name()}.c"
             src.write_text(source)

@@ -46,10 +46,10 @@ METHODS = {"loco": "leave-one-cage-out", "loo": "psis-loo"}
 class CompareCalibrationSettings(CalibrationSettings):
     """The calibrations of ``compare``: shorter chains than ``calibrate``'s 4 x 1000 (issue
     36). The ranking needs elpd differences and their SE, not 4,000 draws: on the shipped
-    census 2 x 500 after 500 tuning steps gave each model a bulk ESS of 480-710, R-hat at
-    most 1.014 and no divergence, and the verdict of the longer runs (not clear; the
-    binomial preferred) in a quarter of the sampling steps, the whole default run in 14
-    minutes on 2 cores shared with other work (benchmarks/compare_default.json)."""
+    census 2 x 500 after 500 tuning steps gave each model a bulk ESS of 274-792, R-hat at
+    most 1.014 and the verdict of the longer runs (not clear) in a quarter of the sampling
+    steps: the whole default run took 484 s on 2 cores, 291 s of it the four calibrations
+    (benchmarks/compare_default.json)."""
 
     draws: int = option(500, "draws per chain (compare's calibrations: 2 x 500 estimate "
                         "the elpd differences; calibrate's default is 4 x 1000)", minimum=1)
@@ -372,6 +372,5 @@ STAGE = Stage(
     CompareSettings, compare_command, {"data": True, "params": False},
     artefact=CompareArtefact,
     epilog="Example:\n  bsf-robust compare --data data/synthetic/census.csv --out "
-    "runs/compare\n  (4 calibrations of 2 x 500 draws, about 8 minutes on 2 cores "
-    "shared with other work, then leave-one-cage-out, about 6 more; "
-    "benchmarks/compare_default.json)")
+    "runs/compare\n  (4 calibrations of 2 x 500 draws, about 5 minutes on 2 cores, "
+    "then leave-one-cage-out, about 3 more; benchmarks/compare_default.json)")
