@@ -102,7 +102,10 @@ census = CensusData.load(CENSUS)
 paper = paper_parameters()
 settings = (CalibrationSettings(draws=40, tune=40, chains=2, seed=0) if QUICK
             else CalibrationSettings(seed=0))
-posterior = run_calibrate(settings, census, paper, {}, progressbar=True)  # PyMC's bar
+# Quick: only the posterior predictive figure is drawn (the rank, pair and prior figures
+# of notebook 02 take longer to draw than the quick chains take to run).
+posterior = run_calibrate(settings, census, paper, {}, progressbar=True,  # PyMC's bar
+                          figures=not QUICK)
 posterior.save(Path("my_posterior"))
 d = posterior.diagnostics
 print(f"R-hat max {d['max_r_hat']:.3f}, bulk ESS min {d['min_ess_bulk']:.0f}, divergences "

@@ -114,6 +114,29 @@ def test_a_probe_is_worth_nothing_where_nothing_is_uncertain(paper):
 
 
 @pytest.mark.slow
+def test_a_probes_value_falls_as_the_plan_cages_between_teach_the_same(paper):
+    """A cage j cycles on has seen j cycles of plan cages: at 31 C they teach the limb too,
+    so a +4 C probe is worth less to the average later cage of an 8-cycle horizon than to
+    the next cycle's (measured 2.0 against 6.1 mg; the old rule credited every later cage
+    with the next cycle's value). Past the lookahead each cycle gets the last computed
+    one's: with a lookahead of 1, any horizon is worth exactly the next cycle's value."""
+    settings = SeasonDecision(**(QUICK | {"outcomes": 24}))
+    belief = _belief(paper, limbs=(36.5, 41.0))
+    plan = Schedule.constant(31.0, 16, 14)
+    menu = [shifted(plan, s) for s in settings.menu_shifts_c]
+    valuation = Valuation.of(belief, menu, settings, paper, [0])
+
+    def value(later: int, s=settings) -> dict:
+        return probe_values(belief, shifted(plan, 4.0), plan, valuation, s, paper, [1],
+                            later)["egg_mass_mg"][0]
+
+    next_cycle, horizon = value(1), value(8)
+    assert next_cycle["ci"][0] > 0
+    assert horizon["mean"] < 0.6 * next_cycle["mean"], (horizon, next_cycle)
+    assert value(8, replace(settings, lookahead_cycles=1)) == next_cycle
+
+
+@pytest.mark.slow
 def test_dual_does_not_probe_in_the_last_cycle_and_plan_once_keeps_its_plan(paper):
     settings = SeasonDecision(**QUICK, cages=2)
     belief = _belief(paper)
