@@ -11,6 +11,7 @@ import pytest
 
 from bsf_robust.decisions.season import (
     Belief,
+    Outcomes,
     SeasonDecision,
     SeasonWorld,
     Valuation,
@@ -102,12 +103,13 @@ def test_a_probe_is_worth_nothing_where_nothing_is_uncertain(paper):
     sure = replace(sure, draws=replace(sure.draws, values=np.tile(sure.draws.values[0], (60, 1))))
     plan = Schedule.constant(31.0, 16, 14)  # where a limb at 36.5 or 41 C changes the best
     menu = [shifted(plan, s) for s in settings.menu_shifts_c]
-    value = probe_values(sure, menu[-1], plan, Valuation.of(sure, menu, settings, paper, [0]),
-                         settings, paper, [1])
+    value = probe_values(sure, menu[-1], Outcomes.of(sure, plan, settings, paper, [2], 1),
+                         Valuation.of(sure, menu, settings, paper, [0]), settings, paper, [1])
     assert value["objective"][0]["mean"] == 0.0
     assert abs(value["information_nats"][0]) < 1e-12  # exactly 0 up to rounding
     open_ = _belief(paper, limbs=(36.5, 41.0))
-    value = probe_values(open_, shifted(plan, 4.0), plan,
+    value = probe_values(open_, shifted(plan, 4.0), Outcomes.of(open_, plan, settings, paper,
+                                                                [2], 1),
                          Valuation.of(open_, menu, settings, paper, [0]), settings, paper, [1])
     assert value["information_nats"][0] > 0.3
     assert value["egg_mass_mg"][0]["ci"][0] > 0
@@ -117,8 +119,9 @@ def test_a_probe_is_worth_nothing_where_nothing_is_uncertain(paper):
 def test_a_probes_value_falls_as_the_plan_cages_between_teach_the_same(paper):
     """A cage j cycles on has seen j cycles of plan cages: at 31 C they teach the limb too,
     so a +4 C probe is worth less to the average later cage of an 8-cycle horizon than to
-    the next cycle's (measured 2.0 against 6.1 mg; the old rule credited every later cage
-    with the next cycle's value). Past the lookahead each cycle gets the last computed
+    the next cycle's (measured 1.9 against 6.2 mg, 4.7 and 3.5 over 2 and 4 cycles, the
+    same outcomes throughout; the old rule credited every later cage with the next
+    cycle's value). Past the lookahead each cycle gets the last computed
     one's: with a lookahead of 1, any horizon is worth exactly the next cycle's value."""
     settings = SeasonDecision(**(QUICK | {"outcomes": 24}))
     belief = _belief(paper, limbs=(36.5, 41.0))
@@ -127,8 +130,9 @@ def test_a_probes_value_falls_as_the_plan_cages_between_teach_the_same(paper):
     valuation = Valuation.of(belief, menu, settings, paper, [0])
 
     def value(later: int, s=settings) -> dict:
-        return probe_values(belief, shifted(plan, 4.0), plan, valuation, s, paper, [1],
-                            later)["egg_mass_mg"][0]
+        outcomes = Outcomes.of(belief, plan, s, paper, [2], later)
+        return probe_values(belief, shifted(plan, 4.0), outcomes, valuation, s, paper,
+                            [1])["egg_mass_mg"][0]
 
     next_cycle, horizon = value(1), value(8)
     assert next_cycle["ci"][0] > 0

@@ -235,9 +235,12 @@ class Belief:
             return candidate, info | {"method": "importance"}
         reason = (f"the fast update's ESS {ess:.0f} (at least {settings.min_ess:g} wanted), "
                   f"k-hat {khat:.2f} (at most {settings.max_khat:g})")
-        if not settings.refit and candidate is not None:
-            return candidate, info | {"method": "importance", "trusted": False,
-                                      "reason": f"{reason}; refits are off"}
+        if not settings.refit:
+            # No draw can make the census: with refits off the posterior stays as it was,
+            # the cages seen (a refit would put another posterior in its place).
+            kept = candidate or replace(self, seen=(*self.seen, *(e.name for e in new)))
+            return kept, info | {"method": "importance" if candidate else "kept",
+                                 "trusted": False, "reason": f"{reason}; refits are off"}
         try:
             belief, refit = Belief.refitted(census, calibration, params, settings.particles,
                                             seed, settings.max_khat, self.refits, self.updates)
@@ -336,65 +339,86 @@ class Valuation:
         return {"mean": float(weights @ eggs), "p05": float(lo), "p95": float(hi)}
 
 
-def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Valuation,
-                 settings: SeasonDecision, params: ParameterSet, seed,
-                 later_cycles: int = 1) -> dict:
-    """What giving k = 1..``max_probe_cages`` of the cycle's K cages to ``probe`` (the others
-    on ``plan``) is worth to each cage of the ``later_cycles`` cycles to come beyond what the
-    plan cages teach it anyway: the pre-posterior value of the censuses it will have seen
-    with the probes less that of the censuses without them, paired by outcome, in the OCP's
-    risk measure of its objective (by which the later cage chooses) and in mean egg mass,
-    averaged over the K x ``later_cycles`` later cages (those beyond
-    ``settings.lookahead_cycles`` credited with the last computed cycle's value), with the
-    Monte Carlo error of the outcomes; and what the probes add to this cycle's plan cages'
-    information (nats).
-
-    A cage j cycles on has seen this cycle's censuses and those of the j - 1 cycles
-    between, taken as cycles of K plan cages: with the probes, k probe cages and K j - k on
-    the plan; without, K j on the plan. Its value falls with j as the plan cages teach
-    what the probes would have: crediting every later cage with what the probes add to this
-    cycle's census alone (the value at j = 1) had dual probe two cages in the first cycle of
-    every world of a 6-world study, and lose their eggs to passive.
-
-    ``settings.outcomes`` outcomes are drawn from the predictive (a draw by weight, each
-    cage its own effect, the draw's noise); each reweights the draws exactly; the later
-    cage's plan is the menu's best by the risk measure under the posterior given the
-    outcome, valued against the menu's best under the posterior as it is (the columns of
-    ``valuation``: the menu)."""
-    rng = np.random.default_rng(seed)
-    cage, n_days, K = settings.cage.cage(), settings.ocp.n_days, settings.cages
-    k_max = min(settings.max_probe_cages, max(K - 1, 1))
-    L = max(later_cycles, 1)
-    # The value falls with j; past the lookahead each cycle gets the last one's, an upper
-    # estimate that keeps a long season's decision to H cycles of plan cages.
-    H = min(L, settings.lookahead_cycles)
-    w, outcomes = belief.weights, settings.outcomes
-    rows = rng.choice(len(w), outcomes, p=w)
-    sim = BatchSimulator(n_days, threads=settings.ocp.threads)
-
-    def censuses(schedule: Schedule, n: int):
-        """Each outcome's n cages on ``schedule`` (the outcome's draw, own effects) and the
-        likelihood of each, (outcomes, n, draws)."""
-        design = ExperimentDesign("probe", cage, schedule, record=settings.record)
-        integral = EffectIntegral.of(design, belief.draws, params, settings.effect_nodes,
-                                     settings.ocp.threads)
-        z = rng.standard_normal((outcomes, n))
-        drawn = belief.draws.subset(np.repeat(rows, n)).with_cage_effects(z.ravel(), "")
-        noise = belief.noise.subset(np.repeat(rows, n))
+def _censuses(belief: Belief, schedule: Schedule, rows: np.ndarray, n: int,
+              settings: SeasonDecision, params: ParameterSet, seed) -> np.ndarray:
+    """Each outcome's n cages on ``schedule`` (the outcome's draw ``rows``, each cage its own
+    effect and noise) and the log-likelihood of each under every draw, each cage's effect
+    integrated (outcomes, n, draws). Cage c's stream is ``[*seed, c]`` whatever n: the
+    first cages of a longer horizon are the shorter one's."""
+    cage = settings.cage.cage()
+    design = ExperimentDesign("probe", cage, schedule, record=settings.record)
+    integral = EffectIntegral.of(design, belief.draws, params, settings.effect_nodes,
+                                 settings.ocp.threads)
+    sim = BatchSimulator(settings.ocp.n_days, threads=settings.ocp.threads)
+    noise = belief.noise.subset(rows)
+    out = np.empty((len(rows), n, len(belief.draws)))
+    for c in range(n):
+        rng = np.random.default_rng([*seed, c])
+        drawn = belief.draws.subset(rows).with_cage_effects(rng.standard_normal(len(rows)), "")
         observed = ObservationNoise().sample(measure(sim.run(drawn.theta(params, cage),
                                                              schedule)),
                                              rng, noise.egg_sigma_log, blanks=False,
                                              death_dispersion=noise.death_dispersion)
-        return np.array([[integral.log_likelihood(design.kept(observed[o * n + j]),
-                                                  belief.noise.egg_sigma_log,
-                                                  belief.noise.death_dispersion)
-                          for j in range(n)] for o in range(outcomes)]).reshape(
-                              outcomes, n, len(w))
+        for o in range(len(rows)):
+            out[o, c] = integral.log_likelihood(design.kept(observed[o]),
+                                                belief.noise.egg_sigma_log,
+                                                belief.noise.death_dispersion)
+    return out
 
-    on_probe = np.cumsum(censuses(probe, k_max), axis=1)
-    # The log-likelihood of an outcome's first n plan cages, n = 0 .. K L.
-    on_plan = np.concatenate([np.zeros((outcomes, 1, len(w))),
-                              np.cumsum(censuses(plan, K * H), axis=1)], axis=1)
+
+@dataclass(frozen=True)
+class Outcomes:
+    """The pre-posterior outcomes every probe of a cycle is valued on, the same for each
+    (paired): ``settings.outcomes`` draws of the season's posterior by weight, and under
+    each the censuses of K plan cages a cycle for the first H = min(``later_cycles``,
+    ``lookahead_cycles``) cycles, this one included, as the cumulative log-likelihood of
+    the first n of them under every draw, n = 0 .. K H (outcomes, K H + 1, draws)."""
+
+    rows: np.ndarray
+    on_plan: np.ndarray
+    later_cycles: int
+
+    @classmethod
+    def of(cls, belief: Belief, plan: Schedule, settings: SeasonDecision,
+           params: ParameterSet, seed, later_cycles: int) -> Outcomes:
+        later = max(later_cycles, 1)
+        rows = np.random.default_rng([*seed, 0]).choice(len(belief.draws), settings.outcomes,
+                                                        p=belief.weights)
+        n = settings.cages * min(later, settings.lookahead_cycles)
+        plan_cages = _censuses(belief, plan, rows, n, settings, params, [*seed, 1])
+        return cls(rows, np.concatenate([np.zeros((len(rows), 1, len(belief.draws))),
+                                         np.cumsum(plan_cages, axis=1)], axis=1), later)
+
+
+def probe_values(belief: Belief, probe: Schedule, outcomes: Outcomes, valuation: Valuation,
+                 settings: SeasonDecision, params: ParameterSet, seed) -> dict:
+    """What giving k = 1..``max_probe_cages`` of the cycle's K cages to ``probe`` (the others
+    on the plan) is worth to each cage of the ``outcomes.later_cycles`` cycles to come
+    beyond what the plan cages teach it anyway: the pre-posterior value of the censuses it
+    will have seen with the probes less that of the censuses without them, paired by
+    outcome, in the OCP's risk measure of its objective (by which the later cage chooses)
+    and in mean egg mass, averaged over the later cages (those beyond
+    ``settings.lookahead_cycles`` credited with the last computed cycle's value), with the
+    Monte Carlo error of the outcomes; and what the probes' censuses move the posterior
+    beyond this cycle's plan cages' (nats).
+
+    A cage j cycles on has seen this cycle's censuses and those of the j - 1 cycles
+    between, taken as cycles of K plan cages: with the probes, k probe cages and K j - k on
+    the plan; without, K j on the plan. Crediting every later cage with what the probes add
+    to this cycle's census alone (the value at j = 1) had dual probe two cages in the first
+    cycle of every world of a 6-world study, and lose their eggs to passive.
+
+    Each outcome reweights the draws exactly, the outcome's own draw left out: up to K H
+    cages of one draw would otherwise pile the weight onto it, a particle standing in for
+    the truth, and the value would lean towards that of perfect information. The later
+    cage's plan is the menu's best by the risk measure under the posterior given the
+    outcome, valued against the menu's best under the posterior as it is (the columns of
+    ``valuation``: the menu)."""
+    K = settings.cages
+    k_max = min(settings.max_probe_cages, max(K - 1, 1))
+    rows, on_plan, L = outcomes.rows, outcomes.on_plan, outcomes.later_cycles
+    H = (on_plan.shape[1] - 1) // K
+    on_probe = np.cumsum(_censuses(belief, probe, rows, k_max, settings, params, seed), axis=1)
 
     def best(weights: np.ndarray) -> tuple[int, np.ndarray]:
         risks = valuation.risks(weights, settings.ocp)
@@ -403,7 +427,7 @@ def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Val
     # EVSI's baseline is the menu's best under the posterior as it is, not the plan to run:
     # a census that changes nothing is worth nothing even where the menu holds a better
     # plan than the OCP's over its scenarios.
-    now, _ = best(w)
+    now, _ = best(belief.weights)
 
     def given(o: int, k: int, j: int) -> tuple[np.ndarray, float, float]:
         """Outcome o's posterior after k probe cages and K j - k on the plan, and its
@@ -411,15 +435,18 @@ def probe_values(belief: Belief, probe: Schedule, plan: Schedule, valuation: Val
         lw = belief.log_weights + on_plan[o, K * j - k]
         if k:
             lw = lw + on_probe[o, k - 1]
+        lw[rows[o]] = -np.inf
         lw = lw - logsumexp(lw)
         after = np.exp(lw)
         choice, risks = best(after)
         return lw, risks[now] - risks[choice], float(
             after @ (valuation.egg_mass_mg[:, choice] - valuation.egg_mass_mg[:, now]))
 
-    gain, gain_mg, information = (np.zeros((outcomes, k_max)) for _ in range(3))
-    for o in range(outcomes):
+    n = len(rows)
+    gain, gain_mg, information = (np.zeros((n, k_max)) for _ in range(3))
+    for o in range(n):
         for j in range(1, H + 1):
+            # The value falls with j; past the lookahead each cycle gets the last one's.
             share = (1 if j < H else L - H + 1) / L
             base_lw, base, base_mg = given(o, 0, j)
             for k in range(1, k_max + 1):
@@ -491,10 +518,12 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
         # The eggs a probe cage does not give, in the risk measure its value is in (the
         # mean would call a warmer probe than the CVaR plan a gain).
         risks = valuation.risks(w, settings.ocp)
+        outcomes = Outcomes.of(belief, menu[0], settings, params, [*seed, 3],
+                               cycles_left - 1)
         for shift in settings.probe_shifts_c:
             p = shifts.index(shift)
-            value = probe_values(belief, menu[p], menu[0], valuation, settings, params,
-                                 [*seed, 3, p], max(cycles_left - 1, 1))
+            value = probe_values(belief, menu[p], outcomes, valuation, settings, params,
+                                 [*seed, 6, p])
             cost = risks[p] - risks[0]
             nets = [future * v["mean"] - (k + 1) * cost
                     for k, v in enumerate(value["objective"])]
@@ -519,10 +548,13 @@ def decide(policy: str, belief: Belief, settings: SeasonDecision, params: Parame
         if k < n_probe:
             p = shifts.index(probe_at["shift_c"])
             value = probe_at["value_per_later_cage"]
-            reason = (f"probe: the plan {probe_at['shift_c']:+g} C; its census is worth "
-                      f"{value['egg_mass_mg'][n_probe - 1]['mean']:.2f} mg to each of the "
-                      f"{future} later cages (their mean) against "
-                      f"{probe_at['cost_per_cage_egg_mass_mg']:.2f} mg it costs"
+            worth = future * value["egg_mass_mg"][n_probe - 1]["mean"]
+            costs = n_probe * probe_at["cost_per_cage_egg_mass_mg"]
+            net = probe_at["net_objective"][n_probe - 1]
+            reason = (f"probe: the plan {probe_at['shift_c']:+g} C; the censuses of its "
+                      f"{n_probe} cage(s) are worth {worth:.1f} mg over the {future} later "
+                      f"cages against {costs:.1f} mg they cost (net {net:+.3g} in the plan's "
+                      "risk measure, by which it is chosen)"
                       if policy == "dual" else
                       f"the experiment cage: the probe of the largest value of information "
                       f"(the plan {probe_at['shift_c']:+g} C)")
