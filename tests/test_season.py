@@ -177,7 +177,8 @@ def test_season_next_driven_from_outside_decides_as_the_simulated_season(paper, 
     first = Belief.of_draws(belief.draws, belief.noise, tuple(e.name for e in census), paper,
                             settings.particles, settings.seed)
     world = season_worlds(World.load(REPO / "data" / "worlds" / "reference.toml").params, 0.15,
-                          ObservationNoise(), first, paper, 1, 2.0, 0.0, 4.0, settings, 3)[0]
+                          ObservationNoise(), first, paper, 1, 2.0, 0.0, 4.0, settings, 3,
+                          100)[0]
     season = run_season(world, "dual", first, census, settings, paper, CalibrationSettings(),
                         2)
     data, previous = tmp_path / "census.csv", None

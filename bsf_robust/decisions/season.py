@@ -661,14 +661,14 @@ class SeasonWorld:
 def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
                   belief: Belief, params: ParameterSet, n: int, spread: float,
                   wide_share: float, wide_spread: float, settings: SeasonDecision,
-                  seed: int) -> list[SeasonWorld]:
+                  seed: int, oracle_cages: int) -> list[SeasonWorld]:
     """``n`` truths around ``centre``: each the centre plus ``spread`` times a draw's
     deviation from the season's first posterior's mean (wider than that posterior, its
     correlations kept), the last ``wide_share`` of them ``wide_spread`` times; draws whose
     curves the model cannot run are passed over. Each with its oracle (the mean-mode plan
-    over 100 new cages of it, from the default starts and the season's first plan, which
-    every policy runs first: IPOPT's optimum from the default starts alone was up to 1 %
-    below the policies' plans on the judge's cages) and 400 judge cages."""
+    over ``oracle_cages`` new cages of it, from the default starts and the season's first
+    plan, which every policy runs first: IPOPT's optimum from the default starts alone was
+    up to 1 % below the policies' plans on the judge's cages) and 400 judge cages."""
     rng = np.random.default_rng([seed, 34])
     starts = (plan_to_run(belief, settings, params, cycle_seed(settings.seed, 0), None),
               *default_starts(settings.ocp.n_days))
@@ -693,11 +693,13 @@ def season_worlds(centre: ParameterSet, cage_sd: float, noise: ObservationNoise,
         if not ParameterDraws(names, theta[at][None, :], "truth").valid(centre)[0]:
             continue
         m = len(worlds)
-        cages = np.tile(theta, (500, 1))
-        z = np.random.default_rng([seed, 35, m]).standard_normal(500)
+        cages = np.tile(theta, (oracle_cages + 400, 1))
+        z = np.random.default_rng([seed, 35, m]).standard_normal(oracle_cages + 400)
         cages[:, THETA_INDEX[CAGE_EFFECT_ON]] *= np.exp(cage_sd * z)
-        oracle = optimize(cages[:100], replace(settings.ocp, mode="mean"), starts).schedule
-        worlds.append(SeasonWorld(m, theta, cage_sd, noise, oracle, cages[100:], wide))
+        oracle = optimize(cages[:oracle_cages], replace(settings.ocp, mode="mean"),
+                          starts).schedule
+        worlds.append(SeasonWorld(m, theta, cage_sd, noise, oracle, cages[oracle_cages:],
+                                  wide))
     return worlds
 
 

@@ -149,14 +149,14 @@ def pipeline_steps(settings: PipelineSettings) -> list[Step]:
              DesignSettings(outcomes=16, seed=seed),
              params, ("calibrate",)),
         # A short season (SPEC section 13) in worlds around the posterior's medians: quick,
-        # two worlds of two cycles of two cages, dual against plan-once, and no refits (a
-        # refit's compile, 15 s per census, was half the step's 82 s: the fast updates
-        # are kept, said untrusted); default, five cycles of four cages in four worlds for
-        # dual, passive and plan-once on every core (`bsf-robust season simulate` takes 20
-        # worlds of 10 cycles and every policy).
+        # two worlds of two cycles of two cages, dual against plan-once, oracles over 30
+        # cages, and no refits (a refit's compile, 15 s per census, was half the step's
+        # 82 s: the fast updates are kept, said untrusted); default, five cycles of four
+        # cages in four worlds for dual, passive and plan-once on every core (`bsf-robust
+        # season simulate` takes 20 worlds of 10 cycles and every policy).
         Step("season", "season simulate", SeasonStudySettings(
             cages=2, particles=200, scenarios=8, outcomes=8, max_probe_cages=1, refit=False,
-            policies=("dual", "plan-once"), cycles=2, worlds=2, seed=seed,
+            policies=("dual", "plan-once"), cycles=2, worlds=2, oracle_cages=30, seed=seed,
             execution=Execution(workers=1)) if quick else
             SeasonStudySettings(policies=("dual", "passive", "plan-once"), cycles=5, worlds=4,
                                 seed=seed),

@@ -66,6 +66,8 @@ class SeasonStudySettings(SeasonDecision):
                                "first posterior's spread (far outside what it expects)",
                                minimum=0.0, maximum=1.0)
     wide_spread: float = option(4.0, "the wide worlds' spread", above=0.0)
+    oracle_cages: int = option(100, "new cages of each truth its oracle (the world's best "
+                               "plan, mean mode) is optimised over", minimum=10)
     execution: Execution = group(Execution, "execution")
 
     def __post_init__(self):
@@ -216,7 +218,8 @@ def season_study(settings: SeasonStudySettings, world: World, params: ParameterS
     say(progress, f"{settings.worlds} worlds around {world.label} (their oracles)")
     worlds = season_worlds(world.params, world.cage_sd, world.noise, first, params,
                            settings.worlds, settings.spread, settings.wide_share,
-                           settings.wide_spread, settings, settings.seed)
+                           settings.wide_spread, settings, settings.seed,
+                           settings.oracle_cages)
     units = [(f"world_{w.index:03d}_{policy}", (w, policy, first, census, settings, params,
                                                 calibration, settings.cycles))
              for w in worlds for policy in settings.policies]
