@@ -37,13 +37,15 @@ def main() -> None:
     parser.add_argument("--outcomes", type=int, default=16)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--policies", default=",".join(POLICIES))
     parser.add_argument("--out", default=str(ROOT / "benchmarks" / "season_study.json"))
     parser.add_argument("--store", default=None,
                         help="folder keeping finished units (a rerun resumes from it)")
     args = parser.parse_args()
     settings = SeasonStudySettings(
         cages=args.cages, particles=args.particles, scenarios=args.scenarios,
-        outcomes=args.outcomes, seed=args.seed, policies=POLICIES, cycles=args.cycles,
+        outcomes=args.outcomes, seed=args.seed, policies=tuple(args.policies.split(",")),
+        cycles=args.cycles,
         worlds=args.worlds, execution=Execution(workers=args.workers))
     clock = time.perf_counter()
     artefact = season_study(settings, World.load(REFERENCE_WORLD), paper_parameters(),
