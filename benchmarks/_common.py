@@ -28,12 +28,21 @@ def this_tree() -> None:
     if here != ROOT:
         raise SystemExit(f"bsf_robust is imported from {here}, not {ROOT}: use that tree's "
                          "own .venv (make .venv/.installed-test there)")
+    # The header names the code the run starts with: a long run's first write came after
+    # later commits (season_study.json said b6f1b86 for 04ba8dd's code).
+    _checkout()
+    _source()
+
+
+@cache
+def _source() -> str:
+    return current_source()
 
 
 @cache
 def _checkout() -> tuple[str | None, bool | None]:
-    """The checkout's commit and whether tracked files differ from it, at the first write
-    of the run (None, None outside a git checkout)."""
+    """The checkout's commit and whether tracked files differ from it, at the run's start
+    (:func:`this_tree`; None, None outside a git checkout)."""
     try:
         def git(*args: str) -> str:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True,
@@ -53,7 +62,7 @@ def header(settings: dict) -> dict:
     script = script.relative_to(ROOT) if script.is_relative_to(ROOT) else script
     commit, dirty = _checkout()
     return {"script": str(script), "commit": commit, "uncommitted_changes": dirty,
-            "source": current_source(), "settings": settings,
+            "source": _source(), "settings": settings,
             "command": shlex.join(["python", str(script), *sys.argv[1:]])}
 
 
