@@ -279,3 +279,52 @@ def test_closed_loop_cli_rejects_a_nominal_study(tmp_path, capsys):
     assert main(["closed-loop", "--posterior", str(tmp_path), "--mode", "nominal", "--out",
                  str(tmp_path / "x")]) == 2
     assert "--mode" in capsys.readouterr().err
+
+
+UNITS_SCRIPT = """
+import os, sys, time
+from pathlib import Path
+from bsf_robust.core.parallel import Execution, run_units
+
+def unit(folder, k):
+    Path(folder, f"{k}.pid").write_text(str(os.getpid()))
+    time.sleep(120)
+    return {}
+
+if __name__ == "__main__":
+    run_units(unit, [(str(k), (sys.argv[1], k)) for k in range(6)], Execution(workers=2))
+"""
+
+
+@pytest.mark.slow
+def test_a_terminated_study_ends_its_worker_processes(tmp_path):
+    """SIGTERM to a study on 2 local processes ends them too: killed outright, the parent
+    left loky's workers running the queued units (for over an hour in a season study)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "units.py"
+    script.write_text(UNITS_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    deadline = time.monotonic() + 120
+    while len(list(tmp_path.glob("*.pid"))) < 2:
+        assert time.monotonic() < deadline and parent.poll() is None, "no unit started"
+        time.sleep(0.2)
+    workers = [int(p.read_text()) for p in tmp_path.glob("*.pid")]
+    parent.send_signal(signal.SIGTERM)
+    assert parent.wait(timeout=60) != 0
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 30
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not any(alive(pid) for pid in workers), workers

@@ -16,6 +16,8 @@ import hashlib
 import json
 import os
 import shutil
+import signal
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,11 +121,30 @@ def _results(fn, todo, workers: int, scheduler: str | None):
         return
     from joblib import Parallel, delayed, parallel_config
 
-    with _backend(scheduler) as backend:
+    with _backend(scheduler) as backend, _exit_on_sigterm():
         with parallel_config(**backend):
             jobs = Parallel(n_jobs=-1 if scheduler else workers,
                             return_as="generator_unordered")
             yield from jobs(delayed(_keyed)(fn, key, args) for key, args in todo)
+
+
+@contextlib.contextmanager
+def _exit_on_sigterm():
+    """SIGTERM (``kill``, a batch system's time limit) as SystemExit while units run, so
+    joblib unwinds and ends its workers: killed outright, the parent left loky's workers
+    computing the queued units for over an hour."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 @contextlib.contextmanager
