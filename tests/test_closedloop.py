@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -287,7 +288,8 @@ from pathlib import Path
 from bsf_robust.core.parallel import Execution, run_units
 
 def unit(folder, k):
-    Path(folder, f"{k}.pid").write_text(str(os.getpid()))
+    Path(folder, f"{k}.tmp").write_text(str(os.getpid()))
+    os.replace(Path(folder, f"{k}.tmp"), Path(folder, f"{k}.pid"))  # never read half-written
     time.sleep(120)
     return {}
 
@@ -300,7 +302,6 @@ if __name__ == "__main__":
 def test_a_terminated_study_ends_its_worker_processes(tmp_path):
     """SIGTERM to a study on 2 local processes ends them too: killed outright, the parent
     left loky's workers running the queued units (for over an hour in a season study)."""
-    import os
     import signal
     import subprocess
     import sys
@@ -318,11 +319,12 @@ def test_a_terminated_study_ends_its_worker_processes(tmp_path):
     assert parent.wait(timeout=60) != 0
 
     def alive(pid: int) -> bool:
+        """Running, not a zombie waiting for its reaper."""
         try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except FileNotFoundError:
             return False
-        return True
+        return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
     deadline = time.monotonic() + 30
     while any(alive(pid) for pid in workers) and time.monotonic() < deadline:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import example, given, settings
 
+from bsf_robust.model.compiled import compiler
 from bsf_robust.model.equations import N_THETA, THETA_INDEX, ModelOptions
 from bsf_robust.model.parameters import Cage, paper_parameters
 from bsf_robust.model.schedule import Schedule
@@ -139,6 +140,7 @@ def test_batched_compiled_simulation_honours_the_model_options(paper):
     assert raw_batch[4] > 0.95 * raw_batch[-1] and normal_batch[4] < 0.25 * normal_batch[-1]
 
 
+@pytest.mark.skipif(compiler() is None, reason="no C compiler: nothing is compiled")
 def test_processes_meeting_a_new_function_at_once_compile_it_once(tmp_path, monkeypatch):
     """Four threads ask for the same uncompiled function together: gcc runs once (the
     others wait for its shared object), and every caller gets the same working file."""
@@ -168,3 +170,20 @@ def test_processes_meeting_a_new_function_at_once_compile_it_once(tmp_path, monk
         t.join()
     assert len(calls) == 1 and len(set(paths)) == 1
     assert float(ca.external("square_plus_one", str(paths[0]))(3.0)) == 10.0
+    # A compiler that fails: it runs once, and every caller falls back on CasADi's virtual
+    # machine rather than failing again, one after another.
+    calls.clear()
+    failing = tmp_path / "failing-cc"
+    failing.write_text("#!/bin/sh\nsleep 1\nexit 1\n")  # slow: the others arrive meanwhile
+    failing.chmod(0o755)
+    monkeypatch.setattr(compiled, "compiler", lambda: str(failing))
+    other = ca.Function("square_plus_two", [x], [x * x + 2])
+    paths.clear()
+    threads = [threading.Thread(target=lambda: paths.append(compiled.compiled_path(other)))
+               for _ in range(4)]
+    with pytest.warns(UserWarning, match="failed"):
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert len(calls) == 1 and paths == [None] * 4

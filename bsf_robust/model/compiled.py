@@ -56,7 +56,19 @@ def compiled_path(fn: ca.Function, flags: tuple[str, ...] = ("-O2",),
     # function at once (a study's units, the test suite's workers) each spent the 20 s of
     # gcc an OCP's scenario function takes, on a machine with no core to spare.
     with open(target.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # another process is compiling it
+            if target.exists():
+                return target
+            # Its compile failed: so would ours (the same source and flags), one after
+            # another.
+            warnings.warn(f"compiling {fn.name()} failed in another process, using "
+                          "CasADi's virtual machine", stacklevel=2)
+            return None
+        except OSError:
+            pass  # a filesystem without locks: compile unlocked, as before
         if target.exists():
             return target
         with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
