@@ -36,12 +36,12 @@ import os
 from pathlib import Path
 
 from bsf_robust.model.parameters import paper_parameters
+from bsf_robust.workflow.pipeline import PipelineSettings, pipeline_steps
 from bsf_robust.workflow.plots import plot_season_next, plot_season_study, show
 from bsf_robust.workflow.registry import open_posterior
 from bsf_robust.workflow.stages import (
     SeasonNextSettings,
     SeasonStudyArtefact,
-    SeasonStudySettings,
     calibrated_folder,
     season_next,
     season_study,
@@ -62,18 +62,17 @@ posterior = open_posterior(POSTERIOR)
 # `bsf-robust all` runs a short study (step `season`): truths drawn around the posterior's
 # medians, wider than the posterior, and the same cages and noise for every policy (common
 # random numbers). Each season is judged against its world's oracle, the best plan for
-# that truth. We reuse that study when it is there; otherwise we run a small one (quick:
-# two worlds of two cycles of two cages without refits, about a minute).
+# that truth. We reuse that study when it is there; otherwise we run it with the settings
+# `all` gives its step (quick: two worlds of two cycles of two cages without refits, about
+# a minute; otherwise four worlds of five cycles of four cages).
 
 # %%
 folder = POSTERIOR.parent / "season"
 if (folder / "season.json").exists():
     study = SeasonStudyArtefact.load(folder)
 else:
-    settings = SeasonStudySettings(cages=2, particles=200, scenarios=8, outcomes=8,
-                                   max_probe_cages=1, refit=False,
-                                   policies=("dual", "plan-once"),
-                                   cycles=2, worlds=2) if QUICK else SeasonStudySettings()
+    settings = next(step.settings for step in pipeline_steps(PipelineSettings(quick=QUICK))
+                    if step.name == "season")
     study = season_study(settings, posterior_world(posterior, paper), paper, posterior, {})
 s = study.summary
 for policy, row in s["policies"].items():
