@@ -45,8 +45,7 @@ def main() -> None:
     settings = SeasonStudySettings(
         cages=args.cages, particles=args.particles, scenarios=args.scenarios,
         outcomes=args.outcomes, seed=args.seed, policies=tuple(args.policies.split(",")),
-        cycles=args.cycles,
-        worlds=args.worlds, execution=Execution(workers=args.workers))
+        cycles=args.cycles, worlds=args.worlds, execution=Execution(workers=args.workers))
     clock = time.perf_counter()
     artefact = season_study(settings, World.load(REFERENCE_WORLD), paper_parameters(),
                             open_posterior(args.posterior), {},

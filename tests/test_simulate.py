@@ -159,15 +159,19 @@ def test_processes_meeting_a_new_function_at_once_compile_it_once(tmp_path, monk
         return run(cmd, *args, **kwargs)
 
     monkeypatch.setattr(compiled.subprocess, "run", counted)
+    def at_once(fn) -> list:
+        """``compiled_path(fn)`` asked by four threads together."""
+        paths = []
+        threads = [threading.Thread(target=lambda: paths.append(compiled.compiled_path(fn)))
+                   for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return paths
+
     x = ca.SX.sym("x")
-    fn = ca.Function("square_plus_one", [x], [x * x + 1])
-    paths = []
-    threads = [threading.Thread(target=lambda: paths.append(compiled.compiled_path(fn)))
-               for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    paths = at_once(ca.Function("square_plus_one", [x], [x * x + 1]))
     assert len(calls) == 1 and len(set(paths)) == 1
     assert float(ca.external("square_plus_one", str(paths[0]))(3.0)) == 10.0
     # A compiler that fails: it runs once, and every caller falls back on CasADi's virtual
@@ -177,13 +181,6 @@ def test_processes_meeting_a_new_function_at_once_compile_it_once(tmp_path, monk
     failing.write_text("#!/bin/sh\nsleep 1\nexit 1\n")  # slow: the others arrive meanwhile
     failing.chmod(0o755)
     monkeypatch.setattr(compiled, "compiler", lambda: str(failing))
-    other = ca.Function("square_plus_two", [x], [x * x + 2])
-    paths.clear()
-    threads = [threading.Thread(target=lambda: paths.append(compiled.compiled_path(other)))
-               for _ in range(4)]
     with pytest.warns(UserWarning, match="failed"):
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        paths = at_once(ca.Function("square_plus_two", [x], [x * x + 2]))
     assert len(calls) == 1 and paths == [None] * 4
