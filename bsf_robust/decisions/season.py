@@ -350,11 +350,11 @@ def _censuses(belief: Belief, schedule: Schedule, rows: np.ndarray, n: int,
     integral = EffectIntegral.of(design, belief.draws, params, settings.effect_nodes,
                                  settings.ocp.threads)
     sim = BatchSimulator(settings.ocp.n_days, threads=settings.ocp.threads)
-    noise = belief.noise.subset(rows)
+    outcome_draws, noise = belief.draws.subset(rows), belief.noise.subset(rows)
     out = np.empty((len(rows), n, len(belief.draws)))
     for c in range(n):
         rng = np.random.default_rng([*seed, c])
-        drawn = belief.draws.subset(rows).with_cage_effects(rng.standard_normal(len(rows)), "")
+        drawn = outcome_draws.with_cage_effects(rng.standard_normal(len(rows)), "")
         observed = ObservationNoise().sample(measure(sim.run(drawn.theta(params, cage),
                                                              schedule)),
                                              rng, noise.egg_sigma_log, blanks=False,
